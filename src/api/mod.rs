@@ -1,0 +1,3 @@
+//! REST (axum) and gRPC (tonic) adapters over one set of library functions.
+
+pub mod cli;

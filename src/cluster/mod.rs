@@ -1,0 +1,1 @@
+//! Placeholder for the `cluster` stage; its issue fills it in.

@@ -1,0 +1,1 @@
+//! Placeholder for the `graph` stage; its issue fills it in.

@@ -1,0 +1,3 @@
+//! Persistent job queue, worker pool and the per-scene pipeline.
+
+pub mod bench;

@@ -1,0 +1,1 @@
+//! Placeholder for the `query` stage; its issue fills it in.
