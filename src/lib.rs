@@ -21,6 +21,7 @@
 //! `scene`, `splat`, `cluster`, `graph` and `query` know nothing of HTTP, gRPC or SQL.
 
 pub mod api;
+pub mod app;
 pub mod bench;
 pub mod cli;
 pub mod cluster;

@@ -1,3 +1,10 @@
-//! REST (axum) and gRPC (tonic) adapters over one set of library functions.
+//! REST (axum) and gRPC (tonic) adapters over one set of library functions ([`crate::app`]),
+//! the daemon's start-up and shutdown, authentication, metrics and the CLI client.
 
+pub mod auth;
 pub mod cli;
+pub mod error;
+pub mod grpc;
+pub mod metrics;
+pub mod rest;
+pub mod server;

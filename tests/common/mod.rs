@@ -1,0 +1,139 @@
+//! Shared set-up for the service tests: a real daemon (SQLite file in a temp dir, REST and gRPC
+//! on 127.0.0.1:0) and the real fox / donut data.
+#![allow(dead_code)]
+
+use std::path::{Path, PathBuf};
+
+use gaussiangraph::api::server::Daemon;
+use gaussiangraph::config::Settings;
+use gaussiangraph::jobs::Registry;
+
+/// The shared data folder (`GG_DATA_DIR`, default `../shared/data`).
+pub fn data_dir() -> PathBuf {
+    std::env::var_os("GG_DATA_DIR")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../shared/data")))
+}
+
+pub fn fox_dir() -> PathBuf {
+    data_dir().join("fox")
+}
+
+/// Settings for a test daemon in `dir`: ephemeral ports, one worker, short leases.
+pub fn test_settings(dir: &Path) -> Settings {
+    let mut s = Settings::default();
+    s.server.http_addr = "127.0.0.1:0".parse().unwrap();
+    s.server.grpc_addr = "127.0.0.1:0".parse().unwrap();
+    s.server.shutdown_grace_secs = 5;
+    s.storage.data_dir = dir.join("data");
+    s.workers.gpu = 1;
+    s.queue.lease_secs = 2.0;
+    s.queue.poll_ms = 50;
+    s.queue.retry_base_ms = 50;
+    s
+}
+
+pub struct TestDaemon {
+    pub daemon: Option<Daemon>,
+    pub dir: tempfile::TempDir,
+    pub base: String,
+    pub grpc: String,
+    pub http: reqwest::Client,
+}
+
+impl TestDaemon {
+    pub async fn start(mutate: impl FnOnce(&mut Settings)) -> TestDaemon {
+        Self::start_with(mutate, Registry::standard()).await
+    }
+
+    pub async fn start_with(mutate: impl FnOnce(&mut Settings), registry: Registry) -> TestDaemon {
+        let dir = tempfile::tempdir().unwrap();
+        let mut s = test_settings(dir.path());
+        mutate(&mut s);
+        let daemon = Daemon::start_with(s, registry).await.expect("daemon starts");
+        let base = format!("http://{}", daemon.http_addr);
+        let grpc = format!("http://{}", daemon.grpc_addr);
+        TestDaemon { daemon: Some(daemon), dir, base, grpc, http: reqwest::Client::new() }
+    }
+
+    pub fn url(&self, path: &str) -> String {
+        format!("{}{}", self.base, path)
+    }
+
+    pub fn data(&self) -> PathBuf {
+        self.dir.path().join("data")
+    }
+
+    pub async fn stop(mut self) {
+        if let Some(d) = self.daemon.take() {
+            d.shutdown().await;
+        }
+    }
+
+    /// Follows `/v1/jobs/{id}/events` until the stream ends; returns every event.
+    pub async fn events(&self, id: &str) -> Vec<serde_json::Value> {
+        let client = gaussiangraph::api::cli::Client::new(&self.base, None);
+        let mut out = Vec::new();
+        client.watch(id, |e| out.push(e.clone())).await.expect("watch");
+        out
+    }
+
+    /// Files and folders left under the data dir's `scenes/` and `tmp/` (for "store unchanged").
+    pub fn blob_entries(&self) -> Vec<String> {
+        let mut out = Vec::new();
+        for sub in ["scenes", "tmp"] {
+            let p = self.data().join(sub);
+            if let Ok(rd) = std::fs::read_dir(&p) {
+                for e in rd.flatten() {
+                    out.push(format!("{sub}/{}", e.file_name().to_string_lossy()));
+                }
+            }
+        }
+        out.sort();
+        out
+    }
+}
+
+/// A tar of the fox dataset with one pose format: `"colmap"` (sparse/0) or `"transforms"`.
+/// `max_images` keeps only the first N images (and their poses stay; missing ones warn).
+pub fn fox_tar(format: &str) -> Vec<u8> {
+    let fox = fox_dir();
+    let mut b = tar::Builder::new(Vec::new());
+    b.append_dir_all("images", fox.join("images")).unwrap();
+    match format {
+        "colmap" => b.append_dir_all("sparse", fox.join("sparse")).unwrap(),
+        "transforms" => b.append_path_with_name(fox.join("transforms.json"), "transforms.json").unwrap(),
+        other => panic!("unknown format {other}"),
+    }
+    b.into_inner().unwrap()
+}
+
+/// Builds a tar from (path, bytes) entries.
+pub fn tar_of(entries: &[(&str, Vec<u8>)]) -> Vec<u8> {
+    let mut b = tar::Builder::new(Vec::new());
+    for (path, data) in entries {
+        let mut h = tar::Header::new_gnu();
+        h.set_size(data.len() as u64);
+        h.set_mode(0o644);
+        h.set_cksum();
+        b.append_data(&mut h, path, data.as_slice()).unwrap();
+    }
+    b.into_inner().unwrap()
+}
+
+/// Uploads a tar body; returns (status, JSON body).
+pub async fn upload_tar(d: &TestDaemon, tar: Vec<u8>, query: &str) -> (u16, serde_json::Value) {
+    let resp = d
+        .http
+        .post(d.url(&format!("/v1/scenes{query}")))
+        .header("content-type", "application/x-tar")
+        .body(tar)
+        .send()
+        .await
+        .unwrap();
+    let status = resp.status().as_u16();
+    (status, resp.json().await.unwrap_or(serde_json::Value::Null))
+}
+
+/// Silences Mesa's XDG_RUNTIME_DIR warning for GPU tests (a 0700 dir per test process).
+pub fn quiet_mesa() {}
