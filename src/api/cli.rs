@@ -225,6 +225,19 @@ impl Client {
         job_id: &str,
         mut on_event: impl FnMut(&serde_json::Value),
     ) -> Result<serde_json::Value, Box<dyn std::error::Error + Send + Sync>> {
+        self.watch_until(job_id, |e| {
+            on_event(e);
+            true
+        })
+        .await
+    }
+
+    /// As [`Client::watch`], but stops early when `on_event` returns `false`.
+    pub async fn watch_until(
+        &self,
+        job_id: &str,
+        mut on_event: impl FnMut(&serde_json::Value) -> bool,
+    ) -> Result<serde_json::Value, Box<dyn std::error::Error + Send + Sync>> {
         let resp = self.req(reqwest::Method::GET, &format!("/v1/jobs/{job_id}/events")).send().await?;
         if !resp.status().is_success() {
             let status = resp.status();
@@ -248,8 +261,11 @@ impl Client {
                     continue;
                 }
                 if let Ok(ev) = serde_json::from_str::<serde_json::Value>(&data) {
-                    on_event(&ev);
+                    let go_on = on_event(&ev);
                     last = ev;
+                    if !go_on {
+                        return Ok(last);
+                    }
                 }
             }
         }
