@@ -1,0 +1,292 @@
+//! Image helpers for ingest: a header-only size read, full decode, undistortion to a pinhole
+//! image, and 2×2 box downscaling.
+//!
+//! Pixel convention (COLMAP's): pixel `(i, j)` covers `[i, i+1) × [j, j+1)`, its centre is at
+//! `(i + 0.5, j + 0.5)`, and the principal point is given in those continuous coordinates.
+//!
+//! Invariants: [`undistort`] keeps the image size and the pinhole part of the intrinsics and
+//! returns [`Distortion::None`]; output pixels whose source falls outside the input are black.
+//! [`downscale2`] gives `ceil(w/2) × ceil(h/2)` and averages only the pixels that exist
+//! (edge blocks of odd-sized images average 1 or 2 pixels), rounding to nearest.
+
+use std::io::BufReader;
+use std::path::Path;
+
+use image::{ImageReader, Rgb, RgbImage};
+
+use super::types::{Distortion, Intrinsics, SceneError};
+
+fn open(path: &Path, rel: &str) -> Result<ImageReader<BufReader<std::fs::File>>, SceneError> {
+    let r = ImageReader::open(path).map_err(|e| match e.kind() {
+        std::io::ErrorKind::NotFound => SceneError::Missing { file: rel.into(), message: "image not found".into() },
+        _ => SceneError::Io { file: rel.into(), source: e },
+    })?;
+    r.with_guessed_format().map_err(|e| SceneError::Io { file: rel.into(), source: e })
+}
+
+fn image_error(rel: &str, place: &str, e: image::ImageError) -> SceneError {
+    match e {
+        image::ImageError::IoError(source) if source.kind() != std::io::ErrorKind::UnexpectedEof => {
+            SceneError::Io { file: rel.into(), source }
+        }
+        e => SceneError::malformed(rel, place, format!("image does not decode: {e}")),
+    }
+}
+
+/// Width and height from the image header only (cheap: the pixels are not decoded).
+pub fn read_image_size(path: &Path, rel: &str) -> Result<(u32, u32), SceneError> {
+    let r = open(path, rel)?;
+    if r.format().is_none() {
+        return Err(SceneError::malformed(rel, "header", "not a recognised image format (JPEG or PNG)"));
+    }
+    r.into_dimensions().map_err(|e| image_error(rel, "header", e))
+}
+
+/// Decode the whole image to 8-bit RGB.
+pub fn decode_image(path: &Path, rel: &str) -> Result<RgbImage, SceneError> {
+    let r = open(path, rel)?;
+    if r.format().is_none() {
+        return Err(SceneError::malformed(rel, "header", "not a recognised image format (JPEG or PNG)"));
+    }
+    Ok(r.decode().map_err(|e| image_error(rel, "image data", e))?.to_rgb8())
+}
+
+/// Apply the lens distortion to normalised pinhole coordinates `(x, y)` (OpenCV model;
+/// Radial is OpenCV with `p1 = p2 = 0`).
+pub fn distort_normalized(d: &Distortion, x: f64, y: f64) -> (f64, f64) {
+    let (k1, k2, p1, p2) = match *d {
+        Distortion::None => return (x, y),
+        Distortion::Radial { k1, k2 } => (k1, k2, 0.0, 0.0),
+        Distortion::OpenCv { k1, k2, p1, p2 } => (k1, k2, p1, p2),
+    };
+    let r2 = x * x + y * y;
+    let radial = 1.0 + k1 * r2 + k2 * r2 * r2;
+    let xd = x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x);
+    let yd = y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y;
+    (xd, yd)
+}
+
+/// Invert [`distort_normalized`] by fixed-point iteration (converges for the mild distortion
+/// of real lenses); used to synthesise distorted test images and for reprojection.
+pub fn undistort_normalized(d: &Distortion, xd: f64, yd: f64) -> (f64, f64) {
+    let (mut x, mut y) = (xd, yd);
+    for _ in 0..100 {
+        let (fx, fy) = distort_normalized(d, x, y);
+        let (ex, ey) = (fx - xd, fy - yd);
+        x -= ex;
+        y -= ey;
+        if ex.abs() < 1e-14 && ey.abs() < 1e-14 {
+            break;
+        }
+    }
+    (x, y)
+}
+
+/// Bilinear sample at continuous pixel coordinates `(u, v)` (pixel centres at `i + 0.5`).
+/// `None` when `(u, v)` lies outside the image's pixel centres by more than half a pixel.
+pub fn sample_bilinear(img: &RgbImage, u: f64, v: f64) -> Option<[f64; 3]> {
+    let (w, h) = (img.width() as f64, img.height() as f64);
+    if !(u >= 0.0 && v >= 0.0 && u <= w && v <= h) {
+        return None;
+    }
+    // Clamp so edge pixels extend half a pixel outward.
+    let px = (u - 0.5).clamp(0.0, w - 1.0);
+    let py = (v - 0.5).clamp(0.0, h - 1.0);
+    let (x0, y0) = (px.floor() as u32, py.floor() as u32);
+    let (x1, y1) = ((x0 + 1).min(img.width() - 1), (y0 + 1).min(img.height() - 1));
+    let (fx, fy) = (px - x0 as f64, py - y0 as f64);
+    let mut out = [0.0; 3];
+    let (a, b, c, d) = (img.get_pixel(x0, y0), img.get_pixel(x1, y0), img.get_pixel(x0, y1), img.get_pixel(x1, y1));
+    for (k, o) in out.iter_mut().enumerate() {
+        let top = a[k] as f64 * (1.0 - fx) + b[k] as f64 * fx;
+        let bot = c[k] as f64 * (1.0 - fx) + d[k] as f64 * fx;
+        *o = top * (1.0 - fy) + bot * fy;
+    }
+    Some(out)
+}
+
+/// Resample a distorted image into the pinhole image with the same size and `K`: for each
+/// output pixel, normalise its centre, apply the distortion forward and sample the input
+/// bilinearly there. Images without distortion are returned unchanged.
+pub fn undistort(img: &RgbImage, k: &Intrinsics) -> (RgbImage, Intrinsics) {
+    let pinhole = Intrinsics { distortion: Distortion::None, ..*k };
+    if k.distortion.is_none() {
+        return (img.clone(), pinhole);
+    }
+    let mut out = RgbImage::new(img.width(), img.height());
+    for (i, j, px) in out.enumerate_pixels_mut() {
+        let x = (i as f64 + 0.5 - k.cx) / k.fx;
+        let y = (j as f64 + 0.5 - k.cy) / k.fy;
+        let (xd, yd) = distort_normalized(&k.distortion, x, y);
+        let (u, v) = (xd * k.fx + k.cx, yd * k.fy + k.cy);
+        if let Some(c) = sample_bilinear(img, u, v) {
+            *px = Rgb([c[0].round() as u8, c[1].round() as u8, c[2].round() as u8]);
+        }
+    }
+    (out, pinhole)
+}
+
+/// Halve an image with a 2×2 box filter; odd sizes round up and average the pixels present.
+pub fn downscale2(img: &RgbImage) -> RgbImage {
+    let (w, h) = img.dimensions();
+    let (ow, oh) = (w.div_ceil(2), h.div_ceil(2));
+    let mut out = RgbImage::new(ow, oh);
+    for (i, j, px) in out.enumerate_pixels_mut() {
+        let mut sum = [0u32; 3];
+        let mut n = 0u32;
+        for y in 2 * j..(2 * j + 2).min(h) {
+            for x in 2 * i..(2 * i + 2).min(w) {
+                let p = img.get_pixel(x, y);
+                for k in 0..3 {
+                    sum[k] += p[k] as u32;
+                }
+                n += 1;
+            }
+        }
+        *px = Rgb(sum.map(|s| ((s + n / 2) / n) as u8));
+    }
+    out
+}
+
+/// Intrinsics of the image [`downscale2`] makes from one with `k` (principal point and focal
+/// halved in the continuous pixel convention).
+pub fn downscale2_intrinsics(k: &Intrinsics) -> Intrinsics {
+    Intrinsics {
+        width: k.width.div_ceil(2),
+        height: k.height.div_ceil(2),
+        fx: k.fx / 2.0,
+        fy: k.fy / 2.0,
+        cx: k.cx / 2.0,
+        cy: k.cy / 2.0,
+        distortion: k.distortion,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A smooth colour pattern as a function of normalised camera coordinates.
+    fn pattern(x: f64, y: f64) -> [f64; 3] {
+        [
+            127.5 + 100.0 * (6.0 * x).sin(),
+            127.5 + 100.0 * (5.0 * y).cos(),
+            127.5 + 90.0 * (4.0 * (x + y)).sin(),
+        ]
+    }
+
+    fn cam(distortion: Distortion) -> Intrinsics {
+        Intrinsics { width: 160, height: 120, fx: 150.0, fy: 145.0, cx: 81.3, cy: 58.7, distortion }
+    }
+
+    /// Render the pattern as a real lens with `k` would see it: each distorted pixel shows the
+    /// scene point its undistorted ray hits.
+    fn distorted_image(k: &Intrinsics) -> RgbImage {
+        RgbImage::from_fn(k.width, k.height, |i, j| {
+            let xd = (i as f64 + 0.5 - k.cx) / k.fx;
+            let yd = (j as f64 + 0.5 - k.cy) / k.fy;
+            let (x, y) = undistort_normalized(&k.distortion, xd, yd);
+            Rgb(pattern(x, y).map(|c| c.round() as u8))
+        })
+    }
+
+    #[test]
+    fn undistort_recovers_pinhole_pattern_in_interior() {
+        for d in [
+            Distortion::OpenCv { k1: -0.12, k2: 0.03, p1: 0.002, p2: -0.001 },
+            Distortion::Radial { k1: 0.08, k2: -0.02 },
+        ] {
+            let k = cam(d);
+            let (out, k2) = undistort(&distorted_image(&k), &k);
+            assert_eq!(k2.distortion, Distortion::None);
+            assert_eq!((k2.fx, k2.cx, out.width(), out.height()), (k.fx, k.cx, 160, 120));
+            // Interior: a 10 px margin. Error sources: 8-bit rounding twice (≤1) plus
+            // bilinear interpolation of the pattern (curvature ≤ 100·36/150² per px²).
+            let mut max_err = 0.0f64;
+            let mut sum = 0.0;
+            let mut n = 0.0;
+            for j in 10..110 {
+                for i in 10..150 {
+                    let x = (i as f64 + 0.5 - k.cx) / k.fx;
+                    let y = (j as f64 + 0.5 - k.cy) / k.fy;
+                    let want = pattern(x, y);
+                    let got = out.get_pixel(i, j);
+                    for c in 0..3 {
+                        let e = (got[c] as f64 - want[c]).abs();
+                        max_err = max_err.max(e);
+                        sum += e;
+                        n += 1.0;
+                    }
+                }
+            }
+            assert!(max_err <= 2.0, "max error {max_err} for {d:?}");
+            assert!(sum / n <= 0.6, "mean error {} for {d:?}", sum / n);
+            // And undistorting was necessary: the distorted input is off by much more.
+            let raw = distorted_image(&k);
+            let off = (10..150)
+                .map(|i| {
+                    let x = (i as f64 + 0.5 - k.cx) / k.fx;
+                    let y = (10.5 - k.cy) / k.fy;
+                    (raw.get_pixel(i, 10)[0] as f64 - pattern(x, y)[0]).abs()
+                })
+                .fold(0.0, f64::max);
+            assert!(off > 5.0, "distortion too weak to test: {off}");
+        }
+    }
+
+    #[test]
+    fn undistort_without_distortion_is_identity() {
+        let k = cam(Distortion::None);
+        let img = distorted_image(&k);
+        let (out, k2) = undistort(&img, &k);
+        assert_eq!(out, img);
+        assert_eq!(k2, k);
+    }
+
+    #[test]
+    fn distortion_inverse_round_trips() {
+        let d = Distortion::OpenCv { k1: 0.2, k2: -0.05, p1: 0.003, p2: 0.001 };
+        for &(x, y) in &[(0.0, 0.0), (0.3, -0.2), (-0.5, 0.4), (0.6, 0.6)] {
+            let (xd, yd) = distort_normalized(&d, x, y);
+            let (xu, yu) = undistort_normalized(&d, xd, yd);
+            assert!((xu - x).abs() < 1e-10 && (yu - y).abs() < 1e-10);
+        }
+    }
+
+    #[test]
+    fn downscale2_averages_blocks_and_handles_odd_sizes() {
+        let img = RgbImage::from_fn(5, 3, |x, y| Rgb([(10 * x + y) as u8, (x * y) as u8, 200]));
+        let out = downscale2(&img);
+        assert_eq!(out.dimensions(), (3, 2));
+        // Full block (0,0): pixels (0,0) (1,0) (0,1) (1,1) → R = (0 + 10 + 1 + 11) / 4 = 5.5 → 6.
+        assert_eq!(out.get_pixel(0, 0)[0], 6);
+        // Right column block (2,0): pixels (4,0) (4,1) → R = (40 + 41) / 2 = 40.5 → 41.
+        assert_eq!(out.get_pixel(2, 0)[0], 41);
+        // Bottom row block (1,1): pixels (2,2) (3,2) → R = (22 + 32) / 2 = 27; G = (4 + 6)/2 = 5.
+        assert_eq!(out.get_pixel(1, 1).0, [27, 5, 200]);
+        // Corner block (2,1): pixel (4,2) alone.
+        assert_eq!(out.get_pixel(2, 1).0, [42, 8, 200]);
+        assert_eq!(downscale2(&RgbImage::new(1, 1)).dimensions(), (1, 1));
+        let k = downscale2_intrinsics(&cam(Distortion::None));
+        assert_eq!((k.width, k.height, k.cx), (80, 60, 81.3 / 2.0));
+    }
+
+    #[test]
+    fn bad_image_files_give_located_errors() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("x.jpg");
+        std::fs::write(&p, b"this is not an image").unwrap();
+        let e = read_image_size(&p, "images/x.jpg").unwrap_err();
+        assert!(e.is_user_error() && e.to_string().contains("images/x.jpg"), "{e}");
+        // A real PNG cut short: the header reads, the pixels do not.
+        let mut png = Vec::new();
+        let img = RgbImage::from_fn(64, 64, |x, y| Rgb([x as u8, y as u8, (x * y) as u8]));
+        img.write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png).unwrap();
+        std::fs::write(&p, &png[..png.len() / 2]).unwrap();
+        assert_eq!(read_image_size(&p, "images/x.jpg").unwrap(), (64, 64));
+        let e = decode_image(&p, "images/x.jpg").unwrap_err();
+        assert!(e.is_user_error() && e.to_string().contains("does not decode"), "{e}");
+        let e = read_image_size(&dir.path().join("nope.png"), "images/nope.png").unwrap_err();
+        assert!(matches!(e, SceneError::Missing { .. }), "{e}");
+    }
+}
