@@ -77,23 +77,46 @@ fn fox_colmap_and_transforms_agree_up_to_a_similarity() {
     assert_eq!(pairs.len(), 50);
     let rel = a.rms_residual / a.target_rms_spread;
     let mut worst_deg = 0.0f64;
+    let mut mean_deg = 0.0;
+    // The residual rotation in each camera's own frame: a constant offset means the two
+    // reconstructions disagree on the camera model (here: the principal point), not the poses.
+    let mut offsets = Vec::new();
     for &(i, j) in &pairs {
         let moved = a.similarity.apply_pose(&tf.views[i].pose);
-        let deg = scene::align::rotation_angle(moved.rotation, colmap.views[j].pose.rotation).to_degrees();
+        let target = colmap.views[j].pose.rotation;
+        let deg = scene::align::rotation_angle(moved.rotation, target).to_degrees();
         worst_deg = worst_deg.max(deg);
+        mean_deg += deg / pairs.len() as f64;
+        offsets.push(target * moved.rotation.inverse());
     }
+    let spread_deg = offsets
+        .iter()
+        .map(|o| scene::align::rotation_angle(*o, offsets[0]).to_degrees())
+        .fold(0.0f64, f64::max);
+    // What a principal-point disagreement alone would give: atan(|Δc| / f).
+    let (kt, kc) = (tf.views[0].intrinsics, colmap.views[0].intrinsics);
+    let pp_deg = ((kt.cx - kc.cx).hypot(kt.cy - kc.cy) / kc.fx).atan().to_degrees();
     eprintln!(
-        "fox alignment: scale {:.4}, rms residual {:.4} ({:.3}% of spread), max {:.4}, worst orientation {:.3}°",
+        "fox alignment: scale {:.4}, rms residual {:.4} ({:.3}% of spread), max {:.4}, orientation mean {:.3}° worst {:.3}°, camera-frame offset spread {:.3}°, principal-point angle {:.3}°",
         a.similarity.scale,
         a.rms_residual,
         100.0 * rel,
         a.max_residual,
-        worst_deg
+        mean_deg,
+        worst_deg,
+        spread_deg,
+        pp_deg
     );
-    // The two are independent SfM runs: centres agree to about 1% of the camera spread and
-    // orientations to about a degree (measured 0.33% and 0.25° worst, see docs/scene.md).
+    // The two are independent SfM runs with different camera models (COLMAP fixed the
+    // principal point at the image centre, instant-ngp's run did not). Bounds: centres within
+    // 1% of the camera spread (rms); every camera's residual rotation is the same camera-frame
+    // offset within 0.5°, and that offset is the principal-point disagreement atan(|Δc|/f)
+    // within 0.2°; no orientation is off by more than 1.5°. Measured: 0.15%, 0.18°, 0.01°,
+    // 0.70° (docs/scene.md). A wrong axis convention would put orientations ~180° off.
     assert!(rel < 0.01, "relative rms residual {rel}");
-    assert!(worst_deg < 1.0, "worst orientation error {worst_deg}°");
+    assert!(spread_deg < 0.5, "camera-frame offsets vary by {spread_deg}°");
+    assert!((mean_deg - pp_deg).abs() < 0.2, "mean offset {mean_deg}° vs principal point {pp_deg}°");
+    assert!(worst_deg < 1.5, "worst orientation error {worst_deg}°");
 }
 
 #[test]

@@ -163,8 +163,10 @@ pub fn align_views(from: &Dataset, to: &Dataset) -> Result<(Alignment, Vec<(usiz
 
 /// Angle in radians between two rotations.
 pub fn rotation_angle(a: DQuat, b: DQuat) -> f64 {
-    let d = a.normalize().dot(b.normalize()).abs().min(1.0);
-    2.0 * d.acos()
+    // atan2 of the relative rotation's vector and scalar parts stays accurate near 0, where
+    // acos of the dot product loses half the digits.
+    let q = a.normalize().inverse() * b.normalize();
+    2.0 * q.xyz().length().atan2(q.w.abs())
 }
 
 #[cfg(test)]
@@ -220,6 +222,17 @@ mod tests {
         assert_eq!(umeyama(&p, &p), Err(AlignError::Degenerate));
         assert_eq!(umeyama(&p[..2], &p[..2]), Err(AlignError::TooFewPoints(2)));
         assert_eq!(umeyama(&p[..3], &p[..4]), Err(AlignError::LengthMismatch { src: 3, dst: 4 }));
+    }
+
+    #[test]
+    fn rotation_angle_is_accurate_for_small_and_large_angles() {
+        let a = DQuat::from_rotation_y(0.3);
+        for ang in [1e-10, 1e-4, 0.5, 3.0] {
+            let b = a * DQuat::from_rotation_x(ang);
+            assert!((rotation_angle(a, b) - ang).abs() < 1e-12 * ang.max(1.0), "{ang}");
+            // q and -q are the same rotation.
+            assert!((rotation_angle(a, -b) - ang).abs() < 1e-12 * ang.max(1.0));
+        }
     }
 
     #[test]
