@@ -66,7 +66,7 @@ pub fn load_dataset(root: &Path, opts: &LoadOptions) -> Result<Dataset, SceneErr
         return Err(SceneError::Missing { file: root.display().to_string(), message: "dataset folder not found".into() });
     }
     let mut warnings = Vec::new();
-    let (format, candidates, points) = if let Some((dir, binary)) =
+    let (format, pose_file, candidates, points) = if let Some((dir, binary)) =
         ["sparse/0", "sparse"].iter().find_map(|d| colmap::detect_model(root, d).map(|b| (*d, b)))
     {
         let (model, have_points) = colmap::read_model(root, dir)?;
@@ -94,7 +94,7 @@ pub fn load_dataset(root: &Path, opts: &LoadOptions) -> Result<Dataset, SceneErr
             });
         }
         let fmt = if binary { PoseFormat::ColmapBinary } else { PoseFormat::ColmapText };
-        (fmt, cands, colmap::points_of(&model))
+        (fmt, img_file, cands, colmap::points_of(&model))
     } else if let Some(file) = TRANSFORMS_FILES.iter().find(|f| root.join(f).is_file()) {
         let data = colmap::read_file(root, file)?;
         let text = std::str::from_utf8(&data).map_err(|e| {
@@ -116,7 +116,7 @@ pub fn load_dataset(root: &Path, opts: &LoadOptions) -> Result<Dataset, SceneErr
                 frame_index: fr.index,
             });
         }
-        (PoseFormat::Transforms, cands, Vec::new())
+        (PoseFormat::Transforms, file.to_string(), cands, Vec::new())
     } else {
         return Err(SceneError::Missing {
             file: ".".into(),
@@ -125,7 +125,6 @@ pub fn load_dataset(root: &Path, opts: &LoadOptions) -> Result<Dataset, SceneErr
     };
 
     let named = candidates.len();
-    let pose_file = candidates.first().map(|c| c.pose_file.clone()).unwrap_or_default();
     let mut seen: HashMap<String, String> = HashMap::new();
     let mut views = Vec::with_capacity(candidates.len());
     for c in candidates {

@@ -33,22 +33,53 @@ fn image_error(rel: &str, place: &str, e: image::ImageError) -> SceneError {
     }
 }
 
-/// Width and height from the image header only (cheap: the pixels are not decoded).
-pub fn read_image_size(path: &Path, rel: &str) -> Result<(u32, u32), SceneError> {
-    let r = open(path, rel)?;
-    if r.format().is_none() {
-        return Err(SceneError::malformed(rel, "header", "not a recognised image format (JPEG or PNG)"));
+/// How many bytes at the end of a JPEG are searched for its end-of-image marker.
+const JPEG_TAIL: u64 = 4096;
+
+/// Refuse a JPEG that does not end with an end-of-image marker (`FF D9`) within its last
+/// [`JPEG_TAIL`] bytes. The JPEG decoder fills a truncated scan with grey instead of failing, so
+/// this is what catches cut-off uploads. Inside entropy-coded data `FF` is always followed by
+/// `00` or a restart marker, so `FF D9` there can only be the real end marker.
+fn check_jpeg_end(path: &Path, rel: &str) -> Result<(), SceneError> {
+    use std::io::{Read, Seek, SeekFrom};
+    let io = |source| SceneError::Io { file: rel.into(), source };
+    let mut f = std::fs::File::open(path).map_err(io)?;
+    let len = f.metadata().map_err(io)?.len();
+    let start = len.saturating_sub(JPEG_TAIL);
+    f.seek(SeekFrom::Start(start)).map_err(io)?;
+    let mut tail = Vec::with_capacity((len - start) as usize);
+    f.read_to_end(&mut tail).map_err(io)?;
+    if !tail.windows(2).any(|w| w == [0xff, 0xd9]) {
+        return Err(SceneError::malformed(
+            rel,
+            format!("byte {len} (end of file)"),
+            "image does not decode: JPEG is truncated (no end-of-image marker)",
+        ));
     }
-    r.into_dimensions().map_err(|e| image_error(rel, "header", e))
+    Ok(())
+}
+
+fn open_checked(path: &Path, rel: &str) -> Result<ImageReader<BufReader<std::fs::File>>, SceneError> {
+    let r = open(path, rel)?;
+    match r.format() {
+        None => Err(SceneError::malformed(rel, "header", "image does not decode: not a recognised image format (JPEG or PNG)")),
+        Some(image::ImageFormat::Jpeg) => {
+            check_jpeg_end(path, rel)?;
+            Ok(r)
+        }
+        Some(_) => Ok(r),
+    }
+}
+
+/// Width and height from the image header only (cheap: the pixels are not decoded). JPEGs are
+/// also checked for their end marker.
+pub fn read_image_size(path: &Path, rel: &str) -> Result<(u32, u32), SceneError> {
+    open_checked(path, rel)?.into_dimensions().map_err(|e| image_error(rel, "header", e))
 }
 
 /// Decode the whole image to 8-bit RGB.
 pub fn decode_image(path: &Path, rel: &str) -> Result<RgbImage, SceneError> {
-    let r = open(path, rel)?;
-    if r.format().is_none() {
-        return Err(SceneError::malformed(rel, "header", "not a recognised image format (JPEG or PNG)"));
-    }
-    Ok(r.decode().map_err(|e| image_error(rel, "image data", e))?.to_rgb8())
+    Ok(open_checked(path, rel)?.decode().map_err(|e| image_error(rel, "image data", e))?.to_rgb8())
 }
 
 /// Apply the lens distortion to normalised pinhole coordinates `(x, y)` (OpenCV model;
@@ -286,6 +317,14 @@ mod tests {
         assert_eq!(read_image_size(&p, "images/x.jpg").unwrap(), (64, 64));
         let e = decode_image(&p, "images/x.jpg").unwrap_err();
         assert!(e.is_user_error() && e.to_string().contains("does not decode"), "{e}");
+        // A JPEG cut short decodes (the decoder pads it) but has no end marker.
+        let mut jpg = Vec::new();
+        img.write_to(&mut std::io::Cursor::new(&mut jpg), image::ImageFormat::Jpeg).unwrap();
+        std::fs::write(&p, &jpg).unwrap();
+        assert_eq!(decode_image(&p, "images/x.jpg").unwrap().dimensions(), (64, 64));
+        std::fs::write(&p, &jpg[..jpg.len() - 2]).unwrap();
+        let e = read_image_size(&p, "images/x.jpg").unwrap_err();
+        assert!(e.is_user_error() && e.to_string().contains("truncated"), "{e}");
         let e = read_image_size(&dir.path().join("nope.png"), "images/nope.png").unwrap_err();
         assert!(matches!(e, SceneError::Missing { .. }), "{e}");
     }
