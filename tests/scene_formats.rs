@@ -5,8 +5,8 @@
 mod scene_common;
 
 use gaussiangraph::scene::{
-    self, Distortion, LoadOptions, PoseFormat, align_views, load_dataset, read_ply, write_colmap_text, write_ply,
-    write_transforms,
+    self, Distortion, LoadOptions, PoseFormat, align_views, load_dataset, read_ply,
+    write_colmap_text, write_ply, write_transforms,
 };
 use scene_common::{Poses, data_dir, fox_copy, fox_dir};
 
@@ -14,7 +14,10 @@ use scene_common::{Poses, data_dir, fox_copy, fox_dir};
 fn fox_colmap_loads_fifty_views_and_points() {
     let t = std::time::Instant::now();
     let ds = load_dataset(&fox_dir(), &LoadOptions::default()).unwrap();
-    eprintln!("fox COLMAP binary, header-only checks: loaded in {:?}", t.elapsed());
+    eprintln!(
+        "fox COLMAP binary, header-only checks: loaded in {:?}",
+        t.elapsed()
+    );
     assert_eq!(ds.format, PoseFormat::ColmapBinary);
     assert_eq!(ds.views.len(), 50);
     assert_eq!(ds.points.len(), 13_053);
@@ -31,9 +34,15 @@ fn fox_colmap_loads_fifty_views_and_points() {
         let in_front = ds
             .points
             .iter()
-            .filter(|p| (v.pose.rotation * glam::DVec3::from_array(p.xyz) + v.pose.translation).z > 0.0)
+            .filter(|p| {
+                (v.pose.rotation * glam::DVec3::from_array(p.xyz) + v.pose.translation).z > 0.0
+            })
             .count();
-        assert!(in_front * 10 > ds.points.len() * 8, "{}: only {in_front} points in front", v.name);
+        assert!(
+            in_front * 10 > ds.points.len() * 8,
+            "{}: only {in_front} points in front",
+            v.name
+        );
     }
 }
 
@@ -42,29 +51,64 @@ fn fox_transforms_loads_fifty_views_with_seventeen_warnings() {
     let dir = fox_copy(Poses::Transforms);
     let t = std::time::Instant::now();
     let ds = load_dataset(dir.path(), &LoadOptions::default()).unwrap();
-    eprintln!("fox transforms.json, header-only checks: loaded in {:?}", t.elapsed());
+    eprintln!(
+        "fox transforms.json, header-only checks: loaded in {:?}",
+        t.elapsed()
+    );
     assert_eq!(ds.format, PoseFormat::Transforms);
     assert_eq!(ds.views.len(), 50);
     assert_eq!(ds.warnings.len(), 17, "{:#?}", ds.warnings);
-    assert!(ds.warnings.iter().all(|w| w.starts_with("transforms.json: frame ") && w.contains("not found")));
+    assert!(
+        ds.warnings
+            .iter()
+            .all(|w| w.starts_with("transforms.json: frame ") && w.contains("not found"))
+    );
     let k = ds.views[0].intrinsics;
-    assert_eq!((k.width, k.height, k.fx, k.cx), (1080, 1920, 1375.52, 554.558));
-    assert_eq!(k.distortion, Distortion::OpenCv { k1: 0.0578421, k2: -0.0805099, p1: -0.000980296, p2: 0.00015575 });
+    assert_eq!(
+        (k.width, k.height, k.fx, k.cx),
+        (1080, 1920, 1375.52, 554.558)
+    );
+    assert_eq!(
+        k.distortion,
+        Distortion::OpenCv {
+            k1: 0.0578421,
+            k2: -0.0805099,
+            p1: -0.000980296,
+            p2: 0.00015575
+        }
+    );
     assert!(ds.points.is_empty());
 }
 
 #[test]
 fn fox_transforms_strict_refuses_missing_images() {
     let dir = fox_copy(Poses::Transforms);
-    let e = load_dataset(dir.path(), &LoadOptions { strict: true, decode_images: false }).unwrap_err();
+    let e = load_dataset(
+        dir.path(),
+        &LoadOptions {
+            strict: true,
+            decode_images: false,
+        },
+    )
+    .unwrap_err();
     assert!(e.is_user_error());
     let s = e.to_string();
-    assert!(s.starts_with("images/") && s.contains("transforms.json") && s.contains("frame"), "{s}");
+    assert!(
+        s.starts_with("images/") && s.contains("transforms.json") && s.contains("frame"),
+        "{s}"
+    );
 }
 
 #[test]
 fn fox_decodes_every_image_when_asked() {
-    let ds = load_dataset(&fox_dir(), &LoadOptions { strict: true, decode_images: true }).unwrap();
+    let ds = load_dataset(
+        &fox_dir(),
+        &LoadOptions {
+            strict: true,
+            decode_images: true,
+        },
+    )
+    .unwrap();
     assert_eq!(ds.views.len(), 50);
 }
 
@@ -95,7 +139,9 @@ fn fox_colmap_and_transforms_agree_up_to_a_similarity() {
         .fold(0.0f64, f64::max);
     // What a principal-point disagreement alone would give: atan(|Δc| / f).
     let (kt, kc) = (tf.views[0].intrinsics, colmap.views[0].intrinsics);
-    let pp_deg = ((kt.cx - kc.cx).hypot(kt.cy - kc.cy) / kc.fx).atan().to_degrees();
+    let pp_deg = ((kt.cx - kc.cx).hypot(kt.cy - kc.cy) / kc.fx)
+        .atan()
+        .to_degrees();
     eprintln!(
         "fox alignment: scale {:.4}, rms residual {:.4} ({:.3}% of spread), max {:.4}, orientation mean {:.3}° worst {:.3}°, camera-frame offset spread {:.3}°, principal-point angle {:.3}°",
         a.similarity.scale,
@@ -114,8 +160,14 @@ fn fox_colmap_and_transforms_agree_up_to_a_similarity() {
     // within 0.2°; no orientation is off by more than 1.5°. Measured: 0.15%, 0.18°, 0.01°,
     // 0.70° (docs/scene.md). A wrong axis convention would put orientations ~180° off.
     assert!(rel < 0.01, "relative rms residual {rel}");
-    assert!(spread_deg < 0.5, "camera-frame offsets vary by {spread_deg}°");
-    assert!((mean_deg - pp_deg).abs() < 0.2, "mean offset {mean_deg}° vs principal point {pp_deg}°");
+    assert!(
+        spread_deg < 0.5,
+        "camera-frame offsets vary by {spread_deg}°"
+    );
+    assert!(
+        (mean_deg - pp_deg).abs() < 0.2,
+        "mean offset {mean_deg}° vs principal point {pp_deg}°"
+    );
     assert!(worst_deg < 1.5, "worst orientation error {worst_deg}°");
 }
 
@@ -137,7 +189,13 @@ fn colmap_text_writer_round_trips_fox() {
     // Also in sparse/ without 0/.
     let dir2 = fox_copy(Poses::None);
     write_colmap_text(&dir2.path().join("sparse"), &bin).unwrap();
-    assert_eq!(load_dataset(dir2.path(), &LoadOptions::default()).unwrap().views.len(), 50);
+    assert_eq!(
+        load_dataset(dir2.path(), &LoadOptions::default())
+            .unwrap()
+            .views
+            .len(),
+        50
+    );
 }
 
 #[test]
@@ -168,11 +226,21 @@ fn blender_style_paths_without_extension_resolve() {
         {"file_path": "./train/r_1", "transform_matrix": [[0,0,1,4],[1,0,0,0],[0,1,0,0],[0,0,0,1]]},
         {"file_path": "./train/r_2", "transform_matrix": [[1,0,0,0],[0,1,0,0],[0,0,1,4],[0,0,0,1]]}]}"#;
     std::fs::write(dir.path().join("transforms_train.json"), json).unwrap();
-    let ds = load_dataset(dir.path(), &LoadOptions { strict: false, decode_images: true }).unwrap();
+    let ds = load_dataset(
+        dir.path(),
+        &LoadOptions {
+            strict: false,
+            decode_images: true,
+        },
+    )
+    .unwrap();
     assert_eq!(ds.views.len(), 2);
     assert_eq!(ds.warnings.len(), 1);
     assert_eq!(ds.views[0].name, "../train/r_0.png");
-    assert_eq!(ds.image_path(&ds.views[1]), dir.path().join("train/r_1.png"));
+    assert_eq!(
+        ds.image_path(&ds.views[1]),
+        dir.path().join("train/r_1.png")
+    );
     let k = ds.views[0].intrinsics;
     assert_eq!((k.width, k.height, k.cx, k.cy), (40, 30, 20.0, 15.0));
     assert!((k.fx - 20.0 / (0.345f64).tan()).abs() < 1e-9);
@@ -188,8 +256,13 @@ fn donut_ply_loads_and_writes_back_bit_identical() {
     assert!(c.sh_rest.is_empty() && c.cluster_ids.is_empty() && c.features.is_empty());
     assert!(c.normals.iter().all(|n| *n == [0.0; 3]));
     // First vertex straight from the file's body: x y z f_dc_0..2 opacity scale_0..2 rot_0..3.
-    let body = bytes.windows(11).position(|w| w == b"end_header\n").unwrap() + 11;
-    let f = |k: usize| f32::from_le_bytes(bytes[body + 4 * k..body + 4 * k + 4].try_into().unwrap());
+    let body = bytes
+        .windows(11)
+        .position(|w| w == b"end_header\n")
+        .unwrap()
+        + 11;
+    let f =
+        |k: usize| f32::from_le_bytes(bytes[body + 4 * k..body + 4 * k + 4].try_into().unwrap());
     assert_eq!(c.positions[0], [f(0), f(1), f(2)]);
     assert_eq!(c.sh_dc[0], [f(3), f(4), f(5)]);
     assert_eq!(c.opacity_logits[0].to_bits(), f(6).to_bits());

@@ -34,7 +34,10 @@ pub struct ArchiveLimits {
 
 impl Default for ArchiveLimits {
     fn default() -> Self {
-        ArchiveLimits { max_entries: 100_000, max_total_bytes: 32 << 30 }
+        ArchiveLimits {
+            max_entries: 100_000,
+            max_total_bytes: 32 << 30,
+        }
     }
 }
 
@@ -48,7 +51,10 @@ const MAX_PATH: usize = 4096;
 /// gzipped tar), the POSIX/GNU `ustar` magic, or a v7 tar header with a valid checksum (or the
 /// two zero blocks of an empty tar).
 pub fn detect_archive(bytes: &[u8]) -> Option<ArchiveKind> {
-    if bytes.starts_with(b"PK\x03\x04") || bytes.starts_with(b"PK\x05\x06") || bytes.starts_with(b"PK\x07\x08") {
+    if bytes.starts_with(b"PK\x03\x04")
+        || bytes.starts_with(b"PK\x05\x06")
+        || bytes.starts_with(b"PK\x07\x08")
+    {
         return Some(ArchiveKind::Zip);
     }
     if bytes.starts_with(&[0x1f, 0x8b]) {
@@ -60,13 +66,24 @@ pub fn detect_archive(bytes: &[u8]) -> Option<ArchiveKind> {
     if bytes.len() >= 512 {
         let h = &bytes[..512];
         if h.iter().all(|&b| b == 0) {
-            return (bytes.len() >= 1024 && bytes[512..1024].iter().all(|&b| b == 0)).then_some(ArchiveKind::Tar);
+            return (bytes.len() >= 1024 && bytes[512..1024].iter().all(|&b| b == 0))
+                .then_some(ArchiveKind::Tar);
         }
         let stored = std::str::from_utf8(&h[148..156])
             .ok()
             .map(|s| s.trim_matches(|c: char| c == '\0' || c == ' '))
             .and_then(|s| u32::from_str_radix(s, 8).ok());
-        let sum: u32 = h.iter().enumerate().map(|(i, &b)| if (148..156).contains(&i) { 32 } else { b as u32 }).sum();
+        let sum: u32 = h
+            .iter()
+            .enumerate()
+            .map(|(i, &b)| {
+                if (148..156).contains(&i) {
+                    32
+                } else {
+                    b as u32
+                }
+            })
+            .sum();
         if stored == Some(sum) {
             return Some(ArchiveKind::Tar);
         }
@@ -77,7 +94,9 @@ pub fn detect_archive(bytes: &[u8]) -> Option<ArchiveKind> {
 /// Validate an entry name and split it into components. `Ok(None)`: skip the entry.
 fn entry_components(raw: &[u8], index: usize) -> Result<Option<Vec<String>>, SceneError> {
     let shown = String::from_utf8_lossy(raw).into_owned();
-    let bad = |msg: &str| SceneError::malformed(&shown, format!("archive entry {index}"), msg.to_string());
+    let bad = |msg: &str| {
+        SceneError::malformed(&shown, format!("archive entry {index}"), msg.to_string())
+    };
     if raw.len() > MAX_PATH {
         return Err(bad("path too long"));
     }
@@ -92,7 +111,11 @@ fn entry_components(raw: &[u8], index: usize) -> Result<Option<Vec<String>>, Sce
     for c in name.split(['/', '\\']) {
         match c {
             "" | "." => {}
-            ".." => return Err(bad("path with '..' refused (it could leave the extraction folder)")),
+            ".." => {
+                return Err(bad(
+                    "path with '..' refused (it could leave the extraction folder)",
+                ));
+            }
             c => parts.push(c.to_string()),
         }
     }
@@ -120,7 +143,10 @@ impl Extractor<'_> {
         if self.entries > self.limits.max_entries {
             return Err(SceneError::Invalid {
                 file: ARCHIVE.into(),
-                message: format!("more than {} entries (limit reached at entry {index} '{shown}')", self.limits.max_entries),
+                message: format!(
+                    "more than {} entries (limit reached at entry {index} '{shown}')",
+                    self.limits.max_entries
+                ),
             });
         }
         Ok(())
@@ -128,25 +154,51 @@ impl Extractor<'_> {
 
     fn add_dir(&mut self, parts: Vec<String>) -> Result<(), SceneError> {
         let p = self.dest.join(parts.join("/"));
-        std::fs::create_dir_all(&p).map_err(|source| SceneError::Io { file: p.display().to_string(), source })?;
+        std::fs::create_dir_all(&p).map_err(|source| SceneError::Io {
+            file: p.display().to_string(),
+            source,
+        })?;
         self.dirs.push(parts);
         Ok(())
     }
 
-    fn add_file(&mut self, parts: Vec<String>, index: usize, data: &mut dyn Read) -> Result<(), SceneError> {
+    fn add_file(
+        &mut self,
+        parts: Vec<String>,
+        index: usize,
+        data: &mut dyn Read,
+    ) -> Result<(), SceneError> {
         let shown = parts.join("/");
         let path = self.dest.join(&shown);
-        let io = |source| SceneError::Io { file: path.display().to_string(), source };
+        let io = |source| SceneError::Io {
+            file: path.display().to_string(),
+            source,
+        };
         if let Some(parent) = path.parent() {
             std::fs::create_dir_all(parent).map_err(io)?;
         }
-        let mut f = match std::fs::OpenOptions::new().write(true).create_new(true).open(&path) {
+        let mut f = match std::fs::OpenOptions::new()
+            .write(true)
+            .create_new(true)
+            .open(&path)
+        {
             Ok(f) => f,
             Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => {
-                return Err(SceneError::malformed(&shown, format!("archive entry {index}"), "duplicate entry (or a file and a folder of the same name)"));
+                return Err(SceneError::malformed(
+                    &shown,
+                    format!("archive entry {index}"),
+                    "duplicate entry (or a file and a folder of the same name)",
+                ));
             }
-            Err(e) if e.kind() == std::io::ErrorKind::IsADirectory || e.kind() == std::io::ErrorKind::NotADirectory => {
-                return Err(SceneError::malformed(&shown, format!("archive entry {index}"), "conflicts with a folder of the same name"));
+            Err(e)
+                if e.kind() == std::io::ErrorKind::IsADirectory
+                    || e.kind() == std::io::ErrorKind::NotADirectory =>
+            {
+                return Err(SceneError::malformed(
+                    &shown,
+                    format!("archive entry {index}"),
+                    "conflicts with a folder of the same name",
+                ));
             }
             Err(e) => return Err(io(e)),
         };
@@ -157,7 +209,11 @@ impl Extractor<'_> {
                 Ok(n) => n,
                 Err(e) if e.kind() == std::io::ErrorKind::Interrupted => continue,
                 Err(e) => {
-                    return Err(SceneError::malformed(&shown, format!("archive entry {index}"), format!("corrupt entry data: {e}")));
+                    return Err(SceneError::malformed(
+                        &shown,
+                        format!("archive entry {index}"),
+                        format!("corrupt entry data: {e}"),
+                    ));
                 }
             };
             self.total += n as u64;
@@ -178,24 +234,43 @@ impl Extractor<'_> {
 }
 
 fn extract_zip<R: Read + Seek>(reader: R, ex: &mut Extractor<'_>) -> Result<(), SceneError> {
-    let mut zip = zip::ZipArchive::new(reader)
-        .map_err(|e| SceneError::malformed(ARCHIVE, "zip central directory", format!("not a readable zip archive: {e}")))?;
+    let mut zip = zip::ZipArchive::new(reader).map_err(|e| {
+        SceneError::malformed(
+            ARCHIVE,
+            "zip central directory",
+            format!("not a readable zip archive: {e}"),
+        )
+    })?;
     if zip.len() > ex.limits.max_entries {
         return Err(SceneError::Invalid {
             file: ARCHIVE.into(),
-            message: format!("{} entries, more than the limit of {}", zip.len(), ex.limits.max_entries),
+            message: format!(
+                "{} entries, more than the limit of {}",
+                zip.len(),
+                ex.limits.max_entries
+            ),
         });
     }
     for i in 0..zip.len() {
-        let mut f = zip
-            .by_index(i)
-            .map_err(|e| SceneError::malformed(ARCHIVE, format!("archive entry {i}"), format!("cannot read entry: {e}")))?;
+        let mut f = zip.by_index(i).map_err(|e| {
+            SceneError::malformed(
+                ARCHIVE,
+                format!("archive entry {i}"),
+                format!("cannot read entry: {e}"),
+            )
+        })?;
         let raw = f.name_raw().to_vec();
         let shown = String::from_utf8_lossy(&raw).into_owned();
         ex.count_entry(&shown, i)?;
-        let Some(parts) = entry_components(&raw, i)? else { continue };
+        let Some(parts) = entry_components(&raw, i)? else {
+            continue;
+        };
         if f.is_symlink() {
-            return Err(SceneError::malformed(&shown, format!("archive entry {i}"), "symbolic links are refused"));
+            return Err(SceneError::malformed(
+                &shown,
+                format!("archive entry {i}"),
+                "symbolic links are refused",
+            ));
         }
         if f.is_dir() {
             ex.add_dir(parts)?;
@@ -208,12 +283,20 @@ fn extract_zip<R: Read + Seek>(reader: R, ex: &mut Extractor<'_>) -> Result<(), 
 
 fn extract_tar<R: Read>(reader: R, ex: &mut Extractor<'_>) -> Result<(), SceneError> {
     let mut ar = tar::Archive::new(reader);
-    let entries = ar
-        .entries()
-        .map_err(|e| SceneError::malformed(ARCHIVE, "tar header", format!("not a readable tar archive: {e}")))?;
+    let entries = ar.entries().map_err(|e| {
+        SceneError::malformed(
+            ARCHIVE,
+            "tar header",
+            format!("not a readable tar archive: {e}"),
+        )
+    })?;
     for (i, entry) in entries.enumerate() {
         let mut entry = entry.map_err(|e| {
-            SceneError::malformed(ARCHIVE, format!("archive entry {i}"), format!("corrupt tar entry: {e}"))
+            SceneError::malformed(
+                ARCHIVE,
+                format!("archive entry {i}"),
+                format!("corrupt tar entry: {e}"),
+            )
         })?;
         let raw = entry.path_bytes().into_owned();
         let shown = String::from_utf8_lossy(&raw).into_owned();
@@ -222,10 +305,16 @@ fn extract_tar<R: Read>(reader: R, ex: &mut Extractor<'_>) -> Result<(), SceneEr
             continue;
         }
         ex.count_entry(&shown, i)?;
-        let Some(parts) = entry_components(&raw, i)? else { continue };
+        let Some(parts) = entry_components(&raw, i)? else {
+            continue;
+        };
         let loc = format!("archive entry {i}");
         if ty.is_symlink() {
-            return Err(SceneError::malformed(&shown, loc, "symbolic links are refused"));
+            return Err(SceneError::malformed(
+                &shown,
+                loc,
+                "symbolic links are refused",
+            ));
         }
         if ty.is_hard_link() {
             return Err(SceneError::malformed(&shown, loc, "hard links are refused"));
@@ -235,16 +324,27 @@ fn extract_tar<R: Read>(reader: R, ex: &mut Extractor<'_>) -> Result<(), SceneEr
         } else if ty.is_file() || ty.is_contiguous() {
             ex.add_file(parts, i, &mut entry)?;
         } else {
-            return Err(SceneError::malformed(&shown, loc, format!("entry type {:?} is refused (only files and folders)", ty)));
+            return Err(SceneError::malformed(
+                &shown,
+                loc,
+                format!("entry type {:?} is refused (only files and folders)", ty),
+            ));
         }
     }
     Ok(())
 }
 
 /// If every entry sits under one top-level folder, move its contents up into `dest`.
-fn strip_single_root(dest: &Path, files: &mut [Vec<String>], dirs: &[Vec<String>]) -> Result<(), SceneError> {
-    let Some(top) = files.first().map(|f| f[0].clone()) else { return Ok(()) };
-    let all_under = files.iter().all(|f| f.len() >= 2 && f[0] == top) && dirs.iter().all(|d| d[0] == top);
+fn strip_single_root(
+    dest: &Path,
+    files: &mut [Vec<String>],
+    dirs: &[Vec<String>],
+) -> Result<(), SceneError> {
+    let Some(top) = files.first().map(|f| f[0].clone()) else {
+        return Ok(());
+    };
+    let all_under =
+        files.iter().all(|f| f.len() >= 2 && f[0] == top) && dirs.iter().all(|d| d[0] == top);
     if !all_under {
         return Ok(());
     }
@@ -275,12 +375,25 @@ pub fn extract_archive<R: Read + Seek>(
     dest: &Path,
     limits: &ArchiveLimits,
 ) -> Result<Vec<PathBuf>, SceneError> {
-    let dest_io = |source| SceneError::Io { file: dest.display().to_string(), source };
+    let dest_io = |source| SceneError::Io {
+        file: dest.display().to_string(),
+        source,
+    };
     std::fs::create_dir_all(dest).map_err(dest_io)?;
     if std::fs::read_dir(dest).map_err(dest_io)?.next().is_some() {
-        return Err(dest_io(std::io::Error::new(std::io::ErrorKind::AlreadyExists, "extraction folder is not empty")));
+        return Err(dest_io(std::io::Error::new(
+            std::io::ErrorKind::AlreadyExists,
+            "extraction folder is not empty",
+        )));
     }
-    let mut ex = Extractor { dest, limits, entries: 0, total: 0, files: Vec::new(), dirs: Vec::new() };
+    let mut ex = Extractor {
+        dest,
+        limits,
+        entries: 0,
+        total: 0,
+        files: Vec::new(),
+        dirs: Vec::new(),
+    };
     let result = match kind {
         ArchiveKind::Zip => extract_zip(reader, &mut ex),
         ArchiveKind::Tar => extract_tar(reader, &mut ex),
@@ -288,7 +401,10 @@ pub fn extract_archive<R: Read + Seek>(
     }
     .and_then(|()| {
         if ex.files.is_empty() {
-            Err(SceneError::Invalid { file: ARCHIVE.into(), message: "archive holds no files".into() })
+            Err(SceneError::Invalid {
+                file: ARCHIVE.into(),
+                message: "archive holds no files".into(),
+            })
         } else {
             strip_single_root(dest, &mut ex.files, &ex.dirs)
         }
@@ -297,7 +413,11 @@ pub fn extract_archive<R: Read + Seek>(
         clear_dir(dest);
         return Err(e);
     }
-    let mut out: Vec<PathBuf> = ex.files.iter().map(|f| PathBuf::from(f.join("/"))).collect();
+    let mut out: Vec<PathBuf> = ex
+        .files
+        .iter()
+        .map(|f| PathBuf::from(f.join("/")))
+        .collect();
     out.sort();
     Ok(out)
 }
@@ -307,7 +427,11 @@ fn clear_dir(dir: &Path) {
     if let Ok(rd) = std::fs::read_dir(dir) {
         for e in rd.flatten() {
             let p = e.path();
-            let _ = if p.is_dir() && !p.is_symlink() { std::fs::remove_dir_all(&p) } else { std::fs::remove_file(&p) };
+            let _ = if p.is_dir() && !p.is_symlink() {
+                std::fs::remove_dir_all(&p)
+            } else {
+                std::fs::remove_file(&p)
+            };
         }
     }
 }
@@ -320,7 +444,8 @@ mod tests {
 
     fn zip_of(entries: &[(&str, &[u8])]) -> Vec<u8> {
         let mut w = zip::ZipWriter::new(Cursor::new(Vec::new()));
-        let opts = SimpleFileOptions::default().compression_method(zip::CompressionMethod::Deflated);
+        let opts =
+            SimpleFileOptions::default().compression_method(zip::CompressionMethod::Deflated);
         for (name, data) in entries {
             if name.ends_with('/') {
                 w.add_directory(*name, opts).unwrap();
@@ -359,57 +484,121 @@ mod tests {
         e.finish().unwrap()
     }
 
-    fn extract(bytes: &[u8], kind: ArchiveKind, limits: ArchiveLimits) -> (tempfile::TempDir, Result<Vec<PathBuf>, SceneError>) {
+    fn extract(
+        bytes: &[u8],
+        kind: ArchiveKind,
+        limits: ArchiveLimits,
+    ) -> (tempfile::TempDir, Result<Vec<PathBuf>, SceneError>) {
         let dir = tempfile::tempdir().unwrap();
-        let r = extract_archive(Cursor::new(bytes.to_vec()), kind, &dir.path().join("out"), &limits);
+        let r = extract_archive(
+            Cursor::new(bytes.to_vec()),
+            kind,
+            &dir.path().join("out"),
+            &limits,
+        );
         (dir, r)
     }
 
     #[test]
     fn every_kind_extracts_and_strips_single_top_folder() {
-        let files: [(&str, &[u8]); 3] =
-            [("scene/images/a.jpg", b"AAA"), ("scene/transforms.json", b"{}"), ("scene/sparse/0/cameras.txt", b"# x")];
+        let files: [(&str, &[u8]); 3] = [
+            ("scene/images/a.jpg", b"AAA"),
+            ("scene/transforms.json", b"{}"),
+            ("scene/sparse/0/cameras.txt", b"# x"),
+        ];
         let z = zip_of(&files);
         let t = tar_of(&files.map(|(n, d)| (n, b'0', d)));
-        for (bytes, kind) in [(z, ArchiveKind::Zip), (t.clone(), ArchiveKind::Tar), (gz(&t), ArchiveKind::TarGz)] {
+        for (bytes, kind) in [
+            (z, ArchiveKind::Zip),
+            (t.clone(), ArchiveKind::Tar),
+            (gz(&t), ArchiveKind::TarGz),
+        ] {
             assert_eq!(detect_archive(&bytes), Some(kind));
             let (dir, r) = extract(&bytes, kind, ArchiveLimits::default());
             let got = r.unwrap();
-            let want: Vec<PathBuf> = ["images/a.jpg", "sparse/0/cameras.txt", "transforms.json"].iter().map(PathBuf::from).collect();
+            let want: Vec<PathBuf> = ["images/a.jpg", "sparse/0/cameras.txt", "transforms.json"]
+                .iter()
+                .map(PathBuf::from)
+                .collect();
             assert_eq!(got, want, "{kind:?}");
-            assert_eq!(std::fs::read(dir.path().join("out/images/a.jpg")).unwrap(), b"AAA");
+            assert_eq!(
+                std::fs::read(dir.path().join("out/images/a.jpg")).unwrap(),
+                b"AAA"
+            );
             assert!(!dir.path().join("out/scene").exists());
         }
     }
 
     #[test]
     fn two_top_folders_are_kept_and_macos_forks_skipped() {
-        let z = zip_of(&[("a/x.txt", b"1"), ("b/y.txt", b"2"), ("__MACOSX/a/._x.txt", b"junk")]);
+        let z = zip_of(&[
+            ("a/x.txt", b"1"),
+            ("b/y.txt", b"2"),
+            ("__MACOSX/a/._x.txt", b"junk"),
+        ]);
         let (_d, r) = extract(&z, ArchiveKind::Zip, ArchiveLimits::default());
-        assert_eq!(r.unwrap(), vec![PathBuf::from("a/x.txt"), PathBuf::from("b/y.txt")]);
+        assert_eq!(
+            r.unwrap(),
+            vec![PathBuf::from("a/x.txt"), PathBuf::from("b/y.txt")]
+        );
         // A root folder containing a child of the same name.
         let z = zip_of(&[("fox/fox/x.txt", b"1"), ("fox/y.txt", b"2")]);
         let (d, r) = extract(&z, ArchiveKind::Zip, ArchiveLimits::default());
-        assert_eq!(r.unwrap(), vec![PathBuf::from("fox/x.txt"), PathBuf::from("y.txt")]);
+        assert_eq!(
+            r.unwrap(),
+            vec![PathBuf::from("fox/x.txt"), PathBuf::from("y.txt")]
+        );
         assert!(d.path().join("out/fox/x.txt").is_file());
     }
 
     #[test]
     fn hostile_entries_are_refused_and_dest_left_empty() {
         let cases: Vec<(Vec<u8>, ArchiveKind, &str)> = vec![
-            (zip_of(&[("ok.txt", b"1"), ("../evil.txt", b"x")]), ArchiveKind::Zip, "'..'"),
+            (
+                zip_of(&[("ok.txt", b"1"), ("../evil.txt", b"x")]),
+                ArchiveKind::Zip,
+                "'..'",
+            ),
             (zip_of(&[("/etc/evil", b"x")]), ArchiveKind::Zip, "absolute"),
-            (zip_of(&[("a\\..\\..\\evil", b"x")]), ArchiveKind::Zip, "'..'"),
-            (tar_of(&[("../../evil", b'0', b"x")]), ArchiveKind::Tar, "'..'"),
-            (tar_of(&[("/abs", b'0', b"x")]), ArchiveKind::Tar, "absolute"),
-            (tar_of(&[("ok", b'0', b"1"), ("link", b'2', b"")]), ArchiveKind::Tar, "symbolic links"),
-            (tar_of(&[("hard", b'1', b"")]), ArchiveKind::Tar, "hard links"),
+            (
+                zip_of(&[("a\\..\\..\\evil", b"x")]),
+                ArchiveKind::Zip,
+                "'..'",
+            ),
+            (
+                tar_of(&[("../../evil", b'0', b"x")]),
+                ArchiveKind::Tar,
+                "'..'",
+            ),
+            (
+                tar_of(&[("/abs", b'0', b"x")]),
+                ArchiveKind::Tar,
+                "absolute",
+            ),
+            (
+                tar_of(&[("ok", b'0', b"1"), ("link", b'2', b"")]),
+                ArchiveKind::Tar,
+                "symbolic links",
+            ),
+            (
+                tar_of(&[("hard", b'1', b"")]),
+                ArchiveKind::Tar,
+                "hard links",
+            ),
             (tar_of(&[("fifo", b'6', b"")]), ArchiveKind::Tar, "refused"),
-            (tar_of(&[("a", b'0', b"1"), ("a", b'0', b"2")]), ArchiveKind::Tar, "duplicate"),
+            (
+                tar_of(&[("a", b'0', b"1"), ("a", b'0', b"2")]),
+                ArchiveKind::Tar,
+                "duplicate",
+            ),
             (zip_of(&[]), ArchiveKind::Zip, "no files"),
             (zip_of(&[("dir/", b"")]), ArchiveKind::Zip, "no files"),
             (tar_of(&[]), ArchiveKind::Tar, "no files"),
-            (b"PK\x03\x04garbage".to_vec(), ArchiveKind::Zip, "not a readable zip"),
+            (
+                b"PK\x03\x04garbage".to_vec(),
+                ArchiveKind::Zip,
+                "not a readable zip",
+            ),
             (vec![0x1f, 0x8b, 1, 2, 3], ArchiveKind::TarGz, "archive"),
         ];
         for (bytes, kind, want) in cases {
@@ -417,7 +606,11 @@ mod tests {
             let e = r.unwrap_err();
             assert!(e.is_user_error(), "{e}");
             assert!(e.to_string().contains(want), "{e} lacks {want}");
-            assert_eq!(std::fs::read_dir(d.path().join("out")).unwrap().count(), 0, "{e}");
+            assert_eq!(
+                std::fs::read_dir(d.path().join("out")).unwrap().count(),
+                0,
+                "{e}"
+            );
             assert!(!d.path().join("evil.txt").exists());
         }
     }
@@ -425,7 +618,8 @@ mod tests {
     #[test]
     fn zip_symlinks_are_refused() {
         let mut w = zip::ZipWriter::new(Cursor::new(Vec::new()));
-        w.add_symlink("link", "/etc/passwd", SimpleFileOptions::default()).unwrap();
+        w.add_symlink("link", "/etc/passwd", SimpleFileOptions::default())
+            .unwrap();
         let z = w.finish().unwrap().into_inner();
         let (_d, r) = extract(&z, ArchiveKind::Zip, ArchiveLimits::default());
         assert!(r.unwrap_err().to_string().contains("symbolic links"));
@@ -437,13 +631,23 @@ mod tests {
         let big = vec![0u8; 8 << 20];
         let z = zip_of(&[("bomb.bin", &big)]);
         assert!(z.len() < 100_000);
-        let lim = ArchiveLimits { max_entries: 10, max_total_bytes: 1 << 20 };
+        let lim = ArchiveLimits {
+            max_entries: 10,
+            max_total_bytes: 1 << 20,
+        };
         let (_d, r) = extract(&z, ArchiveKind::Zip, lim);
         assert!(r.unwrap_err().to_string().contains("exceeds the limit"));
-        let (_d, r) = extract(&gz(&tar_of(&[("bomb.bin", b'0', &big)])), ArchiveKind::TarGz, lim);
+        let (_d, r) = extract(
+            &gz(&tar_of(&[("bomb.bin", b'0', &big)])),
+            ArchiveKind::TarGz,
+            lim,
+        );
         assert!(r.unwrap_err().to_string().contains("exceeds the limit"));
         let many: Vec<(String, Vec<u8>)> = (0..11).map(|i| (format!("f{i}"), vec![1u8])).collect();
-        let refs: Vec<(&str, &[u8])> = many.iter().map(|(n, d)| (n.as_str(), d.as_slice())).collect();
+        let refs: Vec<(&str, &[u8])> = many
+            .iter()
+            .map(|(n, d)| (n.as_str(), d.as_slice()))
+            .collect();
         let (_d, r) = extract(&zip_of(&refs), ArchiveKind::Zip, lim);
         assert!(r.unwrap_err().to_string().contains("limit of 10"));
         let t: Vec<(&str, u8, &[u8])> = refs.iter().map(|(n, d)| (*n, b'0', *d)).collect();

@@ -34,7 +34,12 @@ impl<'a> ByteReader<'a> {
         self.error_at(self.pos, what, message)
     }
 
-    pub(crate) fn error_at(&self, offset: usize, what: &str, message: impl Into<String>) -> SceneError {
+    pub(crate) fn error_at(
+        &self,
+        offset: usize,
+        what: &str,
+        message: impl Into<String>,
+    ) -> SceneError {
         SceneError::malformed(self.file, format!("byte {offset} ({what})"), message)
     }
 
@@ -91,7 +96,10 @@ impl<'a> ByteReader<'a> {
         let window = &rest[..rest.len().min(max_len + 1)];
         let Some(end) = window.iter().position(|&b| b == 0) else {
             return Err(if rest.len() <= max_len {
-                self.error(what, "truncated: string is not NUL-terminated before the end of the file")
+                self.error(
+                    what,
+                    "truncated: string is not NUL-terminated before the end of the file",
+                )
             } else {
                 self.error(what, format!("string longer than {max_len} bytes"))
             });
@@ -137,7 +145,10 @@ impl<'a> ByteReader<'a> {
         if self.remaining() != 0 {
             return Err(self.error(
                 what,
-                format!("{} unexpected trailing bytes after the last record (count too small?)", self.remaining()),
+                format!(
+                    "{} unexpected trailing bytes after the last record (count too small?)",
+                    self.remaining()
+                ),
             ));
         }
         Ok(())
@@ -154,7 +165,10 @@ mod tests {
         let mut r = ByteReader::new(&data, "f.bin");
         assert_eq!(r.u8("a").unwrap(), 1);
         let e = r.u32("field_b").unwrap_err().to_string();
-        assert!(e.contains("f.bin") && e.contains("byte 1") && e.contains("field_b"), "{e}");
+        assert!(
+            e.contains("f.bin") && e.contains("byte 1") && e.contains("field_b"),
+            "{e}"
+        );
     }
 
     #[test]
@@ -176,15 +190,30 @@ mod tests {
         assert_eq!(r.cstr("name", 100).unwrap(), "abc");
         assert!(r.cstr("name", 100).unwrap_err().to_string().contains("NUL"));
         let mut r = ByteReader::new(b"\xff\xfe\0", "f");
-        assert!(r.cstr("name", 100).unwrap_err().to_string().contains("UTF-8"));
+        assert!(
+            r.cstr("name", 100)
+                .unwrap_err()
+                .to_string()
+                .contains("UTF-8")
+        );
         let mut r = ByteReader::new(b"abcdef\0", "f");
-        assert!(r.cstr("name", 3).unwrap_err().to_string().contains("longer"));
+        assert!(
+            r.cstr("name", 3)
+                .unwrap_err()
+                .to_string()
+                .contains("longer")
+        );
     }
 
     #[test]
     fn finite_f64_refuses_nan() {
         let data = f64::NAN.to_le_bytes();
         let mut r = ByteReader::new(&data, "f");
-        assert!(r.finite_f64("qw").unwrap_err().to_string().contains("not finite"));
+        assert!(
+            r.finite_f64("qw")
+                .unwrap_err()
+                .to_string()
+                .contains("not finite")
+        );
     }
 }

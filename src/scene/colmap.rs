@@ -108,25 +108,56 @@ fn intrinsics_from_params(
     let (fx, fy, cx, cy, distortion) = match model_id {
         0 => (p[0], p[0], p[1], p[2], Distortion::None),
         1 => (p[0], p[1], p[2], p[3], Distortion::None),
-        2 => (p[0], p[0], p[1], p[2], Distortion::Radial { k1: p[3], k2: 0.0 }),
-        3 => (p[0], p[0], p[1], p[2], Distortion::Radial { k1: p[3], k2: p[4] }),
+        2 => (
+            p[0],
+            p[0],
+            p[1],
+            p[2],
+            Distortion::Radial { k1: p[3], k2: 0.0 },
+        ),
+        3 => (
+            p[0],
+            p[0],
+            p[1],
+            p[2],
+            Distortion::Radial { k1: p[3], k2: p[4] },
+        ),
         4 => (
             p[0],
             p[1],
             p[2],
             p[3],
-            Distortion::OpenCv { k1: p[4], k2: p[5], p1: p[6], p2: p[7] },
+            Distortion::OpenCv {
+                k1: p[4],
+                k2: p[5],
+                p1: p[6],
+                p2: p[7],
+            },
         ),
         _ => unreachable!("caller checked the model is supported"),
     };
     if fx <= 0.0 || fy <= 0.0 {
-        return Err(fail(format!("focal length must be positive, got fx={fx} fy={fy}")));
+        return Err(fail(format!(
+            "focal length must be positive, got fx={fx} fy={fy}"
+        )));
     }
-    Ok(Intrinsics { width: width as u32, height: height as u32, fx, fy, cx, cy, distortion })
+    Ok(Intrinsics {
+        width: width as u32,
+        height: height as u32,
+        fx,
+        fy,
+        cx,
+        cy,
+        distortion,
+    })
 }
 
 /// Validate and normalise a COLMAP quaternion (w, x, y, z) plus translation into a pose.
-fn pose_from_qt(q: [f64; 4], t: [f64; 3], fail: &dyn Fn(String) -> SceneError) -> Result<Pose, SceneError> {
+fn pose_from_qt(
+    q: [f64; 4],
+    t: [f64; 3],
+    fail: &dyn Fn(String) -> SceneError,
+) -> Result<Pose, SceneError> {
     if q.iter().chain(t.iter()).any(|v| !v.is_finite()) {
         return Err(fail(format!("pose is not finite: q={q:?} t={t:?}")));
     }
@@ -137,7 +168,10 @@ fn pose_from_qt(q: [f64; 4], t: [f64; 3], fail: &dyn Fn(String) -> SceneError) -
         )));
     }
     let rotation = DQuat::from_xyzw(q[1] / norm, q[2] / norm, q[3] / norm, q[0] / norm);
-    Ok(Pose { rotation, translation: DVec3::from_array(t) })
+    Ok(Pose {
+        rotation,
+        translation: DVec3::from_array(t),
+    })
 }
 
 /// Parse `cameras.bin`.
@@ -154,7 +188,11 @@ pub fn read_cameras_bin(data: &[u8], file: &str) -> Result<Vec<ColmapCamera>, Sc
         let width = r.u64(&format!("camera {id} width"))?;
         let height = r.u64(&format!("camera {id} height"))?;
         let Some(&(_, name, nparams)) = MODELS.iter().find(|m| m.0 == model_id) else {
-            return Err(r.error_at(model_at, &format!("camera {id} model_id"), format!("unknown camera model id {model_id}")));
+            return Err(r.error_at(
+                model_at,
+                &format!("camera {id} model_id"),
+                format!("unknown camera model id {model_id}"),
+            ));
         };
         if !is_supported(model_id) {
             return Err(r.error_at(
@@ -168,10 +206,15 @@ pub fn read_cameras_bin(data: &[u8], file: &str) -> Result<Vec<ColmapCamera>, Sc
             *p = r.f64(&format!("camera {id} params[{k}]"))?;
         }
         let loc = format!("byte {at} (camera {id})");
-        let intrinsics = intrinsics_from_params(model_id, width, height, &params[..nparams], &|m| {
-            SceneError::malformed(file, loc.clone(), m)
-        })?;
-        out.push(ColmapCamera { id, intrinsics, location: format!("byte {at}") });
+        let intrinsics =
+            intrinsics_from_params(model_id, width, height, &params[..nparams], &|m| {
+                SceneError::malformed(file, loc.clone(), m)
+            })?;
+        out.push(ColmapCamera {
+            id,
+            intrinsics,
+            location: format!("byte {at}"),
+        });
     }
     r.expect_end("after the last camera")?;
     Ok(out)
@@ -195,7 +238,9 @@ pub fn read_images_bin(data: &[u8], file: &str) -> Result<Vec<ColmapImage>, Scen
             *v = r.f64(&format!("image {id} tvec[{k}]"))?;
         }
         let camera_id = r.u32(&format!("image {id} camera_id"))?;
-        let name = r.cstr(&format!("image {id} name"), MAX_NAME_LEN)?.to_string();
+        let name = r
+            .cstr(&format!("image {id} name"), MAX_NAME_LEN)?
+            .to_string();
         let np = r.count(&format!("image {id} num_points2D"), 24)?;
         r.take(np * 24, &format!("image {id} points2D"))?;
         let loc = format!("byte {at} (image {id} '{name}')");
@@ -203,7 +248,14 @@ pub fn read_images_bin(data: &[u8], file: &str) -> Result<Vec<ColmapImage>, Scen
         if name.is_empty() {
             return Err(SceneError::malformed(file, loc, "empty image name"));
         }
-        out.push(ColmapImage { id, camera_id, name, pose, num_points2d: np, location: format!("byte {at}") });
+        out.push(ColmapImage {
+            id,
+            camera_id,
+            name,
+            pose,
+            num_points2d: np,
+            location: format!("byte {at}"),
+        });
     }
     r.expect_end("after the last image")?;
     Ok(out)
@@ -232,7 +284,14 @@ pub fn read_points3d_bin(data: &[u8], file: &str) -> Result<Vec<ColmapPoint>, Sc
             track_images.push(r.u32(&format!("point {id} track[{k}].image_id"))?);
             r.u32(&format!("point {id} track[{k}].point2D_idx"))?;
         }
-        out.push(ColmapPoint { id, xyz, rgb, error, track_images, location: format!("byte {at}") });
+        out.push(ColmapPoint {
+            id,
+            xyz,
+            rgb,
+            error,
+            track_images,
+            location: format!("byte {at}"),
+        });
     }
     r.expect_end("after the last point")?;
     Ok(out)
@@ -259,10 +318,18 @@ where
     T::Err: std::fmt::Display,
 {
     let Some(s) = toks.get(idx) else {
-        return Err(SceneError::malformed(file, format!("line {line}"), format!("missing field {field}")));
+        return Err(SceneError::malformed(
+            file,
+            format!("line {line}"),
+            format!("missing field {field}"),
+        ));
     };
     s.parse::<T>().map_err(|e| {
-        SceneError::malformed(file, format!("line {line}"), format!("field {field}: cannot parse '{s}': {e}"))
+        SceneError::malformed(
+            file,
+            format!("line {line}"),
+            format!("field {field}: cannot parse '{s}': {e}"),
+        )
     })
 }
 
@@ -276,13 +343,19 @@ pub fn read_cameras_txt(text: &str, file: &str) -> Result<Vec<ColmapCamera>, Sce
             SceneError::malformed(file, format!("line {line}"), "missing field MODEL")
         })?;
         let Some(&(model_id, name, nparams)) = MODELS.iter().find(|m| m.1 == model) else {
-            return Err(SceneError::malformed(file, format!("line {line}"), format!("field MODEL: unknown camera model '{model}'")));
+            return Err(SceneError::malformed(
+                file,
+                format!("line {line}"),
+                format!("field MODEL: unknown camera model '{model}'"),
+            ));
         };
         if !is_supported(model_id) {
             return Err(SceneError::malformed(
                 file,
                 format!("line {line}"),
-                format!("camera model {name} is not supported (use SIMPLE_PINHOLE, PINHOLE, SIMPLE_RADIAL, RADIAL or OPENCV)"),
+                format!(
+                    "camera model {name} is not supported (use SIMPLE_PINHOLE, PINHOLE, SIMPLE_RADIAL, RADIAL or OPENCV)"
+                ),
             ));
         }
         let width: u64 = tok(&toks, 2, file, line, "WIDTH")?;
@@ -291,17 +364,25 @@ pub fn read_cameras_txt(text: &str, file: &str) -> Result<Vec<ColmapCamera>, Sce
             return Err(SceneError::malformed(
                 file,
                 format!("line {line}"),
-                format!("model {name} takes {nparams} parameters, found {}", toks.len().saturating_sub(4)),
+                format!(
+                    "model {name} takes {nparams} parameters, found {}",
+                    toks.len().saturating_sub(4)
+                ),
             ));
         }
         let mut params = [0.0f64; 8];
         for (k, p) in params.iter_mut().take(nparams).enumerate() {
             *p = tok(&toks, 4 + k, file, line, &format!("PARAMS[{k}]"))?;
         }
-        let intrinsics = intrinsics_from_params(model_id, width, height, &params[..nparams], &|m| {
-            SceneError::malformed(file, format!("line {line}"), m)
-        })?;
-        out.push(ColmapCamera { id, intrinsics, location: format!("line {line}") });
+        let intrinsics =
+            intrinsics_from_params(model_id, width, height, &params[..nparams], &|m| {
+                SceneError::malformed(file, format!("line {line}"), m)
+            })?;
+        out.push(ColmapCamera {
+            id,
+            intrinsics,
+            location: format!("line {line}"),
+        });
     }
     Ok(out)
 }
@@ -331,16 +412,21 @@ pub fn read_images_txt(text: &str, file: &str) -> Result<Vec<ColmapImage>, Scene
             return Err(SceneError::malformed(
                 file,
                 format!("line {line}"),
-                format!("{} fields after NAME (names may not contain spaces)", toks.len() - 10),
+                format!(
+                    "{} fields after NAME (names may not contain spaces)",
+                    toks.len() - 10
+                ),
             ));
         }
-        let pose = pose_from_qt(q, t, &|m| SceneError::malformed(file, format!("line {line} (image {id})"), m))?;
+        let pose = pose_from_qt(q, t, &|m| {
+            SceneError::malformed(file, format!("line {line} (image {id})"), m)
+        })?;
         // The keypoint line always follows (COLMAP writes it even when empty).
         let num_points2d = match lines.next() {
             None => 0,
             Some((pline, pl)) => {
                 let n = pl.split_whitespace().count();
-                if n % 3 != 0 {
+                if !n.is_multiple_of(3) {
                     return Err(SceneError::malformed(
                         file,
                         format!("line {pline}"),
@@ -350,7 +436,14 @@ pub fn read_images_txt(text: &str, file: &str) -> Result<Vec<ColmapImage>, Scene
                 n / 3
             }
         };
-        out.push(ColmapImage { id, camera_id, name, pose, num_points2d, location: format!("line {line}") });
+        out.push(ColmapImage {
+            id,
+            camera_id,
+            name,
+            pose,
+            num_points2d,
+            location: format!("line {line}"),
+        });
     }
     Ok(out)
 }
@@ -366,7 +459,11 @@ pub fn read_points3d_txt(text: &str, file: &str) -> Result<Vec<ColmapPoint>, Sce
             let x: f64 = tok(&toks, 1 + k, file, line, f)?;
             *v = x;
             if !x.is_finite() {
-                return Err(SceneError::malformed(file, format!("line {line}"), format!("field {f} is not finite")));
+                return Err(SceneError::malformed(
+                    file,
+                    format!("line {line}"),
+                    format!("field {f} is not finite"),
+                ));
             }
         }
         let mut rgb = [0u8; 3];
@@ -375,7 +472,7 @@ pub fn read_points3d_txt(text: &str, file: &str) -> Result<Vec<ColmapPoint>, Sce
         }
         let error: f64 = tok(&toks, 7, file, line, "ERROR")?;
         let rest = toks.len().saturating_sub(8);
-        if rest % 2 != 0 {
+        if !rest.is_multiple_of(2) {
             return Err(SceneError::malformed(
                 file,
                 format!("line {line}"),
@@ -384,10 +481,29 @@ pub fn read_points3d_txt(text: &str, file: &str) -> Result<Vec<ColmapPoint>, Sce
         }
         let mut track_images = Vec::with_capacity(rest / 2);
         for k in 0..rest / 2 {
-            track_images.push(tok(&toks, 8 + 2 * k, file, line, &format!("TRACK[{k}].IMAGE_ID"))?);
-            let _: u32 = tok(&toks, 9 + 2 * k, file, line, &format!("TRACK[{k}].POINT2D_IDX"))?;
+            track_images.push(tok(
+                &toks,
+                8 + 2 * k,
+                file,
+                line,
+                &format!("TRACK[{k}].IMAGE_ID"),
+            )?);
+            let _: u32 = tok(
+                &toks,
+                9 + 2 * k,
+                file,
+                line,
+                &format!("TRACK[{k}].POINT2D_IDX"),
+            )?;
         }
-        out.push(ColmapPoint { id, xyz, rgb, error, track_images, location: format!("line {line}") });
+        out.push(ColmapPoint {
+            id,
+            xyz,
+            rgb,
+            error,
+            track_images,
+            location: format!("line {line}"),
+        });
     }
     Ok(out)
 }
@@ -395,14 +511,24 @@ pub fn read_points3d_txt(text: &str, file: &str) -> Result<Vec<ColmapPoint>, Sce
 /// Read a file of the model, mapping "not found" to [`SceneError::Missing`].
 pub(crate) fn read_file(root: &Path, rel: &str) -> Result<Vec<u8>, SceneError> {
     std::fs::read(root.join(rel)).map_err(|e| match e.kind() {
-        std::io::ErrorKind::NotFound => SceneError::Missing { file: rel.into(), message: "file not found".into() },
-        _ => SceneError::Io { file: rel.into(), source: e },
+        std::io::ErrorKind::NotFound => SceneError::Missing {
+            file: rel.into(),
+            message: "file not found".into(),
+        },
+        _ => SceneError::Io {
+            file: rel.into(),
+            source: e,
+        },
     })
 }
 
 fn utf8<'a>(data: &'a [u8], rel: &str) -> Result<&'a str, SceneError> {
     std::str::from_utf8(data).map_err(|e| {
-        SceneError::malformed(rel, format!("byte {}", e.valid_up_to()), "text file is not valid UTF-8")
+        SceneError::malformed(
+            rel,
+            format!("byte {}", e.valid_up_to()),
+            "text file is not valid UTF-8",
+        )
     })
 }
 
@@ -422,24 +548,44 @@ pub(crate) fn detect_model(root: &Path, dir: &str) -> Option<bool> {
 pub fn read_model(root: &Path, dir: &str) -> Result<(ColmapModel, bool), SceneError> {
     let pick = |stem: &str| -> (String, bool) {
         let bin = format!("{dir}/{stem}.bin");
-        if root.join(&bin).is_file() { (bin, true) } else { (format!("{dir}/{stem}.txt"), false) }
+        if root.join(&bin).is_file() {
+            (bin, true)
+        } else {
+            (format!("{dir}/{stem}.txt"), false)
+        }
     };
     let (cam_file, cam_bin) = pick("cameras");
     let data = read_file(root, &cam_file)?;
-    let cameras = if cam_bin { read_cameras_bin(&data, &cam_file)? } else { read_cameras_txt(utf8(&data, &cam_file)?, &cam_file)? };
+    let cameras = if cam_bin {
+        read_cameras_bin(&data, &cam_file)?
+    } else {
+        read_cameras_txt(utf8(&data, &cam_file)?, &cam_file)?
+    };
     let (img_file, img_bin) = pick("images");
     let data = read_file(root, &img_file)?;
-    let images = if img_bin { read_images_bin(&data, &img_file)? } else { read_images_txt(utf8(&data, &img_file)?, &img_file)? };
+    let images = if img_bin {
+        read_images_bin(&data, &img_file)?
+    } else {
+        read_images_txt(utf8(&data, &img_file)?, &img_file)?
+    };
     let (pt_file, pt_bin) = pick("points3D");
     let (points, have_points) = match read_file(root, &pt_file) {
         Ok(data) => {
-            let p = if pt_bin { read_points3d_bin(&data, &pt_file)? } else { read_points3d_txt(utf8(&data, &pt_file)?, &pt_file)? };
+            let p = if pt_bin {
+                read_points3d_bin(&data, &pt_file)?
+            } else {
+                read_points3d_txt(utf8(&data, &pt_file)?, &pt_file)?
+            };
             (p, true)
         }
         Err(SceneError::Missing { .. }) => (Vec::new(), false),
         Err(e) => return Err(e),
     };
-    let model = ColmapModel { cameras, images, points };
+    let model = ColmapModel {
+        cameras,
+        images,
+        points,
+    };
     model.validate(&cam_file, &img_file, &pt_file)?;
     Ok((model, have_points))
 }
@@ -447,19 +593,32 @@ pub fn read_model(root: &Path, dir: &str) -> Result<(ColmapModel, bool), SceneEr
 impl ColmapModel {
     /// Cross-file checks: unique camera and image ids, unique image names, images naming known
     /// cameras, points naming known images.
-    pub fn validate(&self, cam_file: &str, img_file: &str, pt_file: &str) -> Result<(), SceneError> {
+    pub fn validate(
+        &self,
+        cam_file: &str,
+        img_file: &str,
+        pt_file: &str,
+    ) -> Result<(), SceneError> {
         use std::collections::{HashMap, HashSet};
         let mut cams = HashSet::new();
         for c in &self.cameras {
             if !cams.insert(c.id) {
-                return Err(SceneError::malformed(cam_file, &c.location, format!("duplicate camera id {}", c.id)));
+                return Err(SceneError::malformed(
+                    cam_file,
+                    &c.location,
+                    format!("duplicate camera id {}", c.id),
+                ));
             }
         }
         let mut ids = HashSet::new();
         let mut names: HashMap<&str, &str> = HashMap::new();
         for im in &self.images {
             if !ids.insert(im.id) {
-                return Err(SceneError::malformed(img_file, &im.location, format!("duplicate image id {}", im.id)));
+                return Err(SceneError::malformed(
+                    img_file,
+                    &im.location,
+                    format!("duplicate image id {}", im.id),
+                ));
             }
             if let Some(first) = names.insert(&im.name, &im.location) {
                 return Err(SceneError::malformed(
@@ -472,14 +631,21 @@ impl ColmapModel {
                 return Err(SceneError::malformed(
                     img_file,
                     &im.location,
-                    format!("image {} '{}' names unknown camera id {}", im.id, im.name, im.camera_id),
+                    format!(
+                        "image {} '{}' names unknown camera id {}",
+                        im.id, im.name, im.camera_id
+                    ),
                 ));
             }
         }
         let mut pids = HashSet::new();
         for p in &self.points {
             if !pids.insert(p.id) {
-                return Err(SceneError::malformed(pt_file, &p.location, format!("duplicate point id {}", p.id)));
+                return Err(SceneError::malformed(
+                    pt_file,
+                    &p.location,
+                    format!("duplicate point id {}", p.id),
+                ));
             }
             if let Some(bad) = p.track_images.iter().find(|i| !ids.contains(i)) {
                 return Err(SceneError::malformed(
@@ -499,7 +665,9 @@ fn model_params(k: &Intrinsics) -> (&'static str, Vec<f64>) {
         Distortion::None => ("PINHOLE", vec![k.fx, k.fy, k.cx, k.cy]),
         Distortion::Radial { k1, k2 } if k.fx == k.fy => ("RADIAL", vec![k.fx, k.cx, k.cy, k1, k2]),
         Distortion::Radial { k1, k2 } => ("OPENCV", vec![k.fx, k.fy, k.cx, k.cy, k1, k2, 0.0, 0.0]),
-        Distortion::OpenCv { k1, k2, p1, p2 } => ("OPENCV", vec![k.fx, k.fy, k.cx, k.cy, k1, k2, p1, p2]),
+        Distortion::OpenCv { k1, k2, p1, p2 } => {
+            ("OPENCV", vec![k.fx, k.fy, k.cx, k.cy, k1, k2, p1, p2])
+        }
     }
 }
 
@@ -525,7 +693,9 @@ pub fn write_colmap_text(dir: &Path, dataset: &Dataset) -> Result<(), SceneError
         };
         cam_of_view.push(id + 1);
     }
-    let mut s = String::from("# Camera list with one line of data per camera:\n#   CAMERA_ID, MODEL, WIDTH, HEIGHT, PARAMS[]\n");
+    let mut s = String::from(
+        "# Camera list with one line of data per camera:\n#   CAMERA_ID, MODEL, WIDTH, HEIGHT, PARAMS[]\n",
+    );
     let _ = writeln!(s, "# Number of cameras: {}", cams.len());
     for (i, c) in cams.iter().enumerate() {
         let (model, params) = model_params(c);
@@ -540,7 +710,11 @@ pub fn write_colmap_text(dir: &Path, dataset: &Dataset) -> Result<(), SceneError
     let mut s = String::from(
         "# Image list with two lines of data per image:\n#   IMAGE_ID, QW, QX, QY, QZ, TX, TY, TZ, CAMERA_ID, NAME\n#   POINTS2D[] as (X, Y, POINT3D_ID)\n",
     );
-    let _ = writeln!(s, "# Number of images: {}, mean observations per image: 0", dataset.views.len());
+    let _ = writeln!(
+        s,
+        "# Number of images: {}, mean observations per image: 0",
+        dataset.views.len()
+    );
     for (i, (v, cam)) in dataset.views.iter().zip(&cam_of_view).enumerate() {
         let q = v.pose.rotation;
         let t = v.pose.translation;
@@ -563,7 +737,11 @@ pub fn write_colmap_text(dir: &Path, dataset: &Dataset) -> Result<(), SceneError
     let mut s = String::from(
         "# 3D point list with one line of data per point:\n#   POINT3D_ID, X, Y, Z, R, G, B, ERROR, TRACK[] as (IMAGE_ID, POINT2D_IDX)\n",
     );
-    let _ = writeln!(s, "# Number of points: {}, mean track length: 0", dataset.points.len());
+    let _ = writeln!(
+        s,
+        "# Number of points: {}, mean track length: 0",
+        dataset.points.len()
+    );
     for (i, p) in dataset.points.iter().enumerate() {
         let _ = writeln!(
             s,
@@ -583,7 +761,14 @@ pub fn write_colmap_text(dir: &Path, dataset: &Dataset) -> Result<(), SceneError
 
 /// Sparse points of a model as [`Point3`]s.
 pub(crate) fn points_of(model: &ColmapModel) -> Vec<Point3> {
-    model.points.iter().map(|p| Point3 { xyz: p.xyz, rgb: p.rgb }).collect()
+    model
+        .points
+        .iter()
+        .map(|p| Point3 {
+            xyz: p.xyz,
+            rgb: p.rgb,
+        })
+        .collect()
 }
 
 #[cfg(test)]
@@ -625,12 +810,25 @@ mod tests {
         let cases: [(i32, Vec<f64>, Distortion); 5] = [
             (0, vec![500.0, 320.0, 240.0], Distortion::None),
             (1, vec![500.0, 510.0, 320.0, 240.0], Distortion::None),
-            (2, vec![500.0, 320.0, 240.0, 0.1], Distortion::Radial { k1: 0.1, k2: 0.0 }),
-            (3, vec![500.0, 320.0, 240.0, 0.1, -0.2], Distortion::Radial { k1: 0.1, k2: -0.2 }),
+            (
+                2,
+                vec![500.0, 320.0, 240.0, 0.1],
+                Distortion::Radial { k1: 0.1, k2: 0.0 },
+            ),
+            (
+                3,
+                vec![500.0, 320.0, 240.0, 0.1, -0.2],
+                Distortion::Radial { k1: 0.1, k2: -0.2 },
+            ),
             (
                 4,
                 vec![500.0, 510.0, 320.0, 240.0, 0.1, -0.2, 0.01, 0.02],
-                Distortion::OpenCv { k1: 0.1, k2: -0.2, p1: 0.01, p2: 0.02 },
+                Distortion::OpenCv {
+                    k1: 0.1,
+                    k2: -0.2,
+                    p1: 0.01,
+                    p2: 0.02,
+                },
             ),
         ];
         for (model, params, dist) in cases {
@@ -646,9 +844,16 @@ mod tests {
 
     #[test]
     fn cameras_bin_refuses_unsupported_model_by_name() {
-        let e = read_cameras_bin(&cam_bin(5, &[1.0; 8]), "sparse/0/cameras.bin").unwrap_err().to_string();
-        assert!(e.contains("OPENCV_FISHEYE") && e.contains("sparse/0/cameras.bin"), "{e}");
-        let e = read_cameras_bin(&cam_bin(99, &[1.0; 8]), "c.bin").unwrap_err().to_string();
+        let e = read_cameras_bin(&cam_bin(5, &[1.0; 8]), "sparse/0/cameras.bin")
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("OPENCV_FISHEYE") && e.contains("sparse/0/cameras.bin"),
+            "{e}"
+        );
+        let e = read_cameras_bin(&cam_bin(99, &[1.0; 8]), "c.bin")
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("unknown camera model id 99"), "{e}");
     }
 
@@ -658,28 +863,48 @@ mod tests {
         for cut in [0, 4, 8, 20, good.len() - 1] {
             let e = read_cameras_bin(&good[..cut], "c.bin").unwrap_err();
             assert!(e.is_user_error());
-            assert!(e.to_string().contains("truncated") || e.to_string().contains("count"), "{e}");
+            assert!(
+                e.to_string().contains("truncated") || e.to_string().contains("count"),
+                "{e}"
+            );
         }
         let mut long = good.clone();
         long.push(0);
-        assert!(read_cameras_bin(&long, "c.bin").unwrap_err().to_string().contains("trailing"));
-        let e = read_cameras_bin(&cam_bin(1, &[-1.0, 510.0, 320.0, 240.0]), "c.bin").unwrap_err().to_string();
+        assert!(
+            read_cameras_bin(&long, "c.bin")
+                .unwrap_err()
+                .to_string()
+                .contains("trailing")
+        );
+        let e = read_cameras_bin(&cam_bin(1, &[-1.0, 510.0, 320.0, 240.0]), "c.bin")
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("focal"), "{e}");
-        let e = read_cameras_bin(&cam_bin(1, &[f64::NAN, 510.0, 320.0, 240.0]), "c.bin").unwrap_err().to_string();
+        let e = read_cameras_bin(&cam_bin(1, &[f64::NAN, 510.0, 320.0, 240.0]), "c.bin")
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("not finite"), "{e}");
     }
 
     #[test]
     fn images_bin_normalises_small_drift_and_refuses_far_off_quaternions() {
         let s = 1.0 + 1e-5;
-        let ims = read_images_bin(&image_bin([s, 0.0, 0.0, 0.0], "a.jpg", 2), "images.bin").unwrap();
+        let ims =
+            read_images_bin(&image_bin([s, 0.0, 0.0, 0.0], "a.jpg", 2), "images.bin").unwrap();
         assert_eq!(ims[0].name, "a.jpg");
         assert_eq!(ims[0].num_points2d, 2);
         assert!((ims[0].pose.rotation.length() - 1.0).abs() < 1e-12);
         assert_eq!(ims[0].pose.translation, DVec3::new(0.5, -1.0, 2.0));
-        let e = read_images_bin(&image_bin([0.5, 0.0, 0.0, 0.0], "a.jpg", 0), "images.bin").unwrap_err().to_string();
+        let e = read_images_bin(&image_bin([0.5, 0.0, 0.0, 0.0], "a.jpg", 0), "images.bin")
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("norm") && e.contains("a.jpg"), "{e}");
-        let e = read_images_bin(&image_bin([f64::NAN, 0.0, 0.0, 0.0], "a.jpg", 0), "images.bin").unwrap_err().to_string();
+        let e = read_images_bin(
+            &image_bin([f64::NAN, 0.0, 0.0, 0.0], "a.jpg", 0),
+            "images.bin",
+        )
+        .unwrap_err()
+        .to_string();
         assert!(e.contains("not finite"), "{e}");
     }
 
@@ -698,11 +923,17 @@ mod tests {
         let c = read_cameras_txt(cams, "cameras.txt").unwrap();
         assert_eq!(c.len(), 2);
         assert_eq!(c[1].intrinsics.height, 20);
-        let e = read_cameras_txt("1 PINHOLE 10 20 5 5 5\n", "cameras.txt").unwrap_err().to_string();
+        let e = read_cameras_txt("1 PINHOLE 10 20 5 5 5\n", "cameras.txt")
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("line 1") && e.contains("4 parameters"), "{e}");
-        let e = read_cameras_txt("1 FOV 10 20 5 5 5 10 1\n", "cameras.txt").unwrap_err().to_string();
+        let e = read_cameras_txt("1 FOV 10 20 5 5 5 10 1\n", "cameras.txt")
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("FOV") && e.contains("not supported"), "{e}");
-        let e = read_cameras_txt("1 PINHOLE ten 20 5 5 5 10\n", "cameras.txt").unwrap_err().to_string();
+        let e = read_cameras_txt("1 PINHOLE ten 20 5 5 5 10\n", "cameras.txt")
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("WIDTH") && e.contains("'ten'"), "{e}");
 
         let ims = "# h\n1 1 0 0 0 0 0 0 1 a.jpg\n1.0 2.0 -1 3 4 5\n2 1 0 0 0 1 1 1 1 b.jpg\n\n";
@@ -711,18 +942,26 @@ mod tests {
         assert_eq!(i[0].num_points2d, 2);
         assert_eq!(i[1].num_points2d, 0);
         assert_eq!(i[1].location, "line 4");
-        let e = read_images_txt("1 1 0 0 0 0 0 0 1 a.jpg\n1.0 2.0\n", "images.txt").unwrap_err().to_string();
+        let e = read_images_txt("1 1 0 0 0 0 0 0 1 a.jpg\n1.0 2.0\n", "images.txt")
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("line 2") && e.contains("multiple of 3"), "{e}");
-        let e = read_images_txt("1 1 0 0 0 0 0 0 1 a b.jpg\n\n", "images.txt").unwrap_err().to_string();
+        let e = read_images_txt("1 1 0 0 0 0 0 0 1 a b.jpg\n\n", "images.txt")
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("spaces"), "{e}");
 
         let pts = "1 0.5 1.5 2.5 255 0 10 0.7 1 0 2 5\n";
         let p = read_points3d_txt(pts, "points3D.txt").unwrap();
         assert_eq!(p[0].track_images, vec![1, 2]);
         assert_eq!(p[0].rgb, [255, 0, 10]);
-        let e = read_points3d_txt("1 0.5 1.5 2.5 256 0 10 0.7\n", "points3D.txt").unwrap_err().to_string();
+        let e = read_points3d_txt("1 0.5 1.5 2.5 256 0 10 0.7\n", "points3D.txt")
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("field R"), "{e}");
-        let e = read_points3d_txt("1 0.5 1.5 2.5 1 0 10 0.7 1\n", "points3D.txt").unwrap_err().to_string();
+        let e = read_points3d_txt("1 0.5 1.5 2.5 1 0 10 0.7 1\n", "points3D.txt")
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("TRACK"), "{e}");
     }
 
@@ -730,17 +969,51 @@ mod tests {
     fn validate_refuses_unknown_camera_duplicate_names_and_unknown_track_images() {
         let cams = read_cameras_txt("1 PINHOLE 10 20 5 5 5 10\n", "cameras.txt").unwrap();
         let ims = read_images_txt("1 1 0 0 0 0 0 0 2 a.jpg\n\n", "images.txt").unwrap();
-        let m = ColmapModel { cameras: cams.clone(), images: ims, points: vec![] };
-        let e = m.validate("cameras.txt", "images.txt", "points3D.txt").unwrap_err().to_string();
-        assert!(e.contains("images.txt") && e.contains("unknown camera id 2"), "{e}");
-        let ims = read_images_txt("1 1 0 0 0 0 0 0 1 a.jpg\n\n2 1 0 0 0 0 0 0 1 a.jpg\n\n", "images.txt").unwrap();
-        let m = ColmapModel { cameras: cams.clone(), images: ims.clone(), points: vec![] };
-        let e = m.validate("cameras.txt", "images.txt", "points3D.txt").unwrap_err().to_string();
-        assert!(e.contains("duplicate image name 'a.jpg'") && e.contains("line 3"), "{e}");
+        let m = ColmapModel {
+            cameras: cams.clone(),
+            images: ims,
+            points: vec![],
+        };
+        let e = m
+            .validate("cameras.txt", "images.txt", "points3D.txt")
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("images.txt") && e.contains("unknown camera id 2"),
+            "{e}"
+        );
+        let ims = read_images_txt(
+            "1 1 0 0 0 0 0 0 1 a.jpg\n\n2 1 0 0 0 0 0 0 1 a.jpg\n\n",
+            "images.txt",
+        )
+        .unwrap();
+        let m = ColmapModel {
+            cameras: cams.clone(),
+            images: ims.clone(),
+            points: vec![],
+        };
+        let e = m
+            .validate("cameras.txt", "images.txt", "points3D.txt")
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("duplicate image name 'a.jpg'") && e.contains("line 3"),
+            "{e}"
+        );
         let ims = vec![ims[0].clone()];
         let pts = read_points3d_txt("1 0 0 0 1 1 1 0 9 0\n", "points3D.txt").unwrap();
-        let m = ColmapModel { cameras: cams, images: ims, points: pts };
-        let e = m.validate("cameras.txt", "images.txt", "points3D.txt").unwrap_err().to_string();
-        assert!(e.contains("points3D.txt") && e.contains("unknown image id 9"), "{e}");
+        let m = ColmapModel {
+            cameras: cams,
+            images: ims,
+            points: pts,
+        };
+        let e = m
+            .validate("cameras.txt", "images.txt", "points3D.txt")
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("points3D.txt") && e.contains("unknown image id 9"),
+            "{e}"
+        );
     }
 }

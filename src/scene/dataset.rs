@@ -17,7 +17,7 @@ use std::path::{Path, PathBuf};
 use super::colmap;
 use super::imageops;
 use super::transforms::{self, FrameCamera};
-use super::types::{Dataset, Intrinsics, LoadOptions, PoseFormat, Pose, SceneError, View};
+use super::types::{Dataset, Intrinsics, LoadOptions, Pose, PoseFormat, SceneError, View};
 
 /// Pose files looked for, in order, when no COLMAP model is present.
 pub const TRANSFORMS_FILES: &[&str] = &["transforms.json", "transforms_train.json"];
@@ -63,24 +63,37 @@ impl Dataset {
 /// Load and validate the dataset in `root`. See the module docs for what is checked.
 pub fn load_dataset(root: &Path, opts: &LoadOptions) -> Result<Dataset, SceneError> {
     if !root.is_dir() {
-        return Err(SceneError::Missing { file: root.display().to_string(), message: "dataset folder not found".into() });
+        return Err(SceneError::Missing {
+            file: root.display().to_string(),
+            message: "dataset folder not found".into(),
+        });
     }
     let mut warnings = Vec::new();
     let (format, pose_file, candidates, points) = if let Some((dir, binary)) =
-        ["sparse/0", "sparse"].iter().find_map(|d| colmap::detect_model(root, d).map(|b| (*d, b)))
+        ["sparse/0", "sparse"]
+            .iter()
+            .find_map(|d| colmap::detect_model(root, d).map(|b| (*d, b)))
     {
         let (model, have_points) = colmap::read_model(root, dir)?;
         if !have_points {
-            warnings.push(format!("{dir}/points3D.{}: not found, dataset has no sparse points", if binary { "bin" } else { "txt" }));
+            warnings.push(format!(
+                "{dir}/points3D.{}: not found, dataset has no sparse points",
+                if binary { "bin" } else { "txt" }
+            ));
         }
         let img_file = format!("{dir}/images.{}", if binary { "bin" } else { "txt" });
-        let cams: HashMap<u32, Intrinsics> = model.cameras.iter().map(|c| (c.id, c.intrinsics)).collect();
+        let cams: HashMap<u32, Intrinsics> =
+            model.cameras.iter().map(|c| (c.id, c.intrinsics)).collect();
         let mut cands = Vec::with_capacity(model.images.len());
         for (i, im) in model.images.iter().enumerate() {
             let rel = transforms::normalize_rel(&format!("images/{}", im.name))
                 .filter(|r| r.starts_with("images/"))
                 .ok_or_else(|| {
-                    SceneError::malformed(&img_file, &im.location, format!("image name '{}' leaves the images/ folder", im.name))
+                    SceneError::malformed(
+                        &img_file,
+                        &im.location,
+                        format!("image name '{}' leaves the images/ folder", im.name),
+                    )
                 })?;
             cands.push(Candidate {
                 name: name_from_rel(&rel),
@@ -93,18 +106,30 @@ pub fn load_dataset(root: &Path, opts: &LoadOptions) -> Result<Dataset, SceneErr
                 frame_index: i,
             });
         }
-        let fmt = if binary { PoseFormat::ColmapBinary } else { PoseFormat::ColmapText };
+        let fmt = if binary {
+            PoseFormat::ColmapBinary
+        } else {
+            PoseFormat::ColmapText
+        };
         (fmt, img_file, cands, colmap::points_of(&model))
     } else if let Some(file) = TRANSFORMS_FILES.iter().find(|f| root.join(f).is_file()) {
         let data = colmap::read_file(root, file)?;
         let text = std::str::from_utf8(&data).map_err(|e| {
-            SceneError::malformed(*file, format!("byte {}", e.valid_up_to()), "file is not valid UTF-8")
+            SceneError::malformed(
+                *file,
+                format!("byte {}", e.valid_up_to()),
+                "file is not valid UTF-8",
+            )
         })?;
         let frames = transforms::parse_transforms(text, file)?;
-        let json_dir = Path::new(file).parent().map(|p| p.to_string_lossy().into_owned()).unwrap_or_default();
+        let json_dir = Path::new(file)
+            .parent()
+            .map(|p| p.to_string_lossy().into_owned())
+            .unwrap_or_default();
         let mut cands = Vec::with_capacity(frames.len());
         for fr in frames {
-            let (rel, exists) = transforms::resolve_file_path(root, &json_dir, &fr.file_path, file, fr.index)?;
+            let (rel, exists) =
+                transforms::resolve_file_path(root, &json_dir, &fr.file_path, file, fr.index)?;
             cands.push(Candidate {
                 name: name_from_rel(&rel),
                 rel_path: rel,
@@ -139,10 +164,16 @@ pub fn load_dataset(root: &Path, opts: &LoadOptions) -> Result<Dataset, SceneErr
             if opts.strict {
                 return Err(SceneError::Missing {
                     file: c.rel_path,
-                    message: format!("named by {} at {} but not found (strict mode)", c.pose_file, c.location),
+                    message: format!(
+                        "named by {} at {} but not found (strict mode)",
+                        c.pose_file, c.location
+                    ),
                 });
             }
-            warnings.push(format!("{}: {}: image '{}' not found, view skipped", c.pose_file, c.location, c.rel_path));
+            warnings.push(format!(
+                "{}: {}: image '{}' not found, view skipped",
+                c.pose_file, c.location, c.rel_path
+            ));
             continue;
         }
         let abs = root.join(&c.rel_path);
@@ -165,16 +196,28 @@ pub fn load_dataset(root: &Path, opts: &LoadOptions) -> Result<Dataset, SceneErr
                 ),
             });
         }
-        views.push(View { name: c.name, intrinsics, pose: c.pose });
+        views.push(View {
+            name: c.name,
+            intrinsics,
+            pose: c.pose,
+        });
     }
     if views.is_empty() {
         return Err(SceneError::Invalid {
             file: pose_file,
-            message: format!("no usable views: {named} image(s) named, none found under the dataset folder"),
+            message: format!(
+                "no usable views: {named} image(s) named, none found under the dataset folder"
+            ),
         });
     }
     views.sort_by(|a, b| a.name.cmp(&b.name));
-    Ok(Dataset { root: root.to_path_buf(), format, views, points, warnings })
+    Ok(Dataset {
+        root: root.to_path_buf(),
+        format,
+        views,
+        points,
+        warnings,
+    })
 }
 
 #[cfg(test)]
@@ -201,10 +244,21 @@ mod tests {
             cy: 0.5,
             distortion: super::super::types::Distortion::None,
         };
-        let pose = Pose { rotation: glam::DQuat::IDENTITY, translation: glam::DVec3::ZERO };
-        let v = View { name: "../train/r_0.png".into(), intrinsics: k, pose };
+        let pose = Pose {
+            rotation: glam::DQuat::IDENTITY,
+            translation: glam::DVec3::ZERO,
+        };
+        let v = View {
+            name: "../train/r_0.png".into(),
+            intrinsics: k,
+            pose,
+        };
         assert_eq!(ds.image_path(&v), PathBuf::from("/d/train/r_0.png"));
-        let v = View { name: "x/y.jpg".into(), intrinsics: k, pose };
+        let v = View {
+            name: "x/y.jpg".into(),
+            intrinsics: k,
+            pose,
+        };
         assert_eq!(ds.image_path(&v), PathBuf::from("/d/images/x/y.jpg"));
     }
 }

@@ -18,16 +18,30 @@ use super::types::{Distortion, Intrinsics, SceneError};
 
 fn open(path: &Path, rel: &str) -> Result<ImageReader<BufReader<std::fs::File>>, SceneError> {
     let r = ImageReader::open(path).map_err(|e| match e.kind() {
-        std::io::ErrorKind::NotFound => SceneError::Missing { file: rel.into(), message: "image not found".into() },
-        _ => SceneError::Io { file: rel.into(), source: e },
+        std::io::ErrorKind::NotFound => SceneError::Missing {
+            file: rel.into(),
+            message: "image not found".into(),
+        },
+        _ => SceneError::Io {
+            file: rel.into(),
+            source: e,
+        },
     })?;
-    r.with_guessed_format().map_err(|e| SceneError::Io { file: rel.into(), source: e })
+    r.with_guessed_format().map_err(|e| SceneError::Io {
+        file: rel.into(),
+        source: e,
+    })
 }
 
 fn image_error(rel: &str, place: &str, e: image::ImageError) -> SceneError {
     match e {
-        image::ImageError::IoError(source) if source.kind() != std::io::ErrorKind::UnexpectedEof => {
-            SceneError::Io { file: rel.into(), source }
+        image::ImageError::IoError(source)
+            if source.kind() != std::io::ErrorKind::UnexpectedEof =>
+        {
+            SceneError::Io {
+                file: rel.into(),
+                source,
+            }
         }
         e => SceneError::malformed(rel, place, format!("image does not decode: {e}")),
     }
@@ -42,7 +56,10 @@ const JPEG_TAIL: u64 = 4096;
 /// `00` or a restart marker, so `FF D9` there can only be the real end marker.
 fn check_jpeg_end(path: &Path, rel: &str) -> Result<(), SceneError> {
     use std::io::{Read, Seek, SeekFrom};
-    let io = |source| SceneError::Io { file: rel.into(), source };
+    let io = |source| SceneError::Io {
+        file: rel.into(),
+        source,
+    };
     let mut f = std::fs::File::open(path).map_err(io)?;
     let len = f.metadata().map_err(io)?.len();
     let start = len.saturating_sub(JPEG_TAIL);
@@ -59,10 +76,17 @@ fn check_jpeg_end(path: &Path, rel: &str) -> Result<(), SceneError> {
     Ok(())
 }
 
-fn open_checked(path: &Path, rel: &str) -> Result<ImageReader<BufReader<std::fs::File>>, SceneError> {
+fn open_checked(
+    path: &Path,
+    rel: &str,
+) -> Result<ImageReader<BufReader<std::fs::File>>, SceneError> {
     let r = open(path, rel)?;
     match r.format() {
-        None => Err(SceneError::malformed(rel, "header", "image does not decode: not a recognised image format (JPEG or PNG)")),
+        None => Err(SceneError::malformed(
+            rel,
+            "header",
+            "image does not decode: not a recognised image format (JPEG or PNG)",
+        )),
         Some(image::ImageFormat::Jpeg) => {
             check_jpeg_end(path, rel)?;
             Ok(r)
@@ -74,12 +98,17 @@ fn open_checked(path: &Path, rel: &str) -> Result<ImageReader<BufReader<std::fs:
 /// Width and height from the image header only (cheap: the pixels are not decoded). JPEGs are
 /// also checked for their end marker.
 pub fn read_image_size(path: &Path, rel: &str) -> Result<(u32, u32), SceneError> {
-    open_checked(path, rel)?.into_dimensions().map_err(|e| image_error(rel, "header", e))
+    open_checked(path, rel)?
+        .into_dimensions()
+        .map_err(|e| image_error(rel, "header", e))
 }
 
 /// Decode the whole image to 8-bit RGB.
 pub fn decode_image(path: &Path, rel: &str) -> Result<RgbImage, SceneError> {
-    Ok(open_checked(path, rel)?.decode().map_err(|e| image_error(rel, "image data", e))?.to_rgb8())
+    Ok(open_checked(path, rel)?
+        .decode()
+        .map_err(|e| image_error(rel, "image data", e))?
+        .to_rgb8())
 }
 
 /// Apply the lens distortion to normalised pinhole coordinates `(x, y)` (OpenCV model;
@@ -124,10 +153,18 @@ pub fn sample_bilinear(img: &RgbImage, u: f64, v: f64) -> Option<[f64; 3]> {
     let px = (u - 0.5).clamp(0.0, w - 1.0);
     let py = (v - 0.5).clamp(0.0, h - 1.0);
     let (x0, y0) = (px.floor() as u32, py.floor() as u32);
-    let (x1, y1) = ((x0 + 1).min(img.width() - 1), (y0 + 1).min(img.height() - 1));
+    let (x1, y1) = (
+        (x0 + 1).min(img.width() - 1),
+        (y0 + 1).min(img.height() - 1),
+    );
     let (fx, fy) = (px - x0 as f64, py - y0 as f64);
     let mut out = [0.0; 3];
-    let (a, b, c, d) = (img.get_pixel(x0, y0), img.get_pixel(x1, y0), img.get_pixel(x0, y1), img.get_pixel(x1, y1));
+    let (a, b, c, d) = (
+        img.get_pixel(x0, y0),
+        img.get_pixel(x1, y0),
+        img.get_pixel(x0, y1),
+        img.get_pixel(x1, y1),
+    );
     for (k, o) in out.iter_mut().enumerate() {
         let top = a[k] as f64 * (1.0 - fx) + b[k] as f64 * fx;
         let bot = c[k] as f64 * (1.0 - fx) + d[k] as f64 * fx;
@@ -140,7 +177,10 @@ pub fn sample_bilinear(img: &RgbImage, u: f64, v: f64) -> Option<[f64; 3]> {
 /// output pixel, normalise its centre, apply the distortion forward and sample the input
 /// bilinearly there. Images without distortion are returned unchanged.
 pub fn undistort(img: &RgbImage, k: &Intrinsics) -> (RgbImage, Intrinsics) {
-    let pinhole = Intrinsics { distortion: Distortion::None, ..*k };
+    let pinhole = Intrinsics {
+        distortion: Distortion::None,
+        ..*k
+    };
     if k.distortion.is_none() {
         return (img.clone(), pinhole);
     }
@@ -207,7 +247,15 @@ mod tests {
     }
 
     fn cam(distortion: Distortion) -> Intrinsics {
-        Intrinsics { width: 160, height: 120, fx: 150.0, fy: 145.0, cx: 81.3, cy: 58.7, distortion }
+        Intrinsics {
+            width: 160,
+            height: 120,
+            fx: 150.0,
+            fy: 145.0,
+            cx: 81.3,
+            cy: 58.7,
+            distortion,
+        }
     }
 
     /// Render the pattern as a real lens with `k` would see it: each distorted pixel shows the
@@ -224,13 +272,24 @@ mod tests {
     #[test]
     fn undistort_recovers_pinhole_pattern_in_interior() {
         for d in [
-            Distortion::OpenCv { k1: -0.12, k2: 0.03, p1: 0.002, p2: -0.001 },
-            Distortion::Radial { k1: 0.08, k2: -0.02 },
+            Distortion::OpenCv {
+                k1: -0.12,
+                k2: 0.03,
+                p1: 0.002,
+                p2: -0.001,
+            },
+            Distortion::Radial {
+                k1: 0.08,
+                k2: -0.02,
+            },
         ] {
             let k = cam(d);
             let (out, k2) = undistort(&distorted_image(&k), &k);
             assert_eq!(k2.distortion, Distortion::None);
-            assert_eq!((k2.fx, k2.cx, out.width(), out.height()), (k.fx, k.cx, 160, 120));
+            assert_eq!(
+                (k2.fx, k2.cx, out.width(), out.height()),
+                (k.fx, k.cx, 160, 120)
+            );
             // Interior: a 10 px margin. Error sources: 8-bit rounding twice (≤1) plus
             // bilinear interpolation of the pattern (curvature ≤ 100·36/150² per px²).
             let mut max_err = 0.0f64;
@@ -276,7 +335,12 @@ mod tests {
 
     #[test]
     fn distortion_inverse_round_trips() {
-        let d = Distortion::OpenCv { k1: 0.2, k2: -0.05, p1: 0.003, p2: 0.001 };
+        let d = Distortion::OpenCv {
+            k1: 0.2,
+            k2: -0.05,
+            p1: 0.003,
+            p2: 0.001,
+        };
         for &(x, y) in &[(0.0, 0.0), (0.3, -0.2), (-0.5, 0.4), (0.6, 0.6)] {
             let (xd, yd) = distort_normalized(&d, x, y);
             let (xu, yu) = undistort_normalized(&d, xd, yd);
@@ -308,23 +372,40 @@ mod tests {
         let p = dir.path().join("x.jpg");
         std::fs::write(&p, b"this is not an image").unwrap();
         let e = read_image_size(&p, "images/x.jpg").unwrap_err();
-        assert!(e.is_user_error() && e.to_string().contains("images/x.jpg"), "{e}");
+        assert!(
+            e.is_user_error() && e.to_string().contains("images/x.jpg"),
+            "{e}"
+        );
         // A real PNG cut short: the header reads, the pixels do not.
         let mut png = Vec::new();
         let img = RgbImage::from_fn(64, 64, |x, y| Rgb([x as u8, y as u8, (x * y) as u8]));
-        img.write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png).unwrap();
+        img.write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png)
+            .unwrap();
         std::fs::write(&p, &png[..png.len() / 2]).unwrap();
         assert_eq!(read_image_size(&p, "images/x.jpg").unwrap(), (64, 64));
         let e = decode_image(&p, "images/x.jpg").unwrap_err();
-        assert!(e.is_user_error() && e.to_string().contains("does not decode"), "{e}");
+        assert!(
+            e.is_user_error() && e.to_string().contains("does not decode"),
+            "{e}"
+        );
         // A JPEG cut short decodes (the decoder pads it) but has no end marker.
         let mut jpg = Vec::new();
-        img.write_to(&mut std::io::Cursor::new(&mut jpg), image::ImageFormat::Jpeg).unwrap();
+        img.write_to(
+            &mut std::io::Cursor::new(&mut jpg),
+            image::ImageFormat::Jpeg,
+        )
+        .unwrap();
         std::fs::write(&p, &jpg).unwrap();
-        assert_eq!(decode_image(&p, "images/x.jpg").unwrap().dimensions(), (64, 64));
+        assert_eq!(
+            decode_image(&p, "images/x.jpg").unwrap().dimensions(),
+            (64, 64)
+        );
         std::fs::write(&p, &jpg[..jpg.len() - 2]).unwrap();
         let e = read_image_size(&p, "images/x.jpg").unwrap_err();
-        assert!(e.is_user_error() && e.to_string().contains("truncated"), "{e}");
+        assert!(
+            e.is_user_error() && e.to_string().contains("truncated"),
+            "{e}"
+        );
         let e = read_image_size(&dir.path().join("nope.png"), "images/nope.png").unwrap_err();
         assert!(matches!(e, SceneError::Missing { .. }), "{e}");
     }

@@ -106,11 +106,15 @@ enum Target {
 }
 
 fn target_of(name: &str) -> Target {
-    let idx = |prefix: &str| name.strip_prefix(prefix).and_then(|s| s.parse::<usize>().ok()).filter(|_| {
-        // Reject forms such as "f_rest_01" so indices are canonical.
-        let s = &name[prefix.len()..];
-        s == "0" || !s.starts_with('0')
-    });
+    let idx = |prefix: &str| {
+        name.strip_prefix(prefix)
+            .and_then(|s| s.parse::<usize>().ok())
+            .filter(|_| {
+                // Reject forms such as "f_rest_01" so indices are canonical.
+                let s = &name[prefix.len()..];
+                s == "0" || !s.starts_with('0')
+            })
+    };
     match name {
         "x" => Target::Pos(0),
         "y" => Target::Pos(1),
@@ -148,9 +152,14 @@ struct Header {
 }
 
 fn parse_header(bytes: &[u8], file: &str) -> Result<Header, SceneError> {
-    let hdr_err = |line: usize, msg: String| SceneError::malformed(file, format!("header line {line}"), msg);
+    let hdr_err =
+        |line: usize, msg: String| SceneError::malformed(file, format!("header line {line}"), msg);
     if !bytes.starts_with(b"ply\n") && !bytes.starts_with(b"ply\r\n") {
-        return Err(SceneError::malformed(file, "byte 0", "wrong magic: a PLY file starts with 'ply'"));
+        return Err(SceneError::malformed(
+            file,
+            "byte 0",
+            "wrong magic: a PLY file starts with 'ply'",
+        ));
     }
     let window = &bytes[..bytes.len().min(MAX_HEADER_BYTES)];
     let mut pos = 0usize;
@@ -160,7 +169,11 @@ fn parse_header(bytes: &[u8], file: &str) -> Result<Header, SceneError> {
     loop {
         let Some(nl) = window[pos..].iter().position(|&b| b == b'\n') else {
             return Err(if bytes.len() > MAX_HEADER_BYTES {
-                SceneError::malformed(file, "header", format!("no end_header within {MAX_HEADER_BYTES} bytes"))
+                SceneError::malformed(
+                    file,
+                    "header",
+                    format!("no end_header within {MAX_HEADER_BYTES} bytes"),
+                )
             } else {
                 SceneError::malformed(file, "header", "truncated: file ends before end_header")
             });
@@ -185,7 +198,10 @@ fn parse_header(bytes: &[u8], file: &str) -> Result<Header, SceneError> {
                     other => return Err(hdr_err(line_no, format!("unknown PLY format '{other}'"))),
                 };
                 if toks[2] != "1.0" {
-                    return Err(hdr_err(line_no, format!("unsupported PLY version '{}'", toks[2])));
+                    return Err(hdr_err(
+                        line_no,
+                        format!("unsupported PLY version '{}'", toks[2]),
+                    ));
                 }
                 format = Some(f);
             }
@@ -194,37 +210,79 @@ fn parse_header(bytes: &[u8], file: &str) -> Result<Header, SceneError> {
                 if toks.len() != 3 {
                     return Err(hdr_err(line_no, format!("malformed element line '{line}'")));
                 }
-                let count: u64 = toks[2]
-                    .parse()
-                    .map_err(|_| hdr_err(line_no, format!("element {}: count '{}' is not a number", toks[1], toks[2])))?;
-                elements.push(Element { name: toks[1].to_string(), count, props: Vec::new() });
+                let count: u64 = toks[2].parse().map_err(|_| {
+                    hdr_err(
+                        line_no,
+                        format!("element {}: count '{}' is not a number", toks[1], toks[2]),
+                    )
+                })?;
+                elements.push(Element {
+                    name: toks[1].to_string(),
+                    count,
+                    props: Vec::new(),
+                });
             }
             Some("property") => {
                 let Some(el) = elements.last_mut() else {
                     return Err(hdr_err(line_no, "property before any element".into()));
                 };
-                let ty = |s: &str| Ty::parse(s).ok_or_else(|| hdr_err(line_no, format!("unknown property type '{s}'")));
+                let ty = |s: &str| {
+                    Ty::parse(s)
+                        .ok_or_else(|| hdr_err(line_no, format!("unknown property type '{s}'")))
+                };
                 let (kind, name) = match toks.as_slice() {
                     ["property", "list", ct, it, name] => (PropKind::List(ty(ct)?, ty(it)?), *name),
                     ["property", t, name] => (PropKind::Scalar(ty(t)?), *name),
-                    _ => return Err(hdr_err(line_no, format!("malformed property line '{line}'"))),
+                    _ => {
+                        return Err(hdr_err(
+                            line_no,
+                            format!("malformed property line '{line}'"),
+                        ));
+                    }
                 };
                 if el.props.iter().any(|p| p.name == name) {
-                    return Err(hdr_err(line_no, format!("property '{name}' of element {} declared twice", el.name)));
+                    return Err(hdr_err(
+                        line_no,
+                        format!("property '{name}' of element {} declared twice", el.name),
+                    ));
                 }
-                el.props.push(Prop { name: name.to_string(), kind, line: line_no });
+                el.props.push(Prop {
+                    name: name.to_string(),
+                    kind,
+                    line: line_no,
+                });
             }
             Some("end_header") => break,
-            Some(other) => return Err(hdr_err(line_no, format!("unknown header keyword '{other}'"))),
+            Some(other) => {
+                return Err(hdr_err(
+                    line_no,
+                    format!("unknown header keyword '{other}'"),
+                ));
+            }
         }
     }
-    let format = format.ok_or_else(|| SceneError::malformed(file, "header", "missing 'format' line"))?;
-    Ok(Header { format, elements, body: pos, body_line: line_no + 1 })
+    let format =
+        format.ok_or_else(|| SceneError::malformed(file, "header", "missing 'format' line"))?;
+    Ok(Header {
+        format,
+        elements,
+        body: pos,
+        body_line: line_no + 1,
+    })
+}
+
+/// What [`plan_vertex`] found in the vertex element's header.
+struct VertexPlan {
+    /// Target and stored type of every property, in header order.
+    plan: Vec<(Target, Ty)>,
+    rest_n: usize,
+    feat_n: usize,
+    cluster: bool,
 }
 
 /// Validate the vertex property set; returns (target, type) per property, SH rest count and
 /// feature dimension.
-fn plan_vertex(el: &Element, file: &str) -> Result<(Vec<(Target, Ty)>, usize, usize, bool, bool), SceneError> {
+fn plan_vertex(el: &Element, file: &str) -> Result<VertexPlan, SceneError> {
     let mut plan = Vec::with_capacity(el.props.len());
     let mut rest = Vec::new();
     let mut feat = Vec::new();
@@ -235,18 +293,36 @@ fn plan_vertex(el: &Element, file: &str) -> Result<(Vec<(Target, Ty)>, usize, us
         let ty = match (&p.kind, t) {
             (PropKind::Scalar(ty), _) => *ty,
             (PropKind::List(..), Target::Skip) => {
-                return Err(SceneError::malformed(file, loc, "list properties in the vertex element are not supported"));
+                return Err(SceneError::malformed(
+                    file,
+                    loc,
+                    "list properties in the vertex element are not supported",
+                ));
             }
-            (PropKind::List(..), _) => return Err(SceneError::malformed(file, loc, "must be a scalar, not a list")),
+            (PropKind::List(..), _) => {
+                return Err(SceneError::malformed(
+                    file,
+                    loc,
+                    "must be a scalar, not a list",
+                ));
+            }
         };
         match t {
             Target::Skip => {}
             Target::Cluster if ty.is_float() => {
-                return Err(SceneError::malformed(file, loc, format!("must be an integer type, found {ty:?}")));
+                return Err(SceneError::malformed(
+                    file,
+                    loc,
+                    format!("must be an integer type, found {ty:?}"),
+                ));
             }
             Target::Cluster => {}
             _ if !ty.is_float() => {
-                return Err(SceneError::malformed(file, loc, format!("must be float or double, found {ty:?}")));
+                return Err(SceneError::malformed(
+                    file,
+                    loc,
+                    format!("must be float or double, found {ty:?}"),
+                ));
             }
             Target::Rest(i) => rest.push(i),
             Target::Feat(i) => feat.push(i),
@@ -263,8 +339,8 @@ fn plan_vertex(el: &Element, file: &str) -> Result<(Vec<(Target, Ty)>, usize, us
         .chain((0..3).map(Target::Scale))
         .chain((0..4).map(Target::Rot));
     const NAMES: [&str; 14] = [
-        "x", "y", "z", "f_dc_0", "f_dc_1", "f_dc_2", "opacity", "scale_0", "scale_1", "scale_2", "rot_0", "rot_1",
-        "rot_2", "rot_3",
+        "x", "y", "z", "f_dc_0", "f_dc_1", "f_dc_2", "opacity", "scale_0", "scale_1", "scale_2",
+        "rot_0", "rot_1", "rot_2", "rot_3",
     ];
     for (t, name) in required.zip(NAMES) {
         if !have.contains(&t) {
@@ -272,25 +348,47 @@ fn plan_vertex(el: &Element, file: &str) -> Result<(Vec<(Target, Ty)>, usize, us
         }
     }
     if !missing.is_empty() {
-        return Err(SceneError::malformed(file, "header, element vertex", format!("missing required properties: {}", missing.join(", "))));
+        return Err(SceneError::malformed(
+            file,
+            "header, element vertex",
+            format!("missing required properties: {}", missing.join(", ")),
+        ));
     }
-    let normals = (0..3).filter(|&k| have.contains(&Target::Normal(k))).count();
+    let normals = (0..3)
+        .filter(|&k| have.contains(&Target::Normal(k)))
+        .count();
     if normals != 0 && normals != 3 {
-        return Err(SceneError::malformed(file, "header, element vertex", "normals must be all of nx ny nz or none"));
+        return Err(SceneError::malformed(
+            file,
+            "header, element vertex",
+            "normals must be all of nx ny nz or none",
+        ));
     }
     rest.sort_unstable();
     if rest.iter().enumerate().any(|(i, &r)| i != r) || ![0, 9, 24, 45].contains(&rest.len()) {
         return Err(SceneError::malformed(
             file,
             "header, element vertex",
-            format!("f_rest_* must be f_rest_0..f_rest_N-1 with N in 0, 9, 24, 45; found {} properties", rest.len()),
+            format!(
+                "f_rest_* must be f_rest_0..f_rest_N-1 with N in 0, 9, 24, 45; found {} properties",
+                rest.len()
+            ),
         ));
     }
     feat.sort_unstable();
     if feat.iter().enumerate().any(|(i, &r)| i != r) {
-        return Err(SceneError::malformed(file, "header, element vertex", "feat_* must be feat_0..feat_{d-1} without gaps"));
+        return Err(SceneError::malformed(
+            file,
+            "header, element vertex",
+            "feat_* must be feat_0..feat_{d-1} without gaps",
+        ));
     }
-    Ok((plan, rest.len(), feat.len(), normals == 3, have.contains(&Target::Cluster)))
+    Ok(VertexPlan {
+        plan,
+        rest_n: rest.len(),
+        feat_n: feat.len(),
+        cluster: have.contains(&Target::Cluster),
+    })
 }
 
 /// A scalar value decoded from the body, kept exact for f32.
@@ -316,7 +414,11 @@ fn decode(b: &[u8], ty: Ty, big: bool) -> Val {
         ($t:ty, $n:expr) => {{
             let mut a = [0u8; $n];
             a.copy_from_slice(&b[..$n]);
-            if big { <$t>::from_be_bytes(a) } else { <$t>::from_le_bytes(a) }
+            if big {
+                <$t>::from_be_bytes(a)
+            } else {
+                <$t>::from_le_bytes(a)
+            }
         }};
     }
     match ty {
@@ -345,26 +447,44 @@ fn parse_ascii(tok: &str, ty: Ty) -> Option<Val> {
 }
 
 /// Byte length of one binary record of `el` starting at `at`, walking list properties.
-fn binary_record_len(bytes: &[u8], at: usize, el: &Element, big: bool, file: &str) -> Result<usize, SceneError> {
+fn binary_record_len(
+    bytes: &[u8],
+    at: usize,
+    el: &Element,
+    big: bool,
+    file: &str,
+) -> Result<usize, SceneError> {
     let mut p = at;
     for prop in &el.props {
         match prop.kind {
             PropKind::Scalar(t) => p += t.size(),
             PropKind::List(ct, it) => {
                 if p + ct.size() > bytes.len() {
-                    return Err(SceneError::malformed(file, format!("byte {p} (element {}, property {})", el.name, prop.name), "truncated body"));
+                    return Err(SceneError::malformed(
+                        file,
+                        format!("byte {p} (element {}, property {})", el.name, prop.name),
+                        "truncated body",
+                    ));
                 }
                 let n = match decode(&bytes[p..], ct, big) {
                     Val::Int(n) if n >= 0 => n as usize,
                     v => {
-                        return Err(SceneError::malformed(file, format!("byte {p} (element {}, property {})", el.name, prop.name), format!("invalid list length {v:?}")));
+                        return Err(SceneError::malformed(
+                            file,
+                            format!("byte {p} (element {}, property {})", el.name, prop.name),
+                            format!("invalid list length {v:?}"),
+                        ));
                     }
                 };
                 p += ct.size() + n.saturating_mul(it.size());
             }
         }
         if p > bytes.len() {
-            return Err(SceneError::malformed(file, format!("byte {at} (element {})", el.name), "truncated body: record runs past the end of the file"));
+            return Err(SceneError::malformed(
+                file,
+                format!("byte {at} (element {})", el.name),
+                "truncated body: record runs past the end of the file",
+            ));
         }
     }
     Ok(p - at)
@@ -400,7 +520,13 @@ impl Sink {
     }
 
     /// Append one vertex from its decoded values (in header order).
-    fn push(&mut self, plan: &[(Target, Ty)], vals: &[Val], cluster: bool, fail: &dyn Fn(String) -> SceneError) -> Result<(), SceneError> {
+    fn push(
+        &mut self,
+        plan: &[(Target, Ty)],
+        vals: &[Val],
+        cluster: bool,
+        fail: &dyn Fn(String) -> SceneError,
+    ) -> Result<(), SceneError> {
         let c = &mut self.cloud;
         let mut pos = [0f32; 3];
         let mut nrm = [0f32; 3];
@@ -425,7 +551,11 @@ impl Sink {
                 Target::Feat(i) => c.features[feat0 + i] = v.as_f32(),
                 Target::Cluster => match v {
                     Val::Int(i) if (0..=u32::MAX as i64).contains(&i) => cid = i as u32,
-                    v => return Err(fail(format!("cluster_id {v:?} is not a valid unsigned 32-bit id"))),
+                    v => {
+                        return Err(fail(format!(
+                            "cluster_id {v:?} is not a valid unsigned 32-bit id"
+                        )));
+                    }
                 },
                 Target::Skip => {}
             }
@@ -453,13 +583,24 @@ pub fn read_ply(bytes: &[u8], file_name: &str) -> Result<GaussianCloud, SceneErr
         .position(|e| e.name == "vertex")
         .ok_or_else(|| SceneError::malformed(file, "header", "no 'element vertex'"))?;
     let vertex = &h.elements[vi];
-    let (plan, rest_n, feat_n, _normals, cluster) = plan_vertex(vertex, file)?;
+    let VertexPlan {
+        plan,
+        rest_n,
+        feat_n,
+        cluster,
+    } = plan_vertex(vertex, file)?;
     let tys: Vec<Ty> = plan.iter().map(|p| p.1).collect();
     match h.format {
         Format::Little | Format::Big => {
             let big = h.format == Format::Big;
             let mut at = h.body;
             for el in &h.elements[..vi] {
+                // A record without properties takes no bytes; looping over its (unchecked)
+                // count would only burn time. Every other record takes at least one byte, so
+                // the loop ends at the end of the data.
+                if el.props.is_empty() {
+                    continue;
+                }
                 for _ in 0..el.count {
                     at += binary_record_len(bytes, at, el, big, file)?;
                 }
@@ -488,26 +629,44 @@ pub fn read_ply(bytes: &[u8], file_name: &str) -> Result<GaussianCloud, SceneErr
                     vals.push(decode(&bytes[off..], t, big));
                     off += t.size();
                 }
-                sink.push(&plan, &vals, cluster, &|m| SceneError::malformed(file, format!("byte {base} (vertex {i})"), m))?;
+                sink.push(&plan, &vals, cluster, &|m| {
+                    SceneError::malformed(file, format!("byte {base} (vertex {i})"), m)
+                })?;
             }
             at += n * row;
             if vi + 1 == h.elements.len() && at != bytes.len() {
                 return Err(SceneError::malformed(
                     file,
                     format!("byte {at}"),
-                    format!("{} trailing bytes after {} vertices (vertex count does not match the data)", bytes.len() - at, n),
+                    format!(
+                        "{} trailing bytes after {} vertices (vertex count does not match the data)",
+                        bytes.len() - at,
+                        n
+                    ),
                 ));
             }
             Ok(sink.cloud)
         }
         Format::Ascii => {
-            let body = std::str::from_utf8(&bytes[h.body..])
-                .map_err(|e| SceneError::malformed(file, format!("byte {}", h.body + e.valid_up_to()), "ascii body is not text"))?;
-            let mut lines = body.lines().enumerate().filter(|(_, l)| !l.trim().is_empty());
+            let body = std::str::from_utf8(&bytes[h.body..]).map_err(|e| {
+                SceneError::malformed(
+                    file,
+                    format!("byte {}", h.body + e.valid_up_to()),
+                    "ascii body is not text",
+                )
+            })?;
+            let mut lines = body
+                .lines()
+                .enumerate()
+                .filter(|(_, l)| !l.trim().is_empty());
             for el in &h.elements[..vi] {
                 for k in 0..el.count {
                     if lines.next().is_none() {
-                        return Err(SceneError::malformed(file, format!("element {} record {k}", el.name), "truncated body"));
+                        return Err(SceneError::malformed(
+                            file,
+                            format!("element {} record {k}", el.name),
+                            "truncated body",
+                        ));
                     }
                 }
             }
@@ -520,30 +679,46 @@ pub fn read_ply(bytes: &[u8], file_name: &str) -> Result<GaussianCloud, SceneErr
                     return Err(SceneError::malformed(
                         file,
                         format!("vertex {i}"),
-                        format!("truncated body: header declares {} vertices, file has {i}", vertex.count),
+                        format!(
+                            "truncated body: header declares {} vertices, file has {i}",
+                            vertex.count
+                        ),
                     ));
                 };
                 let line = h.body_line + ln;
                 let toks: Vec<&str> = l.split_whitespace().collect();
                 if toks.len() != tys.len() {
-                    return Err(SceneError::malformed(file, format!("line {line} (vertex {i})"), format!("expected {} values, found {}", tys.len(), toks.len())));
+                    return Err(SceneError::malformed(
+                        file,
+                        format!("line {line} (vertex {i})"),
+                        format!("expected {} values, found {}", tys.len(), toks.len()),
+                    ));
                 }
                 vals.clear();
                 for ((tok, &t), p) in toks.iter().zip(&tys).zip(&vertex.props) {
                     vals.push(parse_ascii(tok, t).ok_or_else(|| {
-                        SceneError::malformed(file, format!("line {line} (vertex {i}), property '{}'", p.name), format!("cannot parse '{tok}' as {t:?}"))
+                        SceneError::malformed(
+                            file,
+                            format!("line {line} (vertex {i}), property '{}'", p.name),
+                            format!("cannot parse '{tok}' as {t:?}"),
+                        )
                     })?);
                 }
-                sink.push(&plan, &vals, cluster, &|m| SceneError::malformed(file, format!("line {line} (vertex {i})"), m))?;
+                sink.push(&plan, &vals, cluster, &|m| {
+                    SceneError::malformed(file, format!("line {line} (vertex {i})"), m)
+                })?;
             }
-            if vi + 1 == h.elements.len() {
-                if let Some((ln, _)) = lines.next() {
-                    return Err(SceneError::malformed(
-                        file,
-                        format!("line {}", h.body_line + ln),
-                        format!("more data after {} vertices (vertex count does not match the data)", vertex.count),
-                    ));
-                }
+            if vi + 1 == h.elements.len()
+                && let Some((ln, _)) = lines.next()
+            {
+                return Err(SceneError::malformed(
+                    file,
+                    format!("line {}", h.body_line + ln),
+                    format!(
+                        "more data after {} vertices (vertex count does not match the data)",
+                        vertex.count
+                    ),
+                ));
             }
             Ok(sink.cloud)
         }
@@ -555,21 +730,35 @@ pub fn read_ply(bytes: &[u8], file_name: &str) -> Result<GaussianCloud, SceneErr
 pub fn check_cloud(c: &GaussianCloud) -> Result<(), SceneError> {
     let n = c.len();
     let bad = |field: &str, got: usize, want: usize| {
-        Err(SceneError::Invalid { file: "<gaussian cloud>".into(), message: format!("{field} has {got} entries, expected {want}") })
+        Err(SceneError::Invalid {
+            file: "<gaussian cloud>".into(),
+            message: format!("{field} has {got} entries, expected {want}"),
+        })
     };
     if c.sh_degree > 3 {
-        return Err(SceneError::Invalid { file: "<gaussian cloud>".into(), message: format!("sh_degree {} > 3", c.sh_degree) });
+        return Err(SceneError::Invalid {
+            file: "<gaussian cloud>".into(),
+            message: format!("sh_degree {} > 3", c.sh_degree),
+        });
     }
     let rest = rest_count(c.sh_degree);
     for (field, got, want) in [
-        ("normals", c.normals.len(), if c.normals.is_empty() { 0 } else { n }),
+        (
+            "normals",
+            c.normals.len(),
+            if c.normals.is_empty() { 0 } else { n },
+        ),
         ("sh_dc", c.sh_dc.len(), n),
         ("sh_rest", c.sh_rest.len(), n * rest),
         ("opacity_logits", c.opacity_logits.len(), n),
         ("log_scales", c.log_scales.len(), n),
         ("rotations", c.rotations.len(), n),
         ("features", c.features.len(), n * c.feature_dim),
-        ("cluster_ids", c.cluster_ids.len(), if c.cluster_ids.is_empty() { 0 } else { n }),
+        (
+            "cluster_ids",
+            c.cluster_ids.len(),
+            if c.cluster_ids.is_empty() { 0 } else { n },
+        ),
     ] {
         if got != want {
             return bad(field, got, want);
@@ -597,9 +786,18 @@ pub fn try_write_ply(c: &GaussianCloud) -> Result<Vec<u8>, SceneError> {
     let rest = rest_count(c.sh_degree);
     let mut h = String::from("ply\nformat binary_little_endian 1.0\n");
     let _ = writeln!(h, "element vertex {n}");
-    let mut names: Vec<String> = ["x", "y", "z", "nx", "ny", "nz", "f_dc_0", "f_dc_1", "f_dc_2"].map(String::from).to_vec();
+    let mut names: Vec<String> = [
+        "x", "y", "z", "nx", "ny", "nz", "f_dc_0", "f_dc_1", "f_dc_2",
+    ]
+    .map(String::from)
+    .to_vec();
     names.extend((0..rest).map(|i| format!("f_rest_{i}")));
-    names.extend(["opacity", "scale_0", "scale_1", "scale_2", "rot_0", "rot_1", "rot_2", "rot_3"].map(String::from));
+    names.extend(
+        [
+            "opacity", "scale_0", "scale_1", "scale_2", "rot_0", "rot_1", "rot_2", "rot_3",
+        ]
+        .map(String::from),
+    );
     names.extend((0..c.feature_dim).map(|i| format!("feat_{i}")));
     for name in &names {
         let _ = writeln!(h, "property float {name}");
@@ -616,13 +814,21 @@ pub fn try_write_ply(c: &GaussianCloud) -> Result<Vec<u8>, SceneError> {
     for i in 0..n {
         let mut put = |v: f32| out.extend_from_slice(&v.to_le_bytes());
         c.positions[i].iter().for_each(|&v| put(v));
-        c.normals.get(i).unwrap_or(&zero).iter().for_each(|&v| put(v));
+        c.normals
+            .get(i)
+            .unwrap_or(&zero)
+            .iter()
+            .for_each(|&v| put(v));
         c.sh_dc[i].iter().for_each(|&v| put(v));
-        c.sh_rest[i * rest..(i + 1) * rest].iter().for_each(|&v| put(v));
+        c.sh_rest[i * rest..(i + 1) * rest]
+            .iter()
+            .for_each(|&v| put(v));
         put(c.opacity_logits[i]);
         c.log_scales[i].iter().for_each(|&v| put(v));
         c.rotations[i].iter().for_each(|&v| put(v));
-        c.features[i * c.feature_dim..(i + 1) * c.feature_dim].iter().for_each(|&v| put(v));
+        c.features[i * c.feature_dim..(i + 1) * c.feature_dim]
+            .iter()
+            .for_each(|&v| put(v));
         if with_cluster {
             out.extend_from_slice(&c.cluster_ids[i].to_le_bytes());
         }
@@ -635,9 +841,21 @@ mod tests {
     use super::*;
     use rand::{Rng, SeedableRng};
 
-    pub(crate) fn random_cloud(n: usize, degree: u32, feat: usize, clusters: bool, seed: u64) -> GaussianCloud {
+    pub(crate) fn random_cloud(
+        n: usize,
+        degree: u32,
+        feat: usize,
+        clusters: bool,
+        seed: u64,
+    ) -> GaussianCloud {
         let mut r = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
-        let mut v3 = || [r.random::<f32>() * 4.0 - 2.0, r.random::<f32>(), -r.random::<f32>()];
+        let mut v3 = || {
+            [
+                r.random::<f32>() * 4.0 - 2.0,
+                r.random::<f32>(),
+                -r.random::<f32>(),
+            ]
+        };
         let positions: Vec<[f32; 3]> = (0..n).map(|_| v3()).collect();
         let normals: Vec<[f32; 3]> = (0..n).map(|_| v3()).collect();
         let sh_dc: Vec<[f32; 3]> = (0..n).map(|_| v3()).collect();
@@ -647,23 +865,42 @@ mod tests {
             positions,
             normals,
             sh_dc,
-            sh_rest: (0..n * rest_count(degree)).map(|_| r.random::<f32>() - 0.5).collect(),
+            sh_rest: (0..n * rest_count(degree))
+                .map(|_| r.random::<f32>() - 0.5)
+                .collect(),
             sh_degree: degree,
             opacity_logits: (0..n).map(|_| r.random::<f32>() * 10.0 - 5.0).collect(),
             log_scales,
-            rotations: (0..n).map(|_| [r.random(), r.random(), r.random(), r.random()]).collect(),
+            rotations: (0..n)
+                .map(|_| [r.random(), r.random(), r.random(), r.random()])
+                .collect(),
             feature_dim: feat,
             features: (0..n * feat).map(|_| r.random()).collect(),
-            cluster_ids: if clusters { (0..n).map(|_| r.random_range(0..1000)).collect() } else { vec![] },
+            cluster_ids: if clusters {
+                (0..n).map(|_| r.random_range(0..1000)).collect()
+            } else {
+                vec![]
+            },
         }
     }
 
     fn bits(c: &GaussianCloud) -> Vec<u32> {
         let mut v = Vec::new();
         for i in 0..c.len() {
-            v.extend(c.positions[i].iter().chain(&c.normals[i]).chain(&c.sh_dc[i]).map(|f| f.to_bits()));
+            v.extend(
+                c.positions[i]
+                    .iter()
+                    .chain(&c.normals[i])
+                    .chain(&c.sh_dc[i])
+                    .map(|f| f.to_bits()),
+            );
             v.push(c.opacity_logits[i].to_bits());
-            v.extend(c.log_scales[i].iter().chain(&c.rotations[i]).map(|f| f.to_bits()));
+            v.extend(
+                c.log_scales[i]
+                    .iter()
+                    .chain(&c.rotations[i])
+                    .map(|f| f.to_bits()),
+            );
         }
         v.extend(c.sh_rest.iter().chain(&c.features).map(|f| f.to_bits()));
         v.extend(&c.cluster_ids);
@@ -679,7 +916,10 @@ mod tests {
             let bytes = write_ply(&c);
             let back = read_ply(&bytes, "t.ply").unwrap();
             assert_eq!(bits(&back), bits(&c));
-            assert_eq!((back.sh_degree, back.feature_dim, back.len()), (deg, feat, 37));
+            assert_eq!(
+                (back.sh_degree, back.feature_dim, back.len()),
+                (deg, feat, 37)
+            );
             assert_eq!(write_ply(&back), bytes);
         }
     }
@@ -688,19 +928,56 @@ mod tests {
     fn writer_header_follows_inria_order() {
         let c = random_cloud(2, 3, 2, true, 9);
         let bytes = write_ply(&c);
-        let text = String::from_utf8_lossy(&bytes[..bytes.windows(10).position(|w| w == b"end_header").unwrap()]).to_string();
-        let names: Vec<&str> = text.lines().filter_map(|l| l.strip_prefix("property ")).collect();
-        assert_eq!(names[..9], ["float x", "float y", "float z", "float nx", "float ny", "float nz", "float f_dc_0", "float f_dc_1", "float f_dc_2"]);
+        let text = String::from_utf8_lossy(
+            &bytes[..bytes.windows(10).position(|w| w == b"end_header").unwrap()],
+        )
+        .to_string();
+        let names: Vec<&str> = text
+            .lines()
+            .filter_map(|l| l.strip_prefix("property "))
+            .collect();
+        assert_eq!(
+            names[..9],
+            [
+                "float x",
+                "float y",
+                "float z",
+                "float nx",
+                "float ny",
+                "float nz",
+                "float f_dc_0",
+                "float f_dc_1",
+                "float f_dc_2"
+            ]
+        );
         assert_eq!(names[9], "float f_rest_0");
         assert_eq!(names[53], "float f_rest_44");
-        assert_eq!(names[54..62], ["float opacity", "float scale_0", "float scale_1", "float scale_2", "float rot_0", "float rot_1", "float rot_2", "float rot_3"]);
-        assert_eq!(names[62..], ["float feat_0", "float feat_1", "uint cluster_id"]);
+        assert_eq!(
+            names[54..62],
+            [
+                "float opacity",
+                "float scale_0",
+                "float scale_1",
+                "float scale_2",
+                "float rot_0",
+                "float rot_1",
+                "float rot_2",
+                "float rot_3"
+            ]
+        );
+        assert_eq!(
+            names[62..],
+            ["float feat_0", "float feat_1", "uint cluster_id"]
+        );
         assert!(text.starts_with("ply\nformat binary_little_endian 1.0\nelement vertex 2\n"));
     }
 
     /// Build a PLY with the given header property lines and per-vertex rows of f32 values.
     fn custom(format: &str, props: &[&str], rows: &[Vec<f64>]) -> Vec<u8> {
-        let mut h = format!("ply\nformat {format} 1.0\ncomment made by a test\nelement vertex {}\n", rows.len());
+        let mut h = format!(
+            "ply\nformat {format} 1.0\ncomment made by a test\nelement vertex {}\n",
+            rows.len()
+        );
         for p in props {
             h.push_str(&format!("property {p}\n"));
         }
@@ -716,11 +993,35 @@ mod tests {
                 let ty = p.split_whitespace().next().unwrap();
                 let big = format == "binary_big_endian";
                 let b: Vec<u8> = match ty {
-                    "float" => if big { (*v as f32).to_be_bytes().to_vec() } else { (*v as f32).to_le_bytes().to_vec() },
-                    "double" => if big { v.to_be_bytes().to_vec() } else { v.to_le_bytes().to_vec() },
+                    "float" => {
+                        if big {
+                            (*v as f32).to_be_bytes().to_vec()
+                        } else {
+                            (*v as f32).to_le_bytes().to_vec()
+                        }
+                    }
+                    "double" => {
+                        if big {
+                            v.to_be_bytes().to_vec()
+                        } else {
+                            v.to_le_bytes().to_vec()
+                        }
+                    }
                     "uchar" => vec![*v as u8],
-                    "short" => if big { (*v as i16).to_be_bytes().to_vec() } else { (*v as i16).to_le_bytes().to_vec() },
-                    "int" => if big { (*v as i32).to_be_bytes().to_vec() } else { (*v as i32).to_le_bytes().to_vec() },
+                    "short" => {
+                        if big {
+                            (*v as i16).to_be_bytes().to_vec()
+                        } else {
+                            (*v as i16).to_le_bytes().to_vec()
+                        }
+                    }
+                    "int" => {
+                        if big {
+                            (*v as i32).to_be_bytes().to_vec()
+                        } else {
+                            (*v as i32).to_le_bytes().to_vec()
+                        }
+                    }
                     _ => panic!("{ty}"),
                 };
                 out.extend(b);
@@ -730,8 +1031,20 @@ mod tests {
     }
 
     const REQUIRED_SHUFFLED: [&str; 14] = [
-        "float rot_3", "float opacity", "float z", "float y", "float x", "float f_dc_2", "float f_dc_1", "float f_dc_0",
-        "float scale_1", "float scale_0", "float scale_2", "float rot_0", "float rot_2", "float rot_1",
+        "float rot_3",
+        "float opacity",
+        "float z",
+        "float y",
+        "float x",
+        "float f_dc_2",
+        "float f_dc_1",
+        "float f_dc_0",
+        "float scale_1",
+        "float scale_0",
+        "float scale_2",
+        "float rot_0",
+        "float rot_2",
+        "float rot_1",
     ];
 
     #[test]
@@ -741,7 +1054,10 @@ mod tests {
         props.insert(7, "double extra");
         props.push("short junk");
         props.push("int cluster_id");
-        let row: Vec<f64> = (0..props.len()).map(|i| i as f64 + 0.5).map(|v| if v > 200.0 { 1.0 } else { v }).collect();
+        let row: Vec<f64> = (0..props.len())
+            .map(|i| i as f64 + 0.5)
+            .map(|v| if v > 200.0 { 1.0 } else { v })
+            .collect();
         let mut row = row;
         row[3] = 7.0; // uchar
         row[16] = -3.0; // short
@@ -750,9 +1066,17 @@ mod tests {
             let bytes = custom(fmt, &props, &[row.clone(), row.clone()]);
             let c = read_ply(&bytes, "x.ply").unwrap_or_else(|e| panic!("{fmt}: {e}"));
             assert_eq!(c.len(), 2);
-            let at = |name: &str| row[props.iter().position(|p| p.ends_with(&format!(" {name}"))).unwrap()] as f32;
+            let at = |name: &str| {
+                row[props
+                    .iter()
+                    .position(|p| p.ends_with(&format!(" {name}")))
+                    .unwrap()] as f32
+            };
             assert_eq!(c.positions[1], [at("x"), at("y"), at("z")], "{fmt}");
-            assert_eq!(c.rotations[0], [at("rot_0"), at("rot_1"), at("rot_2"), at("rot_3")]);
+            assert_eq!(
+                c.rotations[0],
+                [at("rot_0"), at("rot_1"), at("rot_2"), at("rot_3")]
+            );
             assert_eq!(c.opacity_logits[0], at("opacity"));
             assert_eq!(c.normals[0], [0.0; 3]);
             assert_eq!(c.cluster_ids, vec![42, 42]);
@@ -769,7 +1093,11 @@ mod tests {
         let p = bytes.windows(hdr.len()).position(|w| w == hdr).unwrap();
         let extra = b"element face 2\nproperty list uchar int vertex_indices\n";
         bytes.splice(p..p, extra.iter().copied());
-        let body = bytes.windows(11).position(|w| w == b"end_header\n").unwrap() + 11;
+        let body = bytes
+            .windows(11)
+            .position(|w| w == b"end_header\n")
+            .unwrap()
+            + 11;
         let mut faces = vec![3u8];
         faces.extend([0i32, 1, 2].iter().flat_map(|v| v.to_le_bytes()));
         faces.push(1);
@@ -780,11 +1108,34 @@ mod tests {
     }
 
     fn replace_once(hay: &[u8], from: &[u8], to: &[u8]) -> Vec<u8> {
-        let p = hay.windows(from.len()).position(|w| w == from).expect("pattern present");
+        let p = hay
+            .windows(from.len())
+            .position(|w| w == from)
+            .expect("pattern present");
         let mut out = hay[..p].to_vec();
         out.extend_from_slice(to);
         out.extend_from_slice(&hay[p + from.len()..]);
         out
+    }
+
+    #[test]
+    fn reader_handles_huge_counts_of_leading_elements_quickly() {
+        let c = random_cloud(2, 0, 0, false, 8);
+        let good = write_ply(&c);
+        // An empty element with an absurd count, and a one-byte element that runs out of data.
+        let empty = replace_once(
+            &good,
+            b"element vertex",
+            b"element nothing 18446744073709551615\nelement vertex",
+        );
+        assert_eq!(read_ply(&empty, "e.ply").unwrap().positions, c.positions);
+        let bytes = replace_once(
+            &good,
+            b"element vertex",
+            b"element junk 18446744073709551615\nproperty uchar j\nelement vertex",
+        );
+        let e = read_ply(&bytes, "e.ply").unwrap_err().to_string();
+        assert!(e.contains("element junk") && e.contains("truncated"), "{e}");
     }
 
     #[test]
@@ -793,64 +1144,115 @@ mod tests {
         let cases: Vec<(Vec<u8>, &str)> = vec![
             (b"plx\n".to_vec(), "wrong magic"),
             (good[..good.len() - 3].to_vec(), "truncated body"),
-            ({
-                let mut g = good.clone();
-                g.extend([0u8; 8]);
-                g
-            }, "trailing bytes"),
-            (String::from_utf8_lossy(&good[..60]).into_owned().into_bytes(), "end_header"),
-            (custom("binary_little_endian", &REQUIRED_SHUFFLED[1..], &[]), "missing required properties: rot_3"),
-            ({
-                let mut p = REQUIRED_SHUFFLED.to_vec();
-                p[2] = "uchar z";
-                custom("binary_little_endian", &p, &[])
-            }, "property 'z'"),
-            ({
-                let mut p = REQUIRED_SHUFFLED.to_vec();
-                p.push("float f_rest_0");
-                p.push("float f_rest_1");
-                custom("binary_little_endian", &p, &[])
-            }, "f_rest_*"),
-            ({
-                let mut p = REQUIRED_SHUFFLED.to_vec();
-                p.push("float cluster_id");
-                custom("binary_little_endian", &p, &[])
-            }, "property 'cluster_id'"),
-            ({
-                let mut p = REQUIRED_SHUFFLED.to_vec();
-                p.push("float nx");
-                custom("binary_little_endian", &p, &[])
-            }, "normals"),
-            (custom("binary_middle_endian", &REQUIRED_SHUFFLED, &[]), "unknown PLY format"),
-            ({
-                let mut p = REQUIRED_SHUFFLED.to_vec();
-                p.push("float x");
-                custom("binary_little_endian", &p, &[])
-            }, "declared twice"),
-            ({
-                let mut p = REQUIRED_SHUFFLED.to_vec();
-                p.push("quad q");
-                custom("binary_little_endian", &p, &[])
-            }, "unknown property type 'quad'"),
-            ({
-                let mut g = custom("ascii", &REQUIRED_SHUFFLED, &[vec![1.0; 14], vec![1.0; 14]]);
-                let n = g.len();
-                g.truncate(n - 2);
-                g.extend(b"abc\n");
-                g
-            }, "cannot parse 'abc'"),
-            ({
-                let g = custom("ascii", &REQUIRED_SHUFFLED, &[vec![1.0; 14], vec![1.0; 14]]);
-                String::from_utf8(g).unwrap().replace("vertex 2", "vertex 3").into_bytes()
-            }, "declares 3 vertices"),
-            (replace_once(&good, b"vertex 4\n", b"vertex 99999999999\n"), "vertex count"),
-            (replace_once(&good, b"vertex 4\n", b"vertex 3\n"), "trailing bytes"),
+            (
+                {
+                    let mut g = good.clone();
+                    g.extend([0u8; 8]);
+                    g
+                },
+                "trailing bytes",
+            ),
+            (
+                String::from_utf8_lossy(&good[..60])
+                    .into_owned()
+                    .into_bytes(),
+                "end_header",
+            ),
+            (
+                custom("binary_little_endian", &REQUIRED_SHUFFLED[1..], &[]),
+                "missing required properties: rot_3",
+            ),
+            (
+                {
+                    let mut p = REQUIRED_SHUFFLED.to_vec();
+                    p[2] = "uchar z";
+                    custom("binary_little_endian", &p, &[])
+                },
+                "property 'z'",
+            ),
+            (
+                {
+                    let mut p = REQUIRED_SHUFFLED.to_vec();
+                    p.push("float f_rest_0");
+                    p.push("float f_rest_1");
+                    custom("binary_little_endian", &p, &[])
+                },
+                "f_rest_*",
+            ),
+            (
+                {
+                    let mut p = REQUIRED_SHUFFLED.to_vec();
+                    p.push("float cluster_id");
+                    custom("binary_little_endian", &p, &[])
+                },
+                "property 'cluster_id'",
+            ),
+            (
+                {
+                    let mut p = REQUIRED_SHUFFLED.to_vec();
+                    p.push("float nx");
+                    custom("binary_little_endian", &p, &[])
+                },
+                "normals",
+            ),
+            (
+                custom("binary_middle_endian", &REQUIRED_SHUFFLED, &[]),
+                "unknown PLY format",
+            ),
+            (
+                {
+                    let mut p = REQUIRED_SHUFFLED.to_vec();
+                    p.push("float x");
+                    custom("binary_little_endian", &p, &[])
+                },
+                "declared twice",
+            ),
+            (
+                {
+                    let mut p = REQUIRED_SHUFFLED.to_vec();
+                    p.push("quad q");
+                    custom("binary_little_endian", &p, &[])
+                },
+                "unknown property type 'quad'",
+            ),
+            (
+                {
+                    let mut g =
+                        custom("ascii", &REQUIRED_SHUFFLED, &[vec![1.0; 14], vec![1.0; 14]]);
+                    let n = g.len();
+                    g.truncate(n - 2);
+                    g.extend(b"abc\n");
+                    g
+                },
+                "cannot parse 'abc'",
+            ),
+            (
+                {
+                    let g = custom("ascii", &REQUIRED_SHUFFLED, &[vec![1.0; 14], vec![1.0; 14]]);
+                    String::from_utf8(g)
+                        .unwrap()
+                        .replace("vertex 2", "vertex 3")
+                        .into_bytes()
+                },
+                "declares 3 vertices",
+            ),
+            (
+                replace_once(&good, b"vertex 4\n", b"vertex 99999999999\n"),
+                "vertex count",
+            ),
+            (
+                replace_once(&good, b"vertex 4\n", b"vertex 3\n"),
+                "trailing bytes",
+            ),
         ];
         for (bytes, want) in cases {
             let e = read_ply(&bytes, "scene.ply").unwrap_err();
             assert!(e.is_user_error());
             let s = e.to_string();
-            assert!(s.starts_with("scene.ply: ") && s.contains(want), "{s} lacks {want}");
+            assert!(
+                s.starts_with("scene.ply: ") && s.contains(want),
+                "{s} lacks {want}"
+            );
         }
     }
 
@@ -858,7 +1260,12 @@ mod tests {
     fn writer_refuses_inconsistent_cloud() {
         let mut c = random_cloud(3, 1, 2, false, 1);
         c.features.pop();
-        assert!(try_write_ply(&c).unwrap_err().to_string().contains("features"));
+        assert!(
+            try_write_ply(&c)
+                .unwrap_err()
+                .to_string()
+                .contains("features")
+        );
         let mut c = random_cloud(3, 1, 0, false, 1);
         c.normals.clear();
         let back = read_ply(&write_ply(&c), "x").unwrap();

@@ -67,7 +67,12 @@ impl Default for FrameCamera {
 
 impl FrameCamera {
     /// Complete the intrinsics for an image of `image_size`. `file`/`index` locate errors.
-    pub fn resolve(&self, image_size: (u32, u32), file: &str, index: usize) -> Result<Intrinsics, SceneError> {
+    pub fn resolve(
+        &self,
+        image_size: (u32, u32),
+        file: &str,
+        index: usize,
+    ) -> Result<Intrinsics, SceneError> {
         let loc = format!("frame {index}");
         let width = self.width.unwrap_or(image_size.0);
         let height = self.height.unwrap_or(image_size.1);
@@ -75,7 +80,11 @@ impl FrameCamera {
             (Some(f), _) => f,
             (None, Some(a)) => 0.5 * width as f64 / (0.5 * a).tan(),
             (None, None) => {
-                return Err(SceneError::malformed(file, loc, "no focal length: give fl_x or camera_angle_x"));
+                return Err(SceneError::malformed(
+                    file,
+                    loc,
+                    "no focal length: give fl_x or camera_angle_x",
+                ));
             }
         };
         let fy = match (self.fl_y, self.camera_angle_y) {
@@ -111,7 +120,11 @@ struct Fields<'a> {
 
 impl Fields<'_> {
     fn err(&self, field: &str, message: impl std::fmt::Display) -> SceneError {
-        SceneError::malformed(self.file, format!("{}, field '{field}'", self.place), message.to_string())
+        SceneError::malformed(
+            self.file,
+            format!("{}, field '{field}'", self.place),
+            message.to_string(),
+        )
     }
 
     fn number(&self, key: &str) -> Result<Option<f64>, SceneError> {
@@ -128,8 +141,11 @@ impl Fields<'_> {
     fn size(&self, key: &str) -> Result<Option<u32>, SceneError> {
         match self.number(key)? {
             None => Ok(None),
-            Some(v) if v >= 1.0 && v <= 65536.0 && v.fract() == 0.0 => Ok(Some(v as u32)),
-            Some(v) => Err(self.err(key, format!("image size {v} is not a positive whole number of pixels"))),
+            Some(v) if (1.0..=65536.0).contains(&v) && v.fract() == 0.0 => Ok(Some(v as u32)),
+            Some(v) => Err(self.err(
+                key,
+                format!("image size {v} is not a positive whole number of pixels"),
+            )),
         }
     }
 
@@ -145,25 +161,37 @@ impl Fields<'_> {
         match self.obj.get(key) {
             None => Ok(None),
             Some(Value::Bool(b)) => Ok(Some(*b)),
-            Some(v) => Err(self.err(key, format!("expected true or false, found {}", type_name(v)))),
+            Some(v) => Err(self.err(
+                key,
+                format!("expected true or false, found {}", type_name(v)),
+            )),
         }
     }
 
     /// Read every intrinsic key present here on top of `base`.
     fn camera(&self, base: &FrameCamera) -> Result<FrameCamera, SceneError> {
-        if let Some(m) = self.string("camera_model")? {
-            if !matches!(m, "OPENCV" | "PINHOLE" | "SIMPLE_PINHOLE" | "SIMPLE_RADIAL" | "RADIAL") {
-                return Err(self.err("camera_model", format!("camera model '{m}' is not supported (OPENCV or PINHOLE)")));
-            }
+        if let Some(m) = self.string("camera_model")?
+            && !matches!(
+                m,
+                "OPENCV" | "PINHOLE" | "SIMPLE_PINHOLE" | "SIMPLE_RADIAL" | "RADIAL"
+            )
+        {
+            return Err(self.err(
+                "camera_model",
+                format!("camera model '{m}' is not supported (OPENCV or PINHOLE)"),
+            ));
         }
         if self.boolean("is_fisheye")? == Some(true) {
             return Err(self.err("is_fisheye", "fisheye cameras are not supported"));
         }
         for k in ["k3", "k4"] {
-            if let Some(v) = self.number(k)? {
-                if v != 0.0 {
-                    return Err(self.err(k, format!("{k}={v}: only k1 k2 p1 p2 distortion is supported")));
-                }
+            if let Some(v) = self.number(k)?
+                && v != 0.0
+            {
+                return Err(self.err(
+                    k,
+                    format!("{k}={v}: only k1 k2 p1 p2 distortion is supported"),
+                ));
             }
         }
         let mut c = *base;
@@ -183,7 +211,12 @@ impl Fields<'_> {
             Distortion::OpenCv { k1, k2, p1, p2 } => (k1, k2, p1, p2),
         };
         let mut any = false;
-        for (key, slot) in [("k1", &mut k1), ("k2", &mut k2), ("p1", &mut p1), ("p2", &mut p2)] {
+        for (key, slot) in [
+            ("k1", &mut k1),
+            ("k2", &mut k2),
+            ("p1", &mut p1),
+            ("p2", &mut p2),
+        ] {
             if let Some(v) = self.number(key)? {
                 *slot = v;
                 any = true;
@@ -213,13 +246,20 @@ fn type_name(v: &Value) -> &'static str {
 
 /// Convert an OpenGL camera-to-world matrix (rows) into an OpenCV world-to-camera pose, checking
 /// that the rotation block is proper.
-pub fn pose_from_c2w_opengl(m: &[[f64; 4]; 4], fail: &dyn Fn(String) -> SceneError) -> Result<Pose, SceneError> {
+pub fn pose_from_c2w_opengl(
+    m: &[[f64; 4]; 4],
+    fail: &dyn Fn(String) -> SceneError,
+) -> Result<Pose, SceneError> {
     if m.iter().flatten().any(|v| !v.is_finite()) {
         return Err(fail("transform_matrix has a non-finite entry".into()));
     }
     let bottom = m[3];
-    if (bottom[0].abs() + bottom[1].abs() + bottom[2].abs() + (bottom[3] - 1.0).abs()) > ROTATION_TOLERANCE {
-        return Err(fail(format!("transform_matrix bottom row is {bottom:?}, not [0, 0, 0, 1]")));
+    if (bottom[0].abs() + bottom[1].abs() + bottom[2].abs() + (bottom[3] - 1.0).abs())
+        > ROTATION_TOLERANCE
+    {
+        return Err(fail(format!(
+            "transform_matrix bottom row is {bottom:?}, not [0, 0, 0, 1]"
+        )));
     }
     // glam matrices are column-major: column j = (m[0][j], m[1][j], m[2][j]).
     let col = |j: usize| DVec3::new(m[0][j], m[1][j], m[2][j]);
@@ -242,7 +282,10 @@ pub fn pose_from_c2w_opengl(m: &[[f64; 4]; 4], fail: &dyn Fn(String) -> SceneErr
     let r_w2c = r_c2w_cv.transpose();
     let rotation = DQuat::from_mat3(&r_w2c).normalize();
     let translation = -(rotation * centre);
-    Ok(Pose { rotation, translation })
+    Ok(Pose {
+        rotation,
+        translation,
+    })
 }
 
 /// The inverse of [`pose_from_c2w_opengl`]: rows of the OpenGL camera-to-world matrix.
@@ -252,8 +295,8 @@ pub fn c2w_opengl_from_pose(pose: &Pose) -> [[f64; 4]; 4] {
     let gl = DMat3::from_cols(r_c2w_cv.col(0), -r_c2w_cv.col(1), -r_c2w_cv.col(2));
     let mut out = [[0.0; 4]; 4];
     for (i, row) in out.iter_mut().enumerate().take(3) {
-        for j in 0..3 {
-            row[j] = gl.col(j)[i];
+        for (j, r) in row.iter_mut().take(3).enumerate() {
+            *r = gl.col(j)[i];
         }
         row[3] = c[i];
     }
@@ -266,23 +309,45 @@ fn read_matrix(f: &Fields<'_>) -> Result<[[f64; 4]; 4], SceneError> {
     let rows = match f.obj.get(key) {
         None => return Err(f.err(key, "missing")),
         Some(Value::Array(rows)) => rows,
-        Some(v) => return Err(f.err(key, format!("expected a 4x4 array of numbers, found {}", type_name(v)))),
+        Some(v) => {
+            return Err(f.err(
+                key,
+                format!("expected a 4x4 array of numbers, found {}", type_name(v)),
+            ));
+        }
     };
     if rows.len() != 4 && rows.len() != 3 {
         return Err(f.err(key, format!("expected 4 rows (or 3), found {}", rows.len())));
     }
-    let mut m = [[0.0, 0.0, 0.0, 0.0], [0.0; 4], [0.0; 4], [0.0, 0.0, 0.0, 1.0]];
+    let mut m = [
+        [0.0, 0.0, 0.0, 0.0],
+        [0.0; 4],
+        [0.0; 4],
+        [0.0, 0.0, 0.0, 1.0],
+    ];
     for (i, row) in rows.iter().enumerate() {
         let Value::Array(vals) = row else {
-            return Err(f.err(key, format!("row {i} is {}, expected an array of 4 numbers", type_name(row))));
+            return Err(f.err(
+                key,
+                format!(
+                    "row {i} is {}, expected an array of 4 numbers",
+                    type_name(row)
+                ),
+            ));
         };
         if vals.len() != 4 {
-            return Err(f.err(key, format!("row {i} has {} entries, expected 4", vals.len())));
+            return Err(f.err(
+                key,
+                format!("row {i} has {} entries, expected 4", vals.len()),
+            ));
         }
         for (j, v) in vals.iter().enumerate() {
-            m[i][j] = v
-                .as_f64()
-                .ok_or_else(|| f.err(key, format!("entry [{i}][{j}] is {}, expected a number", type_name(v))))?;
+            m[i][j] = v.as_f64().ok_or_else(|| {
+                f.err(
+                    key,
+                    format!("entry [{i}][{j}] is {}, expected a number", type_name(v)),
+                )
+            })?;
         }
     }
     Ok(m)
@@ -291,29 +356,62 @@ fn read_matrix(f: &Fields<'_>) -> Result<[[f64; 4]; 4], SceneError> {
 /// Parse a `transforms.json` text. `file` is the name used in errors.
 pub fn parse_transforms(text: &str, file: &str) -> Result<Vec<TransformsFrame>, SceneError> {
     let root: Value = serde_json::from_str(text).map_err(|e| {
-        SceneError::malformed(file, format!("line {} column {}", e.line(), e.column()), format!("invalid JSON: {e}"))
+        SceneError::malformed(
+            file,
+            format!("line {} column {}", e.line(), e.column()),
+            format!("invalid JSON: {e}"),
+        )
     })?;
     let Value::Object(top) = &root else {
-        return Err(SceneError::malformed(file, "top level", format!("expected a JSON object, found {}", type_name(&root))));
+        return Err(SceneError::malformed(
+            file,
+            "top level",
+            format!("expected a JSON object, found {}", type_name(&root)),
+        ));
     };
-    let top_fields = Fields { obj: top, file, place: "top level".into() };
+    let top_fields = Fields {
+        obj: top,
+        file,
+        place: "top level".into(),
+    };
     let base = top_fields.camera(&FrameCamera::default())?;
     let frames = match top.get("frames") {
         None => return Err(top_fields.err("frames", "missing")),
         Some(Value::Array(a)) => a,
-        Some(v) => return Err(top_fields.err("frames", format!("expected an array, found {}", type_name(v)))),
+        Some(v) => {
+            return Err(top_fields.err(
+                "frames",
+                format!("expected an array, found {}", type_name(v)),
+            ));
+        }
     };
     let mut out = Vec::with_capacity(frames.len());
     for (index, fr) in frames.iter().enumerate() {
         let Value::Object(obj) = fr else {
-            return Err(SceneError::malformed(file, format!("frame {index}"), format!("expected an object, found {}", type_name(fr))));
+            return Err(SceneError::malformed(
+                file,
+                format!("frame {index}"),
+                format!("expected an object, found {}", type_name(fr)),
+            ));
         };
-        let f = Fields { obj, file, place: format!("frame {index}") };
-        let file_path = f.string("file_path")?.ok_or_else(|| f.err("file_path", "missing"))?.to_string();
+        let f = Fields {
+            obj,
+            file,
+            place: format!("frame {index}"),
+        };
+        let file_path = f
+            .string("file_path")?
+            .ok_or_else(|| f.err("file_path", "missing"))?
+            .to_string();
         let camera = f.camera(&base)?;
         let m = read_matrix(&f)?;
         let pose = pose_from_c2w_opengl(&m, &|msg| f.err("transform_matrix", msg))?;
-        out.push(TransformsFrame { index, file_path, camera, pose });
+        out.push(TransformsFrame {
+            index,
+            file_path,
+            camera,
+            pose,
+        });
     }
     Ok(out)
 }
@@ -352,7 +450,11 @@ pub(crate) fn resolve_file_path(
     file: &str,
     index: usize,
 ) -> Result<(String, bool), SceneError> {
-    let joined = if json_dir.is_empty() { file_path.to_string() } else { format!("{json_dir}/{file_path}") };
+    let joined = if json_dir.is_empty() {
+        file_path.to_string()
+    } else {
+        format!("{json_dir}/{file_path}")
+    };
     let rel = normalize_rel(&joined).ok_or_else(|| {
         SceneError::malformed(
             file,
@@ -378,7 +480,14 @@ pub(crate) fn resolve_file_path(
 pub fn write_transforms(path: &Path, dataset: &Dataset) -> Result<(), SceneError> {
     fn put_camera(obj: &mut Map<String, Value>, k: &Intrinsics) {
         let num = |v: f64| Value::from(v);
-        obj.insert("camera_model".into(), Value::from(if k.distortion.is_none() { "PINHOLE" } else { "OPENCV" }));
+        obj.insert(
+            "camera_model".into(),
+            Value::from(if k.distortion.is_none() {
+                "PINHOLE"
+            } else {
+                "OPENCV"
+            }),
+        );
         obj.insert("fl_x".into(), num(k.fx));
         obj.insert("fl_y".into(), num(k.fy));
         obj.insert("cx".into(), num(k.cx));
@@ -394,7 +503,11 @@ pub fn write_transforms(path: &Path, dataset: &Dataset) -> Result<(), SceneError
             obj.insert(key.into(), num(v));
         }
     }
-    let shared = dataset.views.first().map(|v| v.intrinsics).filter(|k0| dataset.views.iter().all(|v| v.intrinsics == *k0));
+    let shared = dataset
+        .views
+        .first()
+        .map(|v| v.intrinsics)
+        .filter(|k0| dataset.views.iter().all(|v| v.intrinsics == *k0));
     let mut top = Map::new();
     if let Some(k) = &shared {
         put_camera(&mut top, k);
@@ -404,19 +517,27 @@ pub fn write_transforms(path: &Path, dataset: &Dataset) -> Result<(), SceneError
         .iter()
         .map(|v| {
             let mut f = Map::new();
-            let fp = normalize_rel(&format!("images/{}", v.name)).unwrap_or_else(|| format!("images/{}", v.name));
+            let fp = normalize_rel(&format!("images/{}", v.name))
+                .unwrap_or_else(|| format!("images/{}", v.name));
             f.insert("file_path".into(), Value::from(fp));
             if shared.is_none() {
                 put_camera(&mut f, &v.intrinsics);
             }
             let m = c2w_opengl_from_pose(&v.pose);
-            f.insert("transform_matrix".into(), Value::from(m.iter().map(|r| r.to_vec()).collect::<Vec<_>>()));
+            f.insert(
+                "transform_matrix".into(),
+                Value::from(m.iter().map(|r| r.to_vec()).collect::<Vec<_>>()),
+            );
             Value::Object(f)
         })
         .collect();
     top.insert("frames".into(), Value::Array(frames));
-    let text = serde_json::to_string_pretty(&Value::Object(top)).expect("a JSON value always serialises");
-    std::fs::write(path, text).map_err(|source| SceneError::Io { file: path.display().to_string(), source })
+    let text =
+        serde_json::to_string_pretty(&Value::Object(top)).expect("a JSON value always serialises");
+    std::fs::write(path, text).map_err(|source| SceneError::Io {
+        file: path.display().to_string(),
+        source,
+    })
 }
 
 #[cfg(test)]
@@ -450,7 +571,10 @@ mod tests {
     #[test]
     fn c2w_round_trips_through_pose() {
         let q = DQuat::from_euler(glam::EulerRot::XYZ, 0.3, -1.1, 2.0);
-        let pose = Pose { rotation: q, translation: DVec3::new(0.4, -2.0, 5.0) };
+        let pose = Pose {
+            rotation: q,
+            translation: DVec3::new(0.4, -2.0, 5.0),
+        };
         let m = c2w_opengl_from_pose(&pose);
         let back = pose_from_c2w_opengl(&m, &|m| SceneError::malformed("x", "y", m)).unwrap();
         assert!(back.rotation.dot(q).abs() > 1.0 - 1e-12);
@@ -469,12 +593,36 @@ mod tests {
         assert!((k0.fx - 400.0 / 0.5f64.tan()).abs() < 1e-9);
         assert_eq!(k0.fy, k0.fx);
         assert_eq!((k0.cx, k0.cy), (400.0, 300.0));
-        assert_eq!(k0.distortion, Distortion::OpenCv { k1: 0.1, k2: 0.0, p1: 0.0, p2: 0.0 });
+        assert_eq!(
+            k0.distortion,
+            Distortion::OpenCv {
+                k1: 0.1,
+                k2: 0.0,
+                p1: 0.0,
+                p2: 0.0
+            }
+        );
         let k1 = fr[1].camera.resolve((40, 30), "t.json", 1).unwrap();
         assert_eq!((k1.fx, k1.cx, k1.cy, k1.width), (50.0, 10.0, 15.0, 40));
-        assert_eq!(k1.distortion, Distortion::OpenCv { k1: 0.1, k2: 0.0, p1: 0.0, p2: 0.5 });
-        let none = parse_transforms(r#"{"frames":[{"file_path":"a","transform_matrix":[[1,0,0,0],[0,1,0,0],[0,0,1,0]]}]}"#, "t.json").unwrap();
-        let e = none[0].camera.resolve((4, 4), "t.json", 0).unwrap_err().to_string();
+        assert_eq!(
+            k1.distortion,
+            Distortion::OpenCv {
+                k1: 0.1,
+                k2: 0.0,
+                p1: 0.0,
+                p2: 0.5
+            }
+        );
+        let none = parse_transforms(
+            r#"{"frames":[{"file_path":"a","transform_matrix":[[1,0,0,0],[0,1,0,0],[0,0,1,0]]}]}"#,
+            "t.json",
+        )
+        .unwrap();
+        let e = none[0]
+            .camera
+            .resolve((4, 4), "t.json", 0)
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("frame 0") && e.contains("fl_x"), "{e}");
     }
 
@@ -499,7 +647,10 @@ mod tests {
             let e = parse_transforms(&text, "transforms.json").unwrap_err();
             assert!(e.is_user_error());
             let s = e.to_string();
-            assert!(s.contains("transforms.json") && s.contains(want), "{s} lacks {want}");
+            assert!(
+                s.contains("transforms.json") && s.contains(want),
+                "{s} lacks {want}"
+            );
         }
     }
 
@@ -518,8 +669,14 @@ mod tests {
 
     #[test]
     fn normalize_rel_folds_dots_and_refuses_escapes() {
-        assert_eq!(normalize_rel("./images/a.jpg").as_deref(), Some("images/a.jpg"));
-        assert_eq!(normalize_rel("images/../train/r_0").as_deref(), Some("train/r_0"));
+        assert_eq!(
+            normalize_rel("./images/a.jpg").as_deref(),
+            Some("images/a.jpg")
+        );
+        assert_eq!(
+            normalize_rel("images/../train/r_0").as_deref(),
+            Some("train/r_0")
+        );
         assert_eq!(normalize_rel("../x"), None);
         assert_eq!(normalize_rel("/etc/passwd"), None);
         assert_eq!(normalize_rel("C:/x"), None);

@@ -29,7 +29,11 @@ pub enum Poses {
 /// files selected by `poses` are real copies.
 pub fn fox_copy(poses: Poses) -> tempfile::TempDir {
     let src = fox_dir();
-    assert!(src.join("images").is_dir(), "fox data not found at {} (set GG_DATA_DIR)", src.display());
+    assert!(
+        src.join("images").is_dir(),
+        "fox data not found at {} (set GG_DATA_DIR)",
+        src.display()
+    );
     let dir = tempfile::tempdir().expect("temp dir");
     let images = dir.path().join("images");
     std::fs::create_dir_all(&images).unwrap();
@@ -46,7 +50,11 @@ pub fn fox_copy(poses: Poses) -> tempfile::TempDir {
             }
         }
         Poses::Transforms => {
-            std::fs::copy(src.join("transforms.json"), dir.path().join("transforms.json")).unwrap();
+            std::fs::copy(
+                src.join("transforms.json"),
+                dir.path().join("transforms.json"),
+            )
+            .unwrap();
         }
         Poses::None => {}
     }
