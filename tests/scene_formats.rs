@@ -101,6 +101,7 @@ fn fox_transforms_strict_refuses_missing_images() {
 
 #[test]
 fn fox_decodes_every_image_when_asked() {
+    let t = std::time::Instant::now();
     let ds = load_dataset(
         &fox_dir(),
         &LoadOptions {
@@ -109,6 +110,10 @@ fn fox_decodes_every_image_when_asked() {
         },
     )
     .unwrap();
+    eprintln!(
+        "fox COLMAP binary, every image decoded: loaded in {:?}",
+        t.elapsed()
+    );
     assert_eq!(ds.views.len(), 50);
 }
 
@@ -282,4 +287,27 @@ fn donut_ply_loads_and_writes_back_bit_identical() {
     assert_eq!(write_ply(&back2), out2);
     let (lo, hi) = c.bounds().unwrap();
     assert!((0..3).all(|k| lo[k] < hi[k]));
+}
+
+#[test]
+fn fox_tar_archive_extracts_and_loads() {
+    // Pack fox as an upload would arrive: everything under one top-level folder.
+    let mut b = tar::Builder::new(Vec::new());
+    b.follow_symlinks(true);
+    b.append_dir_all("fox", fox_dir()).unwrap();
+    let bytes = b.into_inner().unwrap();
+    assert_eq!(scene::detect_archive(&bytes), Some(scene::ArchiveKind::Tar));
+    let dir = tempfile::tempdir().unwrap();
+    let dest = dir.path().join("upload");
+    let files = scene::extract_archive(
+        std::io::Cursor::new(bytes),
+        scene::ArchiveKind::Tar,
+        &dest,
+        &scene::ArchiveLimits::default(),
+    )
+    .unwrap();
+    assert_eq!(files.len(), 50 + 3 + 1);
+    assert!(files.contains(&std::path::PathBuf::from("sparse/0/images.bin")));
+    let ds = load_dataset(&dest, &LoadOptions::default()).unwrap();
+    assert_eq!((ds.format, ds.views.len()), (PoseFormat::ColmapBinary, 50));
 }
