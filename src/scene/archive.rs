@@ -128,6 +128,32 @@ fn entry_components(raw: &[u8], index: usize) -> Result<Option<Vec<String>>, Sce
     Ok(Some(parts))
 }
 
+/// Whether an I/O error means "a file of the archive is in the way of another" (the archive's
+/// fault) rather than a failure of our disk.
+fn is_conflict(e: &std::io::Error) -> bool {
+    use std::io::ErrorKind::*;
+    matches!(e.kind(), AlreadyExists | NotADirectory | IsADirectory)
+}
+
+/// `create_dir_all` for an entry's folders; a file already standing where a folder must go is
+/// the archive's conflict, not an I/O failure.
+fn make_dirs(p: &Path, shown: &str, index: usize) -> Result<(), SceneError> {
+    std::fs::create_dir_all(p).map_err(|e| {
+        if is_conflict(&e) {
+            SceneError::malformed(
+                shown,
+                format!("archive entry {index}"),
+                "conflicts with a file of the same name",
+            )
+        } else {
+            SceneError::Io {
+                file: p.display().to_string(),
+                source: e,
+            }
+        }
+    })
+}
+
 struct Extractor<'a> {
     dest: &'a Path,
     limits: &'a ArchiveLimits,
@@ -152,12 +178,10 @@ impl Extractor<'_> {
         Ok(())
     }
 
-    fn add_dir(&mut self, parts: Vec<String>) -> Result<(), SceneError> {
-        let p = self.dest.join(parts.join("/"));
-        std::fs::create_dir_all(&p).map_err(|source| SceneError::Io {
-            file: p.display().to_string(),
-            source,
-        })?;
+    fn add_dir(&mut self, parts: Vec<String>, index: usize) -> Result<(), SceneError> {
+        let shown = parts.join("/");
+        let p = self.dest.join(&shown);
+        make_dirs(&p, &shown, index)?;
         self.dirs.push(parts);
         Ok(())
     }
@@ -175,7 +199,7 @@ impl Extractor<'_> {
             source,
         };
         if let Some(parent) = path.parent() {
-            std::fs::create_dir_all(parent).map_err(io)?;
+            make_dirs(parent, &shown, index)?;
         }
         let mut f = match std::fs::OpenOptions::new()
             .write(true)
@@ -190,10 +214,7 @@ impl Extractor<'_> {
                     "duplicate entry (or a file and a folder of the same name)",
                 ));
             }
-            Err(e)
-                if e.kind() == std::io::ErrorKind::IsADirectory
-                    || e.kind() == std::io::ErrorKind::NotADirectory =>
-            {
+            Err(e) if is_conflict(&e) => {
                 return Err(SceneError::malformed(
                     &shown,
                     format!("archive entry {index}"),
@@ -273,7 +294,7 @@ fn extract_zip<R: Read + Seek>(reader: R, ex: &mut Extractor<'_>) -> Result<(), 
             ));
         }
         if f.is_dir() {
-            ex.add_dir(parts)?;
+            ex.add_dir(parts, i)?;
         } else {
             ex.add_file(parts, i, &mut f)?;
         }
@@ -320,7 +341,7 @@ fn extract_tar<R: Read>(reader: R, ex: &mut Extractor<'_>) -> Result<(), SceneEr
             return Err(SceneError::malformed(&shown, loc, "hard links are refused"));
         }
         if ty.is_dir() {
-            ex.add_dir(parts)?;
+            ex.add_dir(parts, i)?;
         } else if ty.is_file() || ty.is_contiguous() {
             ex.add_file(parts, i, &mut entry)?;
         } else {
@@ -586,6 +607,21 @@ mod tests {
                 "hard links",
             ),
             (tar_of(&[("fifo", b'6', b"")]), ArchiveKind::Tar, "refused"),
+            (
+                tar_of(&[("a", b'0', b"1"), ("a/b", b'0', b"2")]),
+                ArchiveKind::Tar,
+                "conflicts with a file",
+            ),
+            (
+                tar_of(&[("a", b'0', b"1"), ("a/", b'5', b"")]),
+                ArchiveKind::Tar,
+                "conflicts with a file",
+            ),
+            (
+                tar_of(&[("a/", b'5', b""), ("a", b'0', b"1")]),
+                ArchiveKind::Tar,
+                "folder of the same name",
+            ),
             (
                 tar_of(&[("a", b'0', b"1"), ("a", b'0', b"2")]),
                 ArchiveKind::Tar,

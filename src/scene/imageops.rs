@@ -35,8 +35,15 @@ fn open(path: &Path, rel: &str) -> Result<ImageReader<BufReader<std::fs::File>>,
 
 fn image_error(rel: &str, place: &str, e: image::ImageError) -> SceneError {
     match e {
+        // Decoders report bad data as I/O errors of these kinds; anything else is our disk.
         image::ImageError::IoError(source)
-            if source.kind() != std::io::ErrorKind::UnexpectedEof =>
+            if !matches!(
+                source.kind(),
+                std::io::ErrorKind::UnexpectedEof
+                    | std::io::ErrorKind::InvalidData
+                    | std::io::ErrorKind::InvalidInput
+                    | std::io::ErrorKind::Other
+            ) =>
         {
             SceneError::Io {
                 file: rel.into(),
