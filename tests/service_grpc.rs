@@ -105,7 +105,8 @@ async fn grpc_reflection_lists_the_services() {
     use tonic_reflection::pb::v1::server_reflection_response::MessageResponse;
     use tonic_reflection::pb::v1::ServerReflectionRequest;
     let d = TestDaemon::start(|_| {}).await;
-    let mut client = ServerReflectionClient::connect(d.grpc.clone()).await.unwrap();
+    let channel = tonic::transport::Endpoint::from_shared(d.grpc.clone()).unwrap().connect().await.unwrap();
+    let mut client = ServerReflectionClient::new(channel);
     let req = ServerReflectionRequest { host: String::new(), message_request: Some(MessageRequest::ListServices(String::new())) };
     let mut stream = client.server_reflection_info(futures::stream::iter(vec![req])).await.unwrap().into_inner();
     let resp = stream.message().await.unwrap().unwrap();

@@ -263,7 +263,10 @@ async fn auth_tokens_guard_every_call_but_health() {
     assert_eq!(d.http.get(d.url("/v1/scenes")).bearer_auth("wrong-token-000").send().await.unwrap().status(), 401);
     assert_eq!(d.http.get(d.url("/v1/scenes")).bearer_auth("test-token-123").send().await.unwrap().status(), 200);
     assert_eq!(d.http.get(d.url("/metrics")).send().await.unwrap().status(), 401);
-    let up = d.http.post(d.url("/v1/scenes")).header("content-type", "application/x-tar").body(fox_tar("colmap")).send().await.unwrap();
+    // A small body: the daemon answers 401 before reading it (a large one would see the
+    // connection closed mid-send).
+    let tar = common::tar_of(&[("transforms.json", b"{}".to_vec())]);
+    let up = d.http.post(d.url("/v1/scenes")).header("content-type", "application/x-tar").body(tar).send().await.unwrap();
     assert_eq!(up.status(), 401, "uploads need the token too");
     assert!(d.blob_entries().iter().all(|e| !e.starts_with("scenes/")));
     d.stop().await;

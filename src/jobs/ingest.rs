@@ -20,7 +20,9 @@ use crate::store::{Aabb, BlobRow, SceneBounds, Store};
 pub const PYRAMID_LEVELS: u32 = 4;
 
 /// Path of level `level` of image `name`, relative to the scene folder.
-pub fn pyramid_path(level: u32, name: &str) -> String {
+pub fn pyramid_path(level: u32, view: &View) -> String {
+    let rel = crate::scene::Dataset::image_rel_path(view);
+    let name = rel.strip_prefix("images/").unwrap_or(&rel);
     let stem = match name.rfind('.') {
         Some(dot) if !name[dot..].contains('/') => &name[..dot],
         _ => name,
@@ -139,11 +141,11 @@ impl JobKind for IngestJob {
 
 /// Writes the pyramid of one view; `Ok(None)` when all levels already exist (resume).
 fn ingest_one(input: &Path, scene_dir: &Path, view: &View) -> Result<Option<usize>, JobError> {
-    let outs: Vec<PathBuf> = (0..PYRAMID_LEVELS).map(|l| scene_dir.join(pyramid_path(l, &view.name))).collect();
+    let outs: Vec<PathBuf> = (0..PYRAMID_LEVELS).map(|l| scene_dir.join(pyramid_path(l, view))).collect();
     if outs.iter().all(|p| p.is_file()) {
         return Ok(None);
     }
-    let src = input.join("images").join(&view.name);
+    let src = crate::scene::Dataset::image_path_in(input, view);
     let img = image::open(&src)
         .map_err(|e| JobError::User(format!("images/{}: does not decode: {e}", view.name)))?
         .into_rgb8();
@@ -175,7 +177,7 @@ fn list_pyramid_blobs(scene_dir: &Path, views: &[View]) -> std::io::Result<Vec<B
     let mut out = Vec::with_capacity(views.len() * PYRAMID_LEVELS as usize);
     for v in views {
         for l in 0..PYRAMID_LEVELS {
-            let path = pyramid_path(l, &v.name);
+            let path = pyramid_path(l, v);
             let bytes = std::fs::metadata(scene_dir.join(&path))?.len();
             out.push(BlobRow { kind: "pyramid".into(), path, bytes });
         }
@@ -188,9 +190,9 @@ fn aabb_of(points: impl Iterator<Item = [f64; 3]>) -> Option<Aabb> {
     let first = *it.peek()?;
     let mut b = Aabb { min: first, max: first };
     for p in it {
-        for k in 0..3 {
-            b.min[k] = b.min[k].min(p[k]);
-            b.max[k] = b.max[k].max(p[k]);
+        for (k, v) in p.iter().enumerate() {
+            b.min[k] = b.min[k].min(*v);
+            b.max[k] = b.max[k].max(*v);
         }
     }
     Some(b)
@@ -260,9 +262,11 @@ mod tests {
     }
 
     #[test]
-    fn pyramid_path_replaces_extension_and_keeps_folders() {
-        assert_eq!(pyramid_path(2, "frame_001.jpg"), "pyramid/L2/frame_001.png");
-        assert_eq!(pyramid_path(0, "sub.dir/img"), "pyramid/L0/sub.dir/img.png");
+    fn pyramid_path_replaces_extension_and_stays_inside_the_scene() {
+        let named = |n: &str| View { name: n.into(), ..view_at([0.0; 3]) };
+        assert_eq!(pyramid_path(2, &named("frame_001.jpg")), "pyramid/L2/frame_001.png");
+        assert_eq!(pyramid_path(0, &named("sub.dir/img")), "pyramid/L0/sub.dir/img.png");
+        assert_eq!(pyramid_path(1, &named("../train/r_0.png")), "pyramid/L1/train/r_0.png");
     }
 
     #[test]

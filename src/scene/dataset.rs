@@ -54,9 +54,18 @@ impl Dataset {
     /// The image file of `view`: `root/images/<name>`, with `..` folded lexically (views of
     /// Blender datasets live outside `images/` and have names such as `../train/r_0.png`).
     pub fn image_path(&self, view: &View) -> PathBuf {
+        Self::image_path_in(&self.root, view)
+    }
+
+    /// [`Dataset::image_path`] for a dataset stored at `root`.
+    pub fn image_path_in(root: &Path, view: &View) -> PathBuf {
+        root.join(Self::image_rel_path(view))
+    }
+
+    /// The image's path relative to the dataset root, `..` folded (`images/0001.jpg`).
+    pub fn image_rel_path(view: &View) -> String {
         let joined = format!("images/{}", view.name);
-        let rel = transforms::normalize_rel(&joined).unwrap_or(joined);
-        self.root.join(rel)
+        transforms::normalize_rel(&joined).unwrap_or(joined)
     }
 }
 
