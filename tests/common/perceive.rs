@@ -1,0 +1,85 @@
+//! Shared set-up of the perception tests: find ONNX Runtime and the model cache that
+//! `scripts/setup_models.sh` prepared. When they are missing a test fails under `CI=true`
+//! and otherwise skips with a loud message on stderr.
+#![allow(dead_code)]
+
+use std::path::PathBuf;
+
+/// True when running in CI, where a missing prerequisite is an error, not a skip.
+pub fn in_ci() -> bool {
+    std::env::var("CI").map(|v| v == "true" || v == "1").unwrap_or(false)
+}
+
+/// Report a missing prerequisite: panic in CI, otherwise print a loud skip line.
+/// Returns `None` so callers can write `let Some(x) = missing(..) else { return };`.
+pub fn missing<T>(what: &str) -> Option<T> {
+    let msg = format!(
+        "{what} — run `scripts/setup_models.sh` and `source $GG_MODEL_DIR/env.sh` (or \
+         ~/.cache/gaussiangraph/models/env.sh) before the tests"
+    );
+    if in_ci() {
+        panic!("CI=true and a perception prerequisite is missing: {msg}");
+    }
+    eprintln!("\n!!!!! SKIPPING perception test: {msg} !!!!!\n");
+    None
+}
+
+/// The model cache directory with ONNX Runtime available, or `None` (after [`missing`]).
+pub fn model_dir() -> Option<PathBuf> {
+    let ort_ok = std::env::var_os("ORT_DYLIB_PATH").map(|p| PathBuf::from(p).is_file()).unwrap_or(false);
+    if !ort_ok {
+        return missing("ORT_DYLIB_PATH does not name the onnxruntime shared library");
+    }
+    let dir = match std::env::var_os("GG_MODEL_DIR") {
+        Some(d) => PathBuf::from(d),
+        None => return missing("GG_MODEL_DIR is not set"),
+    };
+    if !dir.join("minilm/model.onnx").is_file() || !dir.join("tiny/sam2/encoder.onnx").is_file() {
+        return missing(&format!("{} lacks minilm/ or tiny/ models", dir.display()));
+    }
+    Some(dir)
+}
+
+/// The real data folder (`GG_DATA_DIR`, default `../shared/data`).
+pub fn data_dir() -> PathBuf {
+    std::env::var_os("GG_DATA_DIR")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../shared/data")))
+}
+
+/// A `[perceive]` config that uses every tiny model in `dir/tiny`.
+pub fn tiny_config(dir: &std::path::Path) -> gaussiangraph::perceive::PerceiveConfig {
+    use gaussiangraph::perceive::config::*;
+    let t = dir.join("tiny");
+    PerceiveConfig {
+        intra_threads: 1,
+        mask_max_side: 256,
+        text: Some(TextModelConfig {
+            model: dir.join("minilm/model.onnx"),
+            tokenizer: dir.join("minilm/tokenizer.json"),
+            max_len: 128,
+        }),
+        sam: Some(SamConfig {
+            encoder: t.join("sam2/encoder.onnx"),
+            decoder: t.join("sam2/decoder.onnx"),
+            points_per_side: 8,
+            points_per_batch: 16,
+            min_mask_region_area: 20,
+            ..Default::default()
+        }),
+        clip: Some(ClipConfig {
+            visual: t.join("clip/visual.onnx"),
+            textual: t.join("clip/textual.onnx"),
+            tokenizer: t.join("clip/tokenizer.json"),
+            ..Default::default()
+        }),
+        detector: Some(DetectorConfig {
+            model: t.join("gdino/model.onnx"),
+            tokenizer: t.join("gdino/tokenizer.json"),
+            shortest_edge: 240,
+            longest_edge: 400,
+            ..Default::default()
+        }),
+        ..Default::default()
+    }
+}
