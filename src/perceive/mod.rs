@@ -22,4 +22,5 @@ pub mod post;
 pub mod sam;
 pub mod text;
 mod types;
+pub use config::PerceiveConfig;
 pub use types::*;
