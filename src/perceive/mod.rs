@@ -21,6 +21,7 @@ pub mod onnx;
 pub mod post;
 pub mod sam;
 pub mod text;
+pub mod vlm;
 mod types;
 pub use config::PerceiveConfig;
 pub use types::*;
