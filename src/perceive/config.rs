@@ -42,6 +42,8 @@ pub struct PerceiveConfig {
     pub detector: Option<DetectorConfig>,
     pub vlm: Option<VlmConfig>,
     pub pairs: PairConfig,
+    /// Categories for the detector when no VLM is configured (or in addition to none found).
+    pub fixed_categories: Vec<String>,
 }
 
 impl Default for PerceiveConfig {
@@ -58,6 +60,7 @@ impl Default for PerceiveConfig {
             detector: None,
             vlm: None,
             pairs: PairConfig::default(),
+            fixed_categories: Vec::new(),
         }
     }
 }
@@ -240,6 +243,8 @@ pub struct VlmConfig {
     pub max_categories: usize,
     /// Longest side of images sent to the VLM (they are re-encoded as JPEG).
     pub image_max_side: u32,
+    /// Attach images; off for text-only models (the prompts still go out, without pixels).
+    pub send_images: bool,
 }
 
 impl Default for VlmConfig {
@@ -257,6 +262,7 @@ impl Default for VlmConfig {
             temperature: 0.0,
             max_categories: 10,
             image_max_side: 672,
+            send_images: true,
         }
     }
 }

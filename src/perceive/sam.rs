@@ -32,14 +32,24 @@ const EMBED_OUTPUTS: [&str; 3] = ["image_embed", "high_res_feats_0", "high_res_f
 /// Time spent inside ONNX Runtime versus the whole call, to measure pre/post-processing cost.
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
 pub struct Timings {
+    /// Inside ONNX Runtime `run` calls.
     pub model: Duration,
+    /// Waiting for the VLM endpoint.
+    pub vlm: Duration,
+    /// The whole call, including pre/post-processing.
     pub total: Duration,
     pub model_calls: u32,
 }
 
 impl Timings {
+    /// Time neither in a model nor waiting for the VLM: our pre/post-processing.
+    pub fn overhead(&self) -> Duration {
+        self.total.saturating_sub(self.model + self.vlm)
+    }
+
     pub fn add(&mut self, o: &Timings) {
         self.model += o.model;
+        self.vlm += o.vlm;
         self.total += o.total;
         self.model_calls += o.model_calls;
     }

@@ -73,3 +73,14 @@ pub trait TextEmbedder: Send + Sync {
     /// One L2-normalised embedding per text.
     fn embed(&self, texts: &[&str]) -> Result<Vec<Vec<f32>>, PerceiveError>;
 }
+
+/// A source of per-image perception: the ONNX + VLM pipeline, imported precomputed files, or
+/// the ground-truth oracle. `perceive_dataset` runs any source with caching and progress.
+pub trait PerceptionSource: Send + Sync {
+    /// Identifies the source and every setting that changes its output; it is part of the
+    /// per-image cache key, so a different model or threshold recomputes.
+    fn fingerprint(&self) -> String;
+    /// Perceive one image. `encoded` is the image file's bytes (sources that only need the
+    /// name, such as imports, may ignore them).
+    fn perceive(&self, image_name: &str, encoded: &[u8]) -> Result<ImagePerception, PerceiveError>;
+}
