@@ -252,7 +252,10 @@ pub fn parse_categories(answer: &str, max: usize) -> Vec<String> {
     let mut out: Vec<String> = Vec::new();
     for it in items {
         let words = it.split_whitespace().count();
-        let ok = (1..=4).contains(&words) && it.chars().any(|c| c.is_alphabetic()) && !it.contains("image");
+        let ok = (1..=4).contains(&words)
+            && it.chars().any(|c| c.is_alphabetic())
+            && it.chars().all(|c| c.is_alphanumeric() || " -'/&".contains(c))
+            && !it.contains("image");
         if ok && !out.contains(&it) {
             out.push(it);
         }
@@ -272,7 +275,10 @@ pub fn parse_caption(answer: &str) -> String {
     }
     let t = answer.trim();
     let t = ["caption:", "description:"].iter().fold(t, |t, p| {
-        if t.len() >= p.len() && t[..p.len()].eq_ignore_ascii_case(p) { t[p.len()..].trim() } else { t }
+        match t.get(..p.len()) {
+            Some(head) if head.eq_ignore_ascii_case(p) => t[p.len()..].trim(),
+            _ => t,
+        }
     });
     t.split_whitespace().collect::<Vec<_>>().join(" ")
 }
@@ -304,7 +310,8 @@ pub fn parse_triple(answer: &str) -> Option<Triple> {
     let field = |k: &str| {
         answer.lines().find_map(|l| {
             let l = l.trim().trim_start_matches(['-', '*', ' ']);
-            (l.len() > k.len() && l[..k.len()].eq_ignore_ascii_case(k) && l[k.len()..].starts_with(':')).then(|| l[k.len() + 1..].trim().to_string())
+            let head = l.get(..k.len())?;
+            (head.eq_ignore_ascii_case(k) && l[k.len()..].starts_with(':')).then(|| l[k.len() + 1..].trim().to_string())
         })
     };
     match (field("subject"), field("predicate"), field("object")) {
@@ -330,6 +337,7 @@ mod tests {
     fn parse_categories_drops_junk() {
         assert!(parse_categories("", 10).is_empty());
         assert!(parse_categories("!!! ???", 10).is_empty());
+        assert!(parse_categories("¯\\_(ツ)_/¯ !!!", 10).is_empty());
         let long = "this is a sentence that is far too long to be a category name";
         assert!(parse_categories(long, 10).is_empty());
     }
@@ -348,6 +356,8 @@ mod tests {
         assert_eq!(parse_triple("cup | on | the table"), want);
         assert_eq!(parse_triple("Subject: cup\nPredicate: on\nObject: table"), want);
         assert_eq!(parse_triple("I cannot tell."), None);
+        assert_eq!(parse_triple("ツツツ: x\nsubjeツ: y"), None);
+        assert_eq!(parse_caption("ツツ"), "ツツ");
         assert_eq!(parse_triple("< | on | table>"), None);
     }
 
