@@ -13,6 +13,7 @@
 //! Invariant for every source: mask ids in `levels` index `masks`, each mask's `level` is the
 //! level whose map it was painted into, and objects/relations refer to masks/objects by index.
 
+pub mod cli;
 pub mod clip;
 pub mod config;
 pub mod detect;
