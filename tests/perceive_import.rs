@@ -44,7 +44,9 @@ fn write_files(dir: &Path) -> bool {
     match Command::new(&py).args(["-c", WRITER]).arg(dir).status() {
         Ok(s) if s.success() => true,
         _ => {
-            perceive_common::missing::<()>(&format!("{py} with numpy could not write the test files"));
+            perceive_common::missing::<()>(&format!(
+                "{py} with numpy could not write the test files"
+            ));
             false
         }
     }
@@ -61,17 +63,32 @@ fn import_reads_numpy_files_in_every_layout() {
     for name in ["f32i.png", "fl"] {
         let other = src.perceive(name, &[]).map(|p| p.levels);
         if name == "fl" {
-            assert_eq!(other.unwrap(), c.levels, "{name}: same maps as the C-order int16 file");
+            assert_eq!(
+                other.unwrap(),
+                c.levels,
+                "{name}: same maps as the C-order int16 file"
+            );
         } else {
             // f32i's _r.json is bad on purpose; its maps still parse identically.
-            assert!(other.unwrap_err().to_string().contains("captions[0].id.default"));
+            assert!(
+                other
+                    .unwrap_err()
+                    .to_string()
+                    .contains("captions[0].id.default")
+            );
         }
     }
     let f = read_npy(&dir.path().join("f32i_s.npy")).unwrap();
     let cc = read_npy(&dir.path().join("c16_s.npy")).unwrap();
     assert_eq!((f.dtype.as_str(), cc.dtype.as_str()), ("<i4", "<i2"));
-    assert_eq!(f.data, cc.data, "Fortran order is transposed back to C order");
-    assert_eq!((c.width, c.height, c.levels.len(), c.masks.len()), (5, 4, 2, 4));
+    assert_eq!(
+        f.data, cc.data,
+        "Fortran order is transposed back to C order"
+    );
+    assert_eq!(
+        (c.width, c.height, c.levels.len(), c.masks.len()),
+        (5, 4, 2, 4)
+    );
     let levels: Vec<u32> = c.masks.iter().map(|m| m.level).collect();
     assert_eq!(levels, vec![0, 0, 1, 1]);
     assert_eq!(c.masks[1].bbox, [2.0, 0.0, 4.0, 2.0]);
@@ -81,10 +98,26 @@ fn import_reads_numpy_files_in_every_layout() {
     assert_eq!(mask_of(&c, 2).area(), 8);
     // Graph: captions tie to masks by their default-level ids; the relation parses.
     assert_eq!(c.objects.len(), 2);
-    assert_eq!((c.objects[0].category.as_str(), c.objects[0].mask), ("Mug", 1));
-    assert_eq!((c.objects[1].category.as_str(), c.objects[1].caption.as_str()), ("Table", "a wooden table"));
+    assert_eq!(
+        (c.objects[0].category.as_str(), c.objects[0].mask),
+        ("Mug", 1)
+    );
+    assert_eq!(
+        (
+            c.objects[1].category.as_str(),
+            c.objects[1].caption.as_str()
+        ),
+        ("Table", "a wooden table")
+    );
     assert_eq!(c.relations.len(), 1);
-    assert_eq!((c.relations[0].subject, c.relations[0].predicate.as_str(), c.relations[0].object), (0, "on", 1));
+    assert_eq!(
+        (
+            c.relations[0].subject,
+            c.relations[0].predicate.as_str(),
+            c.relations[0].object
+        ),
+        (0, "on", 1)
+    );
 }
 
 #[test]
@@ -97,7 +130,10 @@ fn import_rejects_bad_files_naming_them() {
     let e = src.load("bad").unwrap_err().to_string();
     assert!(e.contains("bad_s.npy") && e.contains("id 5"), "{e}");
     let e = src.load("frac").unwrap_err().to_string();
-    assert!(e.contains("frac_s.npy") && e.contains("not an integer"), "{e}");
+    assert!(
+        e.contains("frac_s.npy") && e.contains("not an integer"),
+        "{e}"
+    );
     let e = src.load("cplx").unwrap_err().to_string();
     assert!(e.contains("unsupported dtype"), "{e}");
     let e = src.load("missing").unwrap_err().to_string();

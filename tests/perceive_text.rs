@@ -8,10 +8,14 @@ use gaussiangraph::perceive::text::{TextEncoder, cosine};
 
 #[test]
 fn minilm_cosines_match_reference_values() {
-    let Some(dir) = perceive_common::model_dir() else { return };
+    let Some(dir) = perceive_common::model_dir() else {
+        return;
+    };
     let enc = TextEncoder::from_model_dir(&dir).expect("load MiniLM");
     assert_eq!(enc.dim(), 384);
-    let v = enc.embed(&["a red coffee mug", "a cup for drinking", "a wooden chair"]).unwrap();
+    let v = enc
+        .embed(&["a red coffee mug", "a cup for drinking", "a wooden chair"])
+        .unwrap();
     for e in &v {
         let n: f32 = e.iter().map(|x| x * x).sum::<f32>().sqrt();
         assert!((n - 1.0).abs() < 1e-4, "not unit length: {n}");
@@ -24,7 +28,9 @@ fn minilm_cosines_match_reference_values() {
 
 #[test]
 fn minilm_embedding_is_independent_of_batch() {
-    let Some(dir) = perceive_common::model_dir() else { return };
+    let Some(dir) = perceive_common::model_dir() else {
+        return;
+    };
     let enc = TextEncoder::from_model_dir(&dir).unwrap();
     let alone = enc.embed(&["a wooden chair"]).unwrap().remove(0);
     let long = "a very long sentence about a sofa standing next to a lamp in a quiet living room";
@@ -35,9 +41,19 @@ fn minilm_embedding_is_independent_of_batch() {
 
 #[test]
 fn minilm_missing_files_name_the_path() {
-    let Some(dir) = perceive_common::model_dir() else { return };
-    let e = TextEncoder::load(&dir.join("minilm/nope.onnx"), &dir.join("minilm/tokenizer.json")).unwrap_err();
+    let Some(dir) = perceive_common::model_dir() else {
+        return;
+    };
+    let e = TextEncoder::load(
+        &dir.join("minilm/nope.onnx"),
+        &dir.join("minilm/tokenizer.json"),
+    )
+    .unwrap_err();
     assert!(e.to_string().contains("nope.onnx"), "{e}");
-    let e = TextEncoder::load(&dir.join("minilm/model.onnx"), &dir.join("minilm/nope.json")).unwrap_err();
+    let e = TextEncoder::load(
+        &dir.join("minilm/model.onnx"),
+        &dir.join("minilm/nope.json"),
+    )
+    .unwrap_err();
     assert!(e.to_string().contains("nope.json"), "{e}");
 }

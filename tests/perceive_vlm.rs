@@ -36,7 +36,9 @@ fn real_server_json_object_answers_parse() {
     let Some(server) = llm::shared() else { return };
     let c = real_client(server, ResponseFormat::JsonObject);
     let schema = json!({"type": "object", "properties": {"categories": {"type": "array", "items": {"type": "string"}}}, "required": ["categories"]});
-    let raw = c.block_on(c.chat("List the object categories in a kitchen.", None, &schema)).unwrap();
+    let raw = c
+        .block_on(c.chat("List the object categories in a kitchen.", None, &schema))
+        .unwrap();
     let v = extract_json(&raw).unwrap_or_else(|| panic!("enforced schema gave non-JSON: {raw:?}"));
     assert!(v["categories"].is_array(), "{raw}");
     let cats = c.block_on(c.categories(None)).unwrap();
@@ -65,7 +67,9 @@ fn real_server_rejects_json_schema_style_with_500() {
     let Some(server) = llm::shared() else { return };
     let c = real_client(server, ResponseFormat::JsonSchema);
     match c.block_on(c.categories(None)) {
-        Err(PerceiveError::Endpoint { message, transient, .. }) => {
+        Err(PerceiveError::Endpoint {
+            message, transient, ..
+        }) => {
             assert!(message.contains("HTTP 500"), "{message}");
             assert!(transient);
         }
@@ -95,7 +99,8 @@ struct Fake {
 }
 
 fn ok(content: &str) -> Response {
-    Json(json!({"choices": [{"index": 0, "message": {"role": "assistant", "content": content}}]})).into_response()
+    Json(json!({"choices": [{"index": 0, "message": {"role": "assistant", "content": content}}]}))
+        .into_response()
 }
 
 async fn handler(State(f): State<Arc<Fake>>, Json(body): Json<Value>) -> Response {
@@ -116,7 +121,13 @@ async fn handler(State(f): State<Arc<Fake>>, Json(body): Json<Value>) -> Respons
         Mode::RefuseImages => {
             let has_image = body.to_string().contains("image_url");
             if has_image {
-                (StatusCode::BAD_REQUEST, Json(json!({"error": {"message": "image input is not supported by this model"}}))).into_response()
+                (
+                    StatusCode::BAD_REQUEST,
+                    Json(
+                        json!({"error": {"message": "image input is not supported by this model"}}),
+                    ),
+                )
+                    .into_response()
             } else {
                 ok("mug, table")
             }
@@ -145,16 +156,35 @@ fn fake(mode: Mode) -> FakeServer {
         max_in_flight: AtomicUsize::new(0),
         bodies: Mutex::new(Vec::new()),
     });
-    let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().unwrap();
-    let app = axum::Router::new().route("/v1/chat/completions", axum::routing::post(handler)).with_state(state.clone());
-    let listener = rt.block_on(tokio::net::TcpListener::bind("127.0.0.1:0")).unwrap();
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .unwrap();
+    let app = axum::Router::new()
+        .route("/v1/chat/completions", axum::routing::post(handler))
+        .with_state(state.clone());
+    let listener = rt
+        .block_on(tokio::net::TcpListener::bind("127.0.0.1:0"))
+        .unwrap();
     let url = format!("http://{}", listener.local_addr().unwrap());
     rt.spawn(async move { axum::serve(listener, app).await.unwrap() });
-    FakeServer { _rt: rt, url, state }
+    FakeServer {
+        _rt: rt,
+        url,
+        state,
+    }
 }
 
 fn client(url: &str, retries: u32, timeout_s: f64) -> VlmClient {
-    VlmClient::new(&VlmConfig { endpoint: url.into(), retries, timeout_s, retry_backoff_ms: 1, ..Default::default() }).unwrap()
+    VlmClient::new(&VlmConfig {
+        endpoint: url.into(),
+        retries,
+        timeout_s,
+        retry_backoff_ms: 1,
+        ..Default::default()
+    })
+    .unwrap()
 }
 
 const IMG: &str = "data:image/jpeg;base64,/9j/AAAA";
@@ -175,10 +205,18 @@ fn vlm_gives_up_after_retries_with_transient_error() {
     let s = fake(Mode::AlwaysFail);
     let c = client(&s.url, 1, 5.0);
     match c.block_on(c.categories(None)) {
-        Err(PerceiveError::Endpoint { message, transient: true, .. }) => assert!(message.contains("HTTP 503"), "{message}"),
+        Err(PerceiveError::Endpoint {
+            message,
+            transient: true,
+            ..
+        }) => assert!(message.contains("HTTP 503"), "{message}"),
         other => panic!("{other:?}"),
     }
-    assert_eq!(s.state.calls.load(Ordering::SeqCst), 2, "one try + one retry");
+    assert_eq!(
+        s.state.calls.load(Ordering::SeqCst),
+        2,
+        "one try + one retry"
+    );
 }
 
 #[test]
@@ -186,7 +224,11 @@ fn vlm_times_out() {
     let s = fake(Mode::Slow);
     let c = client(&s.url, 0, 0.3);
     match c.block_on(c.caption("mug", None)) {
-        Err(PerceiveError::Endpoint { message, transient: true, .. }) => assert!(message.contains("timed out"), "{message}"),
+        Err(PerceiveError::Endpoint {
+            message,
+            transient: true,
+            ..
+        }) => assert!(message.contains("timed out"), "{message}"),
         other => panic!("{other:?}"),
     }
 }
@@ -208,30 +250,60 @@ fn vlm_refused_image_is_not_retried() {
     let s = fake(Mode::RefuseImages);
     let c = client(&s.url, 3, 5.0);
     match c.block_on(c.categories(Some(IMG))) {
-        Err(PerceiveError::Endpoint { message, transient: false, .. }) => assert!(message.contains("refused the image"), "{message}"),
+        Err(PerceiveError::Endpoint {
+            message,
+            transient: false,
+            ..
+        }) => assert!(message.contains("refused the image"), "{message}"),
         other => panic!("{other:?}"),
     }
     assert_eq!(s.state.calls.load(Ordering::SeqCst), 1);
     // Text-only requests still work against the same server.
-    assert_eq!(c.block_on(c.categories(None)).unwrap(), vec!["mug", "table"]);
+    assert_eq!(
+        c.block_on(c.categories(None)).unwrap(),
+        vec!["mug", "table"]
+    );
 }
 
 #[test]
 fn vlm_bounds_concurrency() {
     let s = fake(Mode::Hold);
-    let c = VlmClient::new(&VlmConfig { endpoint: s.url.clone(), max_concurrency: 2, ..Default::default() }).unwrap();
-    let answers = c.block_on(futures::future::join_all((0..6).map(|_| c.relation("cup", "table", None))));
-    assert!(answers.iter().all(|a| a.as_ref().unwrap().as_ref().unwrap().predicate == "on"));
+    let c = VlmClient::new(&VlmConfig {
+        endpoint: s.url.clone(),
+        max_concurrency: 2,
+        ..Default::default()
+    })
+    .unwrap();
+    let answers = c.block_on(futures::future::join_all(
+        (0..6).map(|_| c.relation("cup", "table", None)),
+    ));
+    assert!(
+        answers
+            .iter()
+            .all(|a| a.as_ref().unwrap().as_ref().unwrap().predicate == "on")
+    );
     assert_eq!(s.state.calls.load(Ordering::SeqCst), 6);
-    assert_eq!(s.state.max_in_flight.load(Ordering::SeqCst), 2, "at most max_concurrency requests at once");
+    assert_eq!(
+        s.state.max_in_flight.load(Ordering::SeqCst),
+        2,
+        "at most max_concurrency requests at once"
+    );
 }
 
 #[test]
 fn vlm_sends_json_schema_style_when_configured() {
     let s = fake(Mode::FailThenOk(0));
-    let c = VlmClient::new(&VlmConfig { endpoint: s.url.clone(), response_format: ResponseFormat::JsonSchema, ..Default::default() }).unwrap();
+    let c = VlmClient::new(&VlmConfig {
+        endpoint: s.url.clone(),
+        response_format: ResponseFormat::JsonSchema,
+        ..Default::default()
+    })
+    .unwrap();
     c.block_on(c.categories(None)).unwrap();
     let body = &s.state.bodies.lock().unwrap()[0];
     assert_eq!(body["response_format"]["type"], "json_schema");
-    assert_eq!(body["response_format"]["json_schema"]["schema"]["required"][0], "categories");
+    assert_eq!(
+        body["response_format"]["json_schema"]["schema"]["required"][0],
+        "categories"
+    );
 }

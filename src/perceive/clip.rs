@@ -40,9 +40,16 @@ fn first_port(m: &OnnxModel, inputs: bool, prefer: &[&str]) -> Result<String, Pe
     let list = if inputs { &m.inputs } else { &m.outputs };
     prefer
         .iter()
-        .find_map(|p| list.iter().find(|(n, _, _)| n == p).map(|(n, _, _)| n.clone()))
+        .find_map(|p| {
+            list.iter()
+                .find(|(n, _, _)| n == p)
+                .map(|(n, _, _)| n.clone())
+        })
         .or_else(|| list.first().map(|(n, _, _)| n.clone()))
-        .ok_or_else(|| PerceiveError::Model { model: m.path.display().to_string(), message: "model has no ports".into() })
+        .ok_or_else(|| PerceiveError::Model {
+            model: m.path.display().to_string(),
+            message: "model has no ports".into(),
+        })
 }
 
 impl Clip {
@@ -54,20 +61,50 @@ impl Clip {
         let visual_out = first_port(&visual, false, &["embedding", "image_embeds"])?;
         let text_in = first_port(&textual, true, &["text", "input_ids"])?;
         let text_out = first_port(&textual, false, &["embedding", "text_embeds"])?;
-        visual.require(&[Port { name: &visual_in, ty: Ty::Float32 }], &[Port { name: &visual_out, ty: Ty::Float32 }])?;
+        visual.require(
+            &[Port {
+                name: &visual_in,
+                ty: Ty::Float32,
+            }],
+            &[Port {
+                name: &visual_out,
+                ty: Ty::Float32,
+            }],
+        )?;
         let text_ty = textual.input_type(&text_in).unwrap_or(Ty::Int64);
-        textual.require(&[Port { name: &text_in, ty: text_ty }], &[Port { name: &text_out, ty: Ty::Float32 }])?;
+        textual.require(
+            &[Port {
+                name: &text_in,
+                ty: text_ty,
+            }],
+            &[Port {
+                name: &text_out,
+                ty: Ty::Float32,
+            }],
+        )?;
         let tokenizer = load_tokenizer(&cfg.tokenizer)?;
         let tok_err = |what: &str| PerceiveError::Malformed {
             file: cfg.tokenizer.display().to_string(),
             location: "added_tokens".into(),
             message: format!("no {what} token"),
         };
-        let sot = tokenizer.token_to_id("<|startoftext|>").ok_or_else(|| tok_err("<|startoftext|>"))?;
-        let eot = tokenizer.token_to_id("<|endoftext|>").ok_or_else(|| tok_err("<|endoftext|>"))?;
-        let dim = visual.outputs.iter().find(|(n, _, _)| *n == visual_out).and_then(|(_, _, s)| s.last().copied()).unwrap_or(512);
+        let sot = tokenizer
+            .token_to_id("<|startoftext|>")
+            .ok_or_else(|| tok_err("<|startoftext|>"))?;
+        let eot = tokenizer
+            .token_to_id("<|endoftext|>")
+            .ok_or_else(|| tok_err("<|endoftext|>"))?;
+        let dim = visual
+            .outputs
+            .iter()
+            .find(|(n, _, _)| *n == visual_out)
+            .and_then(|(_, _, s)| s.last().copied())
+            .unwrap_or(512);
         if dim <= 0 {
-            return Err(PerceiveError::Model { model: cfg.visual.display().to_string(), message: "output dim unknown".into() });
+            return Err(PerceiveError::Model {
+                model: cfg.visual.display().to_string(),
+                message: "output dim unknown".into(),
+            });
         }
         Ok(Clip {
             cfg: cfg.clone(),
@@ -87,13 +124,25 @@ impl Clip {
 
     /// CLIP's fixed-length token ids for one text.
     pub fn tokenize(&self, text: &str) -> Result<Vec<i64>, PerceiveError> {
-        let enc = self.tokenizer.encode(text, false).map_err(|e| PerceiveError::Model {
-            model: self.cfg.tokenizer.display().to_string(),
-            message: format!("tokenizer: {e}"),
-        })?;
-        let body: Vec<u32> =
-            enc.get_ids().iter().copied().filter(|id| *id != self.sot && *id != self.eot).collect();
-        Ok(pack_tokens(&body, self.sot, self.eot, self.cfg.context_length))
+        let enc = self
+            .tokenizer
+            .encode(text, false)
+            .map_err(|e| PerceiveError::Model {
+                model: self.cfg.tokenizer.display().to_string(),
+                message: format!("tokenizer: {e}"),
+            })?;
+        let body: Vec<u32> = enc
+            .get_ids()
+            .iter()
+            .copied()
+            .filter(|id| *id != self.sot && *id != self.eot)
+            .collect();
+        Ok(pack_tokens(
+            &body,
+            self.sot,
+            self.eot,
+            self.cfg.context_length,
+        ))
     }
 
     fn batch_limit(m: &OnnxModel, name: &str, want: usize) -> usize {
@@ -104,19 +153,36 @@ impl Clip {
     }
 
     /// Features of square RGB crops (any size; resized to `image_size`).
-    pub fn embed_images(&self, crops: &[RgbImage], t: &mut Timings) -> Result<Vec<Vec<f32>>, PerceiveError> {
+    pub fn embed_images(
+        &self,
+        crops: &[RgbImage],
+        t: &mut Timings,
+    ) -> Result<Vec<Vec<f32>>, PerceiveError> {
         let s = self.cfg.image_size as usize;
         let limit = Self::batch_limit(&self.visual, &self.visual_in, self.cfg.batch);
         let mut out = Vec::with_capacity(crops.len());
         for chunk in crops.chunks(limit) {
             let mut data = Vec::with_capacity(chunk.len() * 3 * s * s);
             for c in chunk {
-                data.extend(to_chw_normalized(c, [0, 0, c.width(), c.height()], s, s, self.cfg.mean, self.cfg.std));
+                data.extend(to_chw_normalized(
+                    c,
+                    [0, 0, c.width(), c.height()],
+                    s,
+                    s,
+                    self.cfg.mean,
+                    self.cfg.std,
+                ));
             }
             let start = Instant::now();
             let (shape, v) = self
                 .visual
-                .run_f32(vec![(self.visual_in.as_str(), tensor(&[chunk.len(), 3, s, s], data)?)], &[&self.visual_out])?
+                .run_f32(
+                    vec![(
+                        self.visual_in.as_str(),
+                        tensor(&[chunk.len(), 3, s, s], data)?,
+                    )],
+                    &[&self.visual_out],
+                )?
                 .remove(0);
             t.model += start.elapsed();
             t.model_calls += 1;
@@ -126,7 +192,12 @@ impl Clip {
         Ok(out)
     }
 
-    fn check(&self, shape: &[usize], b: usize, model: &std::path::Path) -> Result<(), PerceiveError> {
+    fn check(
+        &self,
+        shape: &[usize],
+        b: usize,
+        model: &std::path::Path,
+    ) -> Result<(), PerceiveError> {
         if shape != [b, self.dim] {
             return Err(PerceiveError::Model {
                 model: model.display().to_string(),
@@ -163,7 +234,13 @@ impl TextEmbedder for Clip {
             }
             let (shape, v) = self
                 .textual
-                .run_f32(vec![(self.text_in.as_str(), int_tensor(self.text_ty, &[chunk.len(), l], &ids)?)], &[&self.text_out])?
+                .run_f32(
+                    vec![(
+                        self.text_in.as_str(),
+                        int_tensor(self.text_ty, &[chunk.len(), l], &ids)?,
+                    )],
+                    &[&self.text_out],
+                )?
                 .remove(0);
             self.check(&shape, chunk.len(), &self.cfg.textual)?;
             out.extend(v.chunks(self.dim).map(|r| l2_normalize(r.to_vec())));

@@ -281,7 +281,11 @@ pub struct PairConfig {
 
 impl Default for PairConfig {
     fn default() -> Self {
-        PairConfig { clip_threshold: 0.8, centre_distance_ratio: Some(0.3), max_pairs: 20 }
+        PairConfig {
+            clip_threshold: 0.8,
+            centre_distance_ratio: Some(0.3),
+            max_pairs: 20,
+        }
     }
 }
 
@@ -294,7 +298,11 @@ fn bad(field: &str, message: impl Into<String>) -> PerceiveError {
 }
 
 fn unit(field: &str, v: f32) -> Result<(), PerceiveError> {
-    if (0.0..=1.0).contains(&v) { Ok(()) } else { Err(bad(field, format!("{v} is outside [0, 1]"))) }
+    if (0.0..=1.0).contains(&v) {
+        Ok(())
+    } else {
+        Err(bad(field, format!("{v} is outside [0, 1]")))
+    }
 }
 
 impl PerceiveConfig {
@@ -331,7 +339,10 @@ impl PerceiveConfig {
         }
         if let Some(c) = &self.clip {
             if c.image_size == 0 || c.context_length < 2 || c.batch == 0 {
-                return Err(bad("clip", "image_size, batch must be > 0 and context_length >= 2"));
+                return Err(bad(
+                    "clip",
+                    "image_size, batch must be > 0 and context_length >= 2",
+                ));
             }
             if c.std.iter().any(|s| *s <= 0.0) {
                 return Err(bad("clip.std", "must be positive"));
@@ -341,17 +352,26 @@ impl PerceiveConfig {
             unit("detector.box_threshold", d.box_threshold)?;
             unit("detector.text_threshold", d.text_threshold)?;
             unit("detector.fallback_box_threshold", d.fallback_box_threshold)?;
-            unit("detector.fallback_text_threshold", d.fallback_text_threshold)?;
+            unit(
+                "detector.fallback_text_threshold",
+                d.fallback_text_threshold,
+            )?;
             unit("detector.nms_threshold", d.nms_threshold)?;
             if d.shortest_edge == 0 || d.longest_edge < d.shortest_edge {
-                return Err(bad("detector.shortest_edge", "need 0 < shortest_edge <= longest_edge"));
+                return Err(bad(
+                    "detector.shortest_edge",
+                    "need 0 < shortest_edge <= longest_edge",
+                ));
             }
         }
         if let Some(v) = &self.vlm {
             if !(v.endpoint.starts_with("http://") || v.endpoint.starts_with("https://")) {
-                return Err(bad("vlm.endpoint", format!("{:?} is not an http(s) URL", v.endpoint)));
+                return Err(bad(
+                    "vlm.endpoint",
+                    format!("{:?} is not an http(s) URL", v.endpoint),
+                ));
             }
-            if !(v.timeout_s > 0.0) || v.max_concurrency == 0 {
+            if v.timeout_s.is_nan() || v.timeout_s <= 0.0 || v.max_concurrency == 0 {
                 return Err(bad("vlm", "timeout_s and max_concurrency must be > 0"));
             }
         }
@@ -382,7 +402,10 @@ mod tests {
         let sam = c.sam.as_ref().unwrap();
         assert_eq!(sam.points_per_side, 8);
         assert_eq!(sam.pred_iou_thresh, 0.88);
-        assert_eq!(c.vlm.as_ref().unwrap().response_format, ResponseFormat::JsonSchema);
+        assert_eq!(
+            c.vlm.as_ref().unwrap().response_format,
+            ResponseFormat::JsonSchema
+        );
         c.validate().unwrap();
     }
 
@@ -394,14 +417,35 @@ mod tests {
 
     #[test]
     fn config_validate_names_bad_field() {
-        let mut c = PerceiveConfig::default();
-        c.sam = Some(SamConfig { pred_iou_thresh: 1.5, ..Default::default() });
+        let mut c = PerceiveConfig {
+            sam: Some(SamConfig {
+                pred_iou_thresh: 1.5,
+                ..Default::default()
+            }),
+            ..Default::default()
+        };
         let e = c.validate().unwrap_err().to_string();
         assert!(e.contains("sam.pred_iou_thresh"), "{e}");
-        c.sam = Some(SamConfig { points_per_side: 0, ..Default::default() });
-        assert!(c.validate().unwrap_err().to_string().contains("points_per_side"));
+        c.sam = Some(SamConfig {
+            points_per_side: 0,
+            ..Default::default()
+        });
+        assert!(
+            c.validate()
+                .unwrap_err()
+                .to_string()
+                .contains("points_per_side")
+        );
         c.sam = None;
-        c.vlm = Some(VlmConfig { endpoint: "ftp://x".into(), ..Default::default() });
-        assert!(c.validate().unwrap_err().to_string().contains("vlm.endpoint"));
+        c.vlm = Some(VlmConfig {
+            endpoint: "ftp://x".into(),
+            ..Default::default()
+        });
+        assert!(
+            c.validate()
+                .unwrap_err()
+                .to_string()
+                .contains("vlm.endpoint")
+        );
     }
 }

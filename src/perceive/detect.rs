@@ -17,13 +17,13 @@ use image::RgbImage;
 use ort::value::TensorElementType as Ty;
 use tokenizers::Tokenizer;
 
+use super::PerceiveError;
 use super::config::{DetectorConfig, PerceiveConfig};
 use super::image::to_chw_normalized;
 use super::onnx::{OnnxModel, Port, int_tensor, tensor};
 use super::post::nms;
 use super::sam::Timings;
 use super::text::load_tokenizer;
-use super::PerceiveError;
 
 const IMAGENET_MEAN: [f32; 3] = [0.485, 0.456, 0.406];
 const IMAGENET_STD: [f32; 3] = [0.229, 0.224, 0.225];
@@ -68,7 +68,13 @@ fn sigmoid(x: f32) -> f32 {
 
 /// Decode one image's outputs: `logits` is `q × l`, `token_cat[t]` the category of token `t`.
 /// Returns per query `(category, score)` of its best category, or `None` for no text token.
-pub fn best_categories(logits: &[f32], q: usize, l: usize, token_cat: &[Option<usize>], n_cats: usize) -> Vec<Option<(usize, f32)>> {
+pub fn best_categories(
+    logits: &[f32],
+    q: usize,
+    l: usize,
+    token_cat: &[Option<usize>],
+    n_cats: usize,
+) -> Vec<Option<(usize, f32)>> {
     (0..q)
         .map(|qi| {
             let row = &logits[qi * l..(qi + 1) * l];
@@ -97,7 +103,9 @@ pub fn select_detections(
     let mut out = Vec::new();
     for c in 0..n_cats {
         let pass = |bt: f32, tt: f32| -> Vec<usize> {
-            (0..best.len()).filter(|i| matches!(best[*i], Some((bc, s)) if bc == c && s > bt && s > tt)).collect()
+            (0..best.len())
+                .filter(|i| matches!(best[*i], Some((bc, s)) if bc == c && s > bt && s > tt))
+                .collect()
         };
         let mut idx = pass(cfg.box_threshold, cfg.text_threshold);
         let mut fallback = false;
@@ -106,9 +114,20 @@ pub fn select_detections(
             fallback = true;
         }
         let b: Vec<[f32; 4]> = idx.iter().map(|i| boxes[*i]).collect();
-        let s: Vec<f32> = idx.iter().map(|i| best[*i].map(|x| x.1).unwrap_or(0.0)).collect();
-        for k in nms(&b, &s, cfg.nms_threshold).into_iter().take(cfg.max_per_category) {
-            out.push(Detection { category: c, bbox: b[k], score: s[k], fallback });
+        let s: Vec<f32> = idx
+            .iter()
+            .map(|i| best[*i].map(|x| x.1).unwrap_or(0.0))
+            .collect();
+        for k in nms(&b, &s, cfg.nms_threshold)
+            .into_iter()
+            .take(cfg.max_per_category)
+        {
+            out.push(Detection {
+                category: c,
+                bbox: b[k],
+                score: s[k],
+                fallback,
+            });
         }
     }
     out
@@ -132,29 +151,65 @@ impl Detector {
     pub fn load(pcfg: &PerceiveConfig, cfg: &DetectorConfig) -> Result<Detector, PerceiveError> {
         let model = OnnxModel::load(pcfg, &cfg.model)?;
         model.require(
-            &[Port { name: "pixel_values", ty: Ty::Float32 }, Port { name: "input_ids", ty: Ty::Int64 }],
-            &[Port { name: "logits", ty: Ty::Float32 }, Port { name: "pred_boxes", ty: Ty::Float32 }],
+            &[
+                Port {
+                    name: "pixel_values",
+                    ty: Ty::Float32,
+                },
+                Port {
+                    name: "input_ids",
+                    ty: Ty::Int64,
+                },
+            ],
+            &[
+                Port {
+                    name: "logits",
+                    ty: Ty::Float32,
+                },
+                Port {
+                    name: "pred_boxes",
+                    ty: Ty::Float32,
+                },
+            ],
         )?;
         let mut tokenizer = load_tokenizer(&cfg.tokenizer)?;
         tokenizer.with_padding(None);
         tokenizer
-            .with_truncation(Some(tokenizers::TruncationParams { max_length: MAX_TEXT, ..Default::default() }))
+            .with_truncation(Some(tokenizers::TruncationParams {
+                max_length: MAX_TEXT,
+                ..Default::default()
+            }))
             .map_err(|e| PerceiveError::Malformed {
                 file: cfg.tokenizer.display().to_string(),
                 location: "truncation".into(),
                 message: e.to_string(),
             })?;
-        Ok(Detector { cfg: cfg.clone(), model, tokenizer })
+        Ok(Detector {
+            cfg: cfg.clone(),
+            model,
+            tokenizer,
+        })
     }
 
     /// Boxes for each category in `img`.
-    pub fn detect(&self, img: &RgbImage, categories: &[String], t: &mut Timings) -> Result<Vec<Detection>, PerceiveError> {
+    pub fn detect(
+        &self,
+        img: &RgbImage,
+        categories: &[String],
+        t: &mut Timings,
+    ) -> Result<Vec<Detection>, PerceiveError> {
         if categories.is_empty() {
             return Ok(Vec::new());
         }
-        let err = |m: String| PerceiveError::Model { model: self.cfg.model.display().to_string(), message: m };
+        let err = |m: String| PerceiveError::Model {
+            model: self.cfg.model.display().to_string(),
+            message: m,
+        };
         let (text, spans) = caption(categories);
-        let enc = self.tokenizer.encode(text.as_str(), true).map_err(|e| err(format!("tokenizer: {e}")))?;
+        let enc = self
+            .tokenizer
+            .encode(text.as_str(), true)
+            .map_err(|e| err(format!("tokenizer: {e}")))?;
         let ids: Vec<i64> = enc.get_ids().iter().map(|i| *i as i64).collect();
         let token_cat: Vec<Option<usize>> = enc
             .get_offsets()
@@ -168,18 +223,42 @@ impl Detector {
             })
             .collect();
         let n = ids.len();
-        let (w, h) = target_size(img.width(), img.height(), self.cfg.shortest_edge, self.cfg.longest_edge);
+        let (w, h) = target_size(
+            img.width(),
+            img.height(),
+            self.cfg.shortest_edge,
+            self.cfg.longest_edge,
+        );
         let (w, h) = (w as usize, h as usize);
-        let chw = to_chw_normalized(img, [0, 0, img.width(), img.height()], w, h, IMAGENET_MEAN, IMAGENET_STD);
-        let mut inputs = vec![("pixel_values", tensor(&[1, 3, h, w], chw)?), ("input_ids", int_tensor(Ty::Int64, &[1, n], &ids)?)];
+        let chw = to_chw_normalized(
+            img,
+            [0, 0, img.width(), img.height()],
+            w,
+            h,
+            IMAGENET_MEAN,
+            IMAGENET_STD,
+        );
+        let mut inputs = vec![
+            ("pixel_values", tensor(&[1, 3, h, w], chw)?),
+            ("input_ids", int_tensor(Ty::Int64, &[1, n], &ids)?),
+        ];
         if self.model.input_type("attention_mask").is_some() {
-            inputs.push(("attention_mask", int_tensor(Ty::Int64, &[1, n], &vec![1; n])?));
+            inputs.push((
+                "attention_mask",
+                int_tensor(Ty::Int64, &[1, n], &vec![1; n])?,
+            ));
         }
         if self.model.input_type("token_type_ids").is_some() {
-            inputs.push(("token_type_ids", int_tensor(Ty::Int64, &[1, n], &vec![0; n])?));
+            inputs.push((
+                "token_type_ids",
+                int_tensor(Ty::Int64, &[1, n], &vec![0; n])?,
+            ));
         }
         if self.model.input_type("pixel_mask").is_some() {
-            inputs.push(("pixel_mask", int_tensor(Ty::Int64, &[1, h, w], &vec![1; w * h])?));
+            inputs.push((
+                "pixel_mask",
+                int_tensor(Ty::Int64, &[1, h, w], &vec![1; w * h])?,
+            ));
         }
         let start = Instant::now();
         let res = self.model.run_f32(inputs, &["logits", "pred_boxes"])?;
@@ -188,7 +267,9 @@ impl Detector {
         let (ls, ld) = &res[0];
         let (bs, bd) = &res[1];
         if ls.len() != 3 || bs.len() != 3 || ls[1] != bs[1] || bs[2] != 4 || ls[2] < n.min(ls[2]) {
-            return Err(err(format!("outputs logits {ls:?} / pred_boxes {bs:?} have unexpected shapes")));
+            return Err(err(format!(
+                "outputs logits {ls:?} / pred_boxes {bs:?} have unexpected shapes"
+            )));
         }
         let (q, l) = (ls[1], ls[2]);
         let best = best_categories(&ld[..q * l], q, l, &token_cat, categories.len());
@@ -205,7 +286,12 @@ impl Detector {
                 ]
             })
             .collect();
-        Ok(select_detections(&best, &boxes, categories.len(), &self.cfg))
+        Ok(select_detections(
+            &best,
+            &boxes,
+            categories.len(),
+            &self.cfg,
+        ))
     }
 }
 
@@ -239,8 +325,20 @@ mod tests {
     #[test]
     fn select_detections_applies_thresholds_then_fallback() {
         let cfg = DetectorConfig::default();
-        let best = vec![Some((0, 0.6)), Some((0, 0.45)), Some((1, 0.3)), Some((1, 0.1)), None];
-        let boxes = vec![[0.0, 0.0, 10.0, 10.0], [50.0, 50.0, 60.0, 60.0], [0.0, 0.0, 5.0, 5.0], [20.0, 20.0, 30.0, 30.0], [0.0; 4]];
+        let best = vec![
+            Some((0, 0.6)),
+            Some((0, 0.45)),
+            Some((1, 0.3)),
+            Some((1, 0.1)),
+            None,
+        ];
+        let boxes = vec![
+            [0.0, 0.0, 10.0, 10.0],
+            [50.0, 50.0, 60.0, 60.0],
+            [0.0, 0.0, 5.0, 5.0],
+            [20.0, 20.0, 30.0, 30.0],
+            [0.0; 4],
+        ];
         let d = select_detections(&best, &boxes, 3, &cfg);
         // cat 0: only 0.6 passes 0.5/0.4 (0.45 fails the box threshold); cat 1: fallback finds 0.3.
         assert_eq!(d.len(), 2);
@@ -250,7 +348,13 @@ mod tests {
 
     #[test]
     fn select_detections_text_threshold_can_reject() {
-        let cfg = DetectorConfig { box_threshold: 0.3, text_threshold: 0.7, fallback_box_threshold: 0.9, fallback_text_threshold: 0.9, ..Default::default() };
+        let cfg = DetectorConfig {
+            box_threshold: 0.3,
+            text_threshold: 0.7,
+            fallback_box_threshold: 0.9,
+            fallback_text_threshold: 0.9,
+            ..Default::default()
+        };
         let d = select_detections(&[Some((0, 0.6))], &[[0.0, 0.0, 1.0, 1.0]], 1, &cfg);
         assert!(d.is_empty());
     }
@@ -259,8 +363,18 @@ mod tests {
     fn select_detections_nms_at_0_2_per_category() {
         let cfg = DetectorConfig::default();
         // IoU(a, b) = 50/150 = 0.33 > 0.2 → b suppressed; c far away stays; d is another category.
-        let best = vec![Some((0, 0.9)), Some((0, 0.8)), Some((0, 0.7)), Some((1, 0.8))];
-        let boxes = vec![[0.0, 0.0, 10.0, 10.0], [5.0, 0.0, 15.0, 10.0], [40.0, 40.0, 50.0, 50.0], [1.0, 0.0, 11.0, 10.0]];
+        let best = vec![
+            Some((0, 0.9)),
+            Some((0, 0.8)),
+            Some((0, 0.7)),
+            Some((1, 0.8)),
+        ];
+        let boxes = vec![
+            [0.0, 0.0, 10.0, 10.0],
+            [5.0, 0.0, 15.0, 10.0],
+            [40.0, 40.0, 50.0, 50.0],
+            [1.0, 0.0, 11.0, 10.0],
+        ];
         let d = select_detections(&best, &boxes, 2, &cfg);
         let got: Vec<(usize, f32)> = d.iter().map(|x| (x.category, x.score)).collect();
         assert_eq!(got, vec![(0, 0.9), (0, 0.7), (1, 0.8)]);

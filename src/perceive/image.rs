@@ -11,8 +11,8 @@ use std::io::Cursor;
 use base64::Engine as _;
 use image::{Rgb, RgbImage};
 
-use super::post::Mask;
 use super::PerceiveError;
+use super::post::Mask;
 
 /// Sample positions and weights of one axis: output `i` reads source `i0`/`i1` with weight `t`.
 fn axis_taps(src: usize, dst: usize) -> Vec<(usize, usize, f32)> {
@@ -39,28 +39,51 @@ pub fn to_chw_normalized(
 ) -> Vec<f32> {
     let [rx0, ry0, rx1, ry1] = region;
     let (rw, rh) = ((rx1 - rx0).max(1) as usize, (ry1 - ry0).max(1) as usize);
-    let xs = axis_taps(rw, out_w);
+    // Byte offsets of the two taps of every output column, and their weight.
+    let xs: Vec<(usize, usize, f32)> = axis_taps(rw, out_w)
+        .into_iter()
+        .map(|(a, b, t)| ((a + rx0 as usize) * 3, (b + rx0 as usize) * 3, t))
+        .collect();
     let ys = axis_taps(rh, out_h);
     let plane = out_w * out_h;
     let mut out = vec![0f32; 3 * plane];
     let raw = img.as_raw();
     let stride = img.width() as usize * 3;
-    let px = |x: usize, y: usize, c: usize| raw[(y + ry0 as usize) * stride + (x + rx0 as usize) * 3 + c] as f32;
+    // (v / 255 − mean) / std = v · gain − bias
+    let gain: [f32; 3] = std::array::from_fn(|c| 1.0 / (255.0 * std[c]));
+    let bias: [f32; 3] = std::array::from_fn(|c| mean[c] / std[c]);
+    let (r, rest) = out.split_at_mut(plane);
+    let (g, b) = rest.split_at_mut(plane);
     for (oy, (y0, y1, ty)) in ys.iter().enumerate() {
-        for (ox, (x0, x1, tx)) in xs.iter().enumerate() {
-            for c in 0..3 {
-                let top = px(*x0, *y0, c) * (1.0 - tx) + px(*x1, *y0, c) * tx;
-                let bot = px(*x0, *y1, c) * (1.0 - tx) + px(*x1, *y1, c) * tx;
-                let v = (top * (1.0 - ty) + bot * ty) / 255.0;
-                out[c * plane + oy * out_w + ox] = (v - mean[c]) / std[c];
+        let row0 = &raw[(y0 + ry0 as usize) * stride..(y0 + ry0 as usize + 1) * stride];
+        let row1 = &raw[(y1 + ry0 as usize) * stride..(y1 + ry0 as usize + 1) * stride];
+        let base = oy * out_w;
+        for (ox, (a, bb, tx)) in xs.iter().enumerate() {
+            let mut v = [0f32; 3];
+            for (c, vc) in v.iter_mut().enumerate() {
+                let (p00, p01) = (row0[a + c] as f32, row0[bb + c] as f32);
+                let (p10, p11) = (row1[a + c] as f32, row1[bb + c] as f32);
+                let top = p00 + (p01 - p00) * tx;
+                let bot = p10 + (p11 - p10) * tx;
+                *vc = (top + (bot - top) * ty) * gain[c] - bias[c];
             }
+            r[base + ox] = v[0];
+            g[base + ox] = v[1];
+            b[base + ox] = v[2];
         }
     }
     out
 }
 
 /// Bilinear upsampling of a `sw × sh` logit map to `dw × dh`, thresholded at `threshold`.
-pub fn upsample_threshold(src: &[f32], sw: usize, sh: usize, dw: usize, dh: usize, threshold: f32) -> Mask {
+pub fn upsample_threshold(
+    src: &[f32],
+    sw: usize,
+    sh: usize,
+    dw: usize,
+    dh: usize,
+    threshold: f32,
+) -> Mask {
     upsample_threshold_window(src, sw, sh, dw, dh, threshold, [0, 0, dw, dh])
 }
 
@@ -122,7 +145,10 @@ pub fn fit_within(w: u32, h: u32, max_side: u32) -> (u32, u32) {
         return (w, h);
     }
     let s = max_side as f64 / long as f64;
-    (((w as f64 * s).round() as u32).max(1), ((h as f64 * s).round() as u32).max(1))
+    (
+        ((w as f64 * s).round() as u32).max(1),
+        ((h as f64 * s).round() as u32).max(1),
+    )
 }
 
 /// LangSplat's per-mask CLIP input: pixels outside the mask blacked out, cropped to the mask's
@@ -139,7 +165,11 @@ pub fn masked_square_crop(img: &RgbImage, mask: &Mask, mx: usize, my: usize) -> 
             if mask.data[y * mask.w + x] {
                 let (ix, iy) = ((x + mx) as u32, (y + my) as u32);
                 if ix < img.width() && iy < img.height() {
-                    out.put_pixel((x - bx0 + ox) as u32, (y - by0 + oy) as u32, *img.get_pixel(ix, iy));
+                    out.put_pixel(
+                        (x - bx0 + ox) as u32,
+                        (y - by0 + oy) as u32,
+                        *img.get_pixel(ix, iy),
+                    );
                 }
             }
         }
@@ -181,8 +211,14 @@ pub fn jpeg_data_url(img: &RgbImage, max_side: u32) -> Result<String, PerceiveEr
     let mut buf = Cursor::new(Vec::new());
     image::codecs::jpeg::JpegEncoder::new_with_quality(&mut buf, 90)
         .encode_image(&small)
-        .map_err(|e| PerceiveError::Model { model: "jpeg encoder".into(), message: e.to_string() })?;
-    Ok(format!("data:image/jpeg;base64,{}", base64::engine::general_purpose::STANDARD.encode(buf.into_inner())))
+        .map_err(|e| PerceiveError::Model {
+            model: "jpeg encoder".into(),
+            message: e.to_string(),
+        })?;
+    Ok(format!(
+        "data:image/jpeg;base64,{}",
+        base64::engine::general_purpose::STANDARD.encode(buf.into_inner())
+    ))
 }
 
 #[cfg(test)]
@@ -211,7 +247,10 @@ mod tests {
     fn upsample_threshold_doubles_a_half_plane() {
         // Left column negative, right positive → left half false, right half true.
         let m = upsample_threshold(&[-1.0, 1.0, -1.0, 1.0], 2, 2, 4, 2, 0.0);
-        assert_eq!(m.data, vec![false, false, true, true, false, false, true, true]);
+        assert_eq!(
+            m.data,
+            vec![false, false, true, true, false, false, true, true]
+        );
     }
 
     #[test]
@@ -261,7 +300,9 @@ mod tests {
         let img = RgbImage::from_pixel(40, 20, Rgb([10, 20, 30]));
         let url = jpeg_data_url(&img, 16).unwrap();
         let b64 = url.strip_prefix("data:image/jpeg;base64,").unwrap();
-        let bytes = base64::engine::general_purpose::STANDARD.decode(b64).unwrap();
+        let bytes = base64::engine::general_purpose::STANDARD
+            .decode(b64)
+            .unwrap();
         let back = image::load_from_memory(&bytes).unwrap();
         assert_eq!((back.width(), back.height()), (16, 8));
     }

@@ -25,7 +25,7 @@ pub mod pipeline;
 pub mod post;
 pub mod sam;
 pub mod text;
-pub mod vlm;
 mod types;
+pub mod vlm;
 pub use config::PerceiveConfig;
 pub use types::*;

@@ -19,7 +19,11 @@ pub struct NpyArray {
 }
 
 fn bad(file: &str, location: &str, message: impl Into<String>) -> PerceiveError {
-    PerceiveError::Malformed { file: file.into(), location: location.into(), message: message.into() }
+    PerceiveError::Malformed {
+        file: file.into(),
+        location: location.into(),
+        message: message.into(),
+    }
 }
 
 /// IEEE half → f32.
@@ -49,7 +53,10 @@ pub fn f16_to_f32(h: u16) -> f32 {
 fn header_value<'a>(header: &'a str, key: &str) -> Option<&'a str> {
     let pat_s = format!("'{key}'");
     let pat_d = format!("\"{key}\"");
-    let at = header.find(&pat_s).map(|i| i + pat_s.len()).or_else(|| header.find(&pat_d).map(|i| i + pat_d.len()))?;
+    let at = header
+        .find(&pat_s)
+        .map(|i| i + pat_s.len())
+        .or_else(|| header.find(&pat_d).map(|i| i + pat_d.len()))?;
     let rest = header[at..].trim_start().strip_prefix(':')?.trim_start();
     let end = if rest.starts_with('(') {
         rest.find(')')? + 1
@@ -73,46 +80,100 @@ pub fn parse_npy(bytes: &[u8], file: &str) -> Result<NpyArray, PerceiveError> {
             if bytes.len() < 12 {
                 return Err(bad(file, "header", "truncated header length"));
             }
-            (u32::from_le_bytes([bytes[8], bytes[9], bytes[10], bytes[11]]) as usize, 12)
+            (
+                u32::from_le_bytes([bytes[8], bytes[9], bytes[10], bytes[11]]) as usize,
+                12,
+            )
         }
-        v => return Err(bad(file, "version", format!("unsupported .npy version {v}"))),
+        v => {
+            return Err(bad(
+                file,
+                "version",
+                format!("unsupported .npy version {v}"),
+            ));
+        }
     };
-    let header = bytes.get(start..start + hlen).ok_or_else(|| bad(file, "header", "truncated header"))?;
-    let header = std::str::from_utf8(header).map_err(|_| bad(file, "header", "header is not text"))?;
-    let descr = header_value(header, "descr").ok_or_else(|| bad(file, "header.descr", "missing"))?;
+    let header = bytes
+        .get(start..start + hlen)
+        .ok_or_else(|| bad(file, "header", "truncated header"))?;
+    let header =
+        std::str::from_utf8(header).map_err(|_| bad(file, "header", "header is not text"))?;
+    let descr =
+        header_value(header, "descr").ok_or_else(|| bad(file, "header.descr", "missing"))?;
     let descr = descr.trim_matches(|c| c == '\'' || c == '"');
     let fortran = match header_value(header, "fortran_order") {
         Some("True") => true,
         Some("False") => false,
-        other => return Err(bad(file, "header.fortran_order", format!("expected True/False, got {other:?}"))),
+        other => {
+            return Err(bad(
+                file,
+                "header.fortran_order",
+                format!("expected True/False, got {other:?}"),
+            ));
+        }
     };
-    let shape_s = header_value(header, "shape").ok_or_else(|| bad(file, "header.shape", "missing"))?;
-    let inner = shape_s.strip_prefix('(').and_then(|s| s.strip_suffix(')')).ok_or_else(|| bad(file, "header.shape", format!("not a tuple: {shape_s}")))?;
+    let shape_s =
+        header_value(header, "shape").ok_or_else(|| bad(file, "header.shape", "missing"))?;
+    let inner = shape_s
+        .strip_prefix('(')
+        .and_then(|s| s.strip_suffix(')'))
+        .ok_or_else(|| bad(file, "header.shape", format!("not a tuple: {shape_s}")))?;
     let mut shape = Vec::new();
     for part in inner.split(',').map(str::trim).filter(|p| !p.is_empty()) {
-        shape.push(part.trim_end_matches('L').parse::<usize>().map_err(|_| bad(file, "header.shape", format!("bad dimension {part:?}")))?);
+        shape.push(
+            part.trim_end_matches('L')
+                .parse::<usize>()
+                .map_err(|_| bad(file, "header.shape", format!("bad dimension {part:?}")))?,
+        );
     }
     let (order, kind, size) = {
         let b = descr.as_bytes();
         if b.len() < 3 {
-            return Err(bad(file, "header.descr", format!("unsupported dtype {descr:?}")));
+            return Err(bad(
+                file,
+                "header.descr",
+                format!("unsupported dtype {descr:?}"),
+            ));
         }
-        let size: usize = descr[2..].parse().map_err(|_| bad(file, "header.descr", format!("unsupported dtype {descr:?}")))?;
+        let size: usize = descr[2..]
+            .parse()
+            .map_err(|_| bad(file, "header.descr", format!("unsupported dtype {descr:?}")))?;
         (b[0], b[1], size)
     };
     let little = match order {
         b'<' | b'|' | b'=' => true,
         b'>' => false,
-        _ => return Err(bad(file, "header.descr", format!("unknown byte order in {descr:?}"))),
+        _ => {
+            return Err(bad(
+                file,
+                "header.descr",
+                format!("unknown byte order in {descr:?}"),
+            ));
+        }
     };
-    let supported = matches!((kind, size), (b'b', 1) | (b'i' | b'u', 1 | 2 | 4 | 8) | (b'f', 2 | 4 | 8));
+    let supported = matches!(
+        (kind, size),
+        (b'b', 1) | (b'i' | b'u', 1 | 2 | 4 | 8) | (b'f', 2 | 4 | 8)
+    );
     if !supported {
-        return Err(bad(file, "header.descr", format!("unsupported dtype {descr:?}")));
+        return Err(bad(
+            file,
+            "header.descr",
+            format!("unsupported dtype {descr:?}"),
+        ));
     }
     let n: usize = shape.iter().product();
     let payload = &bytes[start + hlen..];
     if payload.len() != n * size {
-        return Err(bad(file, "data", format!("shape {shape:?} of {descr} needs {} bytes, file has {}", n * size, payload.len())));
+        return Err(bad(
+            file,
+            "data",
+            format!(
+                "shape {shape:?} of {descr} needs {} bytes, file has {}",
+                n * size,
+                payload.len()
+            ),
+        ));
     }
     let mut data = Vec::with_capacity(n);
     for chunk in payload.chunks_exact(size) {
@@ -139,7 +200,11 @@ pub fn parse_npy(bytes: &[u8], file: &str) -> Result<NpyArray, PerceiveError> {
     if fortran && shape.len() > 1 {
         data = fortran_to_c(&data, &shape);
     }
-    Ok(NpyArray { shape, dtype: descr.to_string(), data })
+    Ok(NpyArray {
+        shape,
+        dtype: descr.to_string(),
+        data,
+    })
 }
 
 /// Reorder column-major data into row-major.
@@ -165,7 +230,10 @@ fn fortran_to_c(data: &[f64], shape: &[usize]) -> Vec<f64> {
 
 /// Read and parse a `.npy` file.
 pub fn read_npy(path: &Path) -> Result<NpyArray, PerceiveError> {
-    let bytes = std::fs::read(path).map_err(|e| PerceiveError::Io { file: path.display().to_string(), source: e })?;
+    let bytes = std::fs::read(path).map_err(|e| PerceiveError::Io {
+        file: path.display().to_string(),
+        source: e,
+    })?;
     parse_npy(&bytes, &path.display().to_string())
 }
 
@@ -177,7 +245,11 @@ impl NpyArray {
             .enumerate()
             .map(|(i, v)| {
                 if v.fract() != 0.0 || *v < i32::MIN as f64 || *v > i32::MAX as f64 {
-                    Err(bad(file, &format!("element {i}"), format!("{v} is not an integer id")))
+                    Err(bad(
+                        file,
+                        &format!("element {i}"),
+                        format!("{v} is not an integer id"),
+                    ))
                 } else {
                     Ok(*v as i32)
                 }
@@ -195,7 +267,10 @@ mod tests {
     use super::*;
 
     fn npy(descr: &str, fortran: bool, shape: &str, payload: &[u8]) -> Vec<u8> {
-        let mut h = format!("{{'descr': '{descr}', 'fortran_order': {}, 'shape': {shape}, }}", if fortran { "True" } else { "False" });
+        let mut h = format!(
+            "{{'descr': '{descr}', 'fortran_order': {}, 'shape': {shape}, }}",
+            if fortran { "True" } else { "False" }
+        );
         while (10 + h.len() + 1) % 64 != 0 {
             h.push(' ');
         }
@@ -209,12 +284,18 @@ mod tests {
 
     #[test]
     fn npy_reads_c_and_fortran_order() {
-        let vals: Vec<u8> = [1i16, 2, 3, 4, 5, 6].iter().flat_map(|v| v.to_le_bytes()).collect();
+        let vals: Vec<u8> = [1i16, 2, 3, 4, 5, 6]
+            .iter()
+            .flat_map(|v| v.to_le_bytes())
+            .collect();
         let c = parse_npy(&npy("<i2", false, "(2, 3)", &vals), "c.npy").unwrap();
         assert_eq!(c.shape, vec![2, 3]);
         assert_eq!(c.data, vec![1.0, 2.0, 3.0, 4.0, 5.0, 6.0]);
         // Column-major bytes of [[1,2,3],[4,5,6]] are 1,4,2,5,3,6.
-        let fv: Vec<u8> = [1i16, 4, 2, 5, 3, 6].iter().flat_map(|v| v.to_le_bytes()).collect();
+        let fv: Vec<u8> = [1i16, 4, 2, 5, 3, 6]
+            .iter()
+            .flat_map(|v| v.to_le_bytes())
+            .collect();
         let f = parse_npy(&npy("<i2", true, "(2, 3)", &fv), "f.npy").unwrap();
         assert_eq!(f.data, c.data);
     }
@@ -222,8 +303,16 @@ mod tests {
     #[test]
     fn npy_reads_big_endian_and_half() {
         let be: Vec<u8> = [-1i32, 7].iter().flat_map(|v| v.to_be_bytes()).collect();
-        assert_eq!(parse_npy(&npy(">i4", false, "(2,)", &be), "b").unwrap().data, vec![-1.0, 7.0]);
-        let half: Vec<u8> = [0x3c00u16, 0xc000, 0x3555].iter().flat_map(|v| v.to_le_bytes()).collect();
+        assert_eq!(
+            parse_npy(&npy(">i4", false, "(2,)", &be), "b")
+                .unwrap()
+                .data,
+            vec![-1.0, 7.0]
+        );
+        let half: Vec<u8> = [0x3c00u16, 0xc000, 0x3555]
+            .iter()
+            .flat_map(|v| v.to_le_bytes())
+            .collect();
         let h = parse_npy(&npy("<f2", false, "(3,)", &half), "h").unwrap();
         assert_eq!(h.data[0], 1.0);
         assert_eq!(h.data[1], -2.0);
@@ -240,27 +329,38 @@ mod tests {
             (npy("<i4", false, "(a,)", &[0; 8]), "bad dimension"),
             (npy("<U4", false, "(2,)", &[0; 8]), "unsupported dtype"),
             (ok[..12].to_vec(), "truncated header"),
-            ({
-                let mut v = ok.clone();
-                v[6] = 9;
-                v
-            }, "version"),
+            (
+                {
+                    let mut v = ok.clone();
+                    v[6] = 9;
+                    v
+                },
+                "version",
+            ),
         ];
         for (bytes, want) in cases {
             let e = parse_npy(&bytes, "x.npy").unwrap_err().to_string();
             assert!(e.contains(want) && e.contains("x.npy"), "{e} lacks {want}");
         }
-        let bad_order = npy("<i4", false, "(2,)", &[0; 8]).iter().map(|b| *b).collect::<Vec<u8>>();
+        let bad_order = npy("<i4", false, "(2,)", &[0; 8]);
         let s = String::from_utf8_lossy(&bad_order).replace("False", "Maybe");
         assert!(parse_npy(s.as_bytes(), "y").is_err());
     }
 
     #[test]
     fn to_i32_rejects_fractions() {
-        let a = NpyArray { shape: vec![2], dtype: "<f4".into(), data: vec![1.0, 2.5] };
+        let a = NpyArray {
+            shape: vec![2],
+            dtype: "<f4".into(),
+            data: vec![1.0, 2.5],
+        };
         let e = a.to_i32("ids.npy").unwrap_err().to_string();
         assert!(e.contains("element 1") && e.contains("ids.npy"), "{e}");
-        let b = NpyArray { shape: vec![2], dtype: "<f4".into(), data: vec![-1.0, 3.0] };
+        let b = NpyArray {
+            shape: vec![2],
+            dtype: "<f4".into(),
+            data: vec![-1.0, 3.0],
+        };
         assert_eq!(b.to_i32("x").unwrap(), vec![-1, 3]);
     }
 

@@ -32,7 +32,9 @@ use super::post::{Region, best_region_match, select_pairs};
 use super::sam::{Sam, Timings};
 use super::text::TextEncoder;
 use super::vlm::{Triple, VlmClient};
-use super::{ImagePerception, MaskInfo, ObjectInfo, PerceiveError, PerceptionSource, Relation, TextEmbedder};
+use super::{
+    ImagePerception, MaskInfo, ObjectInfo, PerceiveError, PerceptionSource, Relation, TextEmbedder,
+};
 
 /// Every configured model, loaded once and shared by all images.
 #[derive(Debug)]
@@ -49,7 +51,12 @@ pub struct OnnxPerceiver {
 fn file_stamp(p: &Path) -> String {
     match std::fs::metadata(p) {
         Ok(m) => {
-            let mtime = m.modified().ok().and_then(|t| t.duration_since(std::time::UNIX_EPOCH).ok()).map(|d| d.as_nanos()).unwrap_or(0);
+            let mtime = m
+                .modified()
+                .ok()
+                .and_then(|t| t.duration_since(std::time::UNIX_EPOCH).ok())
+                .map(|d| d.as_nanos())
+                .unwrap_or(0);
             format!("{}:{}:{}", p.display(), m.len(), mtime)
         }
         Err(_) => format!("{}:missing", p.display()),
@@ -59,7 +66,11 @@ fn file_stamp(p: &Path) -> String {
 fn decode_image(name: &str, encoded: &[u8]) -> Result<RgbImage, PerceiveError> {
     image::load_from_memory(encoded)
         .map(|i| i.to_rgb8())
-        .map_err(|e| PerceiveError::Malformed { file: name.into(), location: "image data".into(), message: e.to_string() })
+        .map_err(|e| PerceiveError::Malformed {
+            file: name.into(),
+            location: "image data".into(),
+            message: e.to_string(),
+        })
 }
 
 impl OnnxPerceiver {
@@ -68,8 +79,16 @@ impl OnnxPerceiver {
         cfg.validate()?;
         let sam = cfg.sam.as_ref().map(|s| Sam::load(cfg, s)).transpose()?;
         let clip = cfg.clip.as_ref().map(|c| Clip::load(cfg, c)).transpose()?;
-        let text = cfg.text.as_ref().map(|t| TextEncoder::from_config(cfg, t)).transpose()?;
-        let detector = cfg.detector.as_ref().map(|d| Detector::load(cfg, d)).transpose()?;
+        let text = cfg
+            .text
+            .as_ref()
+            .map(|t| TextEncoder::from_config(cfg, t))
+            .transpose()?;
+        let detector = cfg
+            .detector
+            .as_ref()
+            .map(|d| Detector::load(cfg, d))
+            .transpose()?;
         let vlm = cfg.vlm.as_ref().map(VlmClient::new).transpose()?;
         let mut h = Sha256::new();
         h.update(serde_json::to_vec(cfg).unwrap_or_default());
@@ -78,7 +97,11 @@ impl OnnxPerceiver {
             paths.extend([s.encoder.as_path(), s.decoder.as_path()]);
         }
         if let Some(c) = &cfg.clip {
-            paths.extend([c.visual.as_path(), c.textual.as_path(), c.tokenizer.as_path()]);
+            paths.extend([
+                c.visual.as_path(),
+                c.textual.as_path(),
+                c.tokenizer.as_path(),
+            ]);
         }
         if let Some(t) = &cfg.text {
             paths.extend([t.model.as_path(), t.tokenizer.as_path()]);
@@ -90,16 +113,31 @@ impl OnnxPerceiver {
             h.update(file_stamp(p).as_bytes());
         }
         let fingerprint = format!("onnx:{}", hex(&h.finalize()));
-        Ok(OnnxPerceiver { cfg: cfg.clone(), sam, clip, text, detector, vlm, fingerprint })
+        Ok(OnnxPerceiver {
+            cfg: cfg.clone(),
+            sam,
+            clip,
+            text,
+            detector,
+            vlm,
+            fingerprint,
+        })
     }
 
     /// Perceive one decoded image; also returns where the time went.
-    pub fn perceive_image(&self, name: &str, img: &RgbImage) -> Result<(ImagePerception, Timings), PerceiveError> {
+    pub fn perceive_image(
+        &self,
+        name: &str,
+        img: &RgbImage,
+    ) -> Result<(ImagePerception, Timings), PerceiveError> {
         let start = Instant::now();
         let mut t = Timings::default();
         let (ow, oh) = fit_within(img.width(), img.height(), self.cfg.mask_max_side);
-        let work: Cow<'_, RgbImage> =
-            if (ow, oh) == img.dimensions() { Cow::Borrowed(img) } else { Cow::Owned(resize_rgb(img, ow, oh)) };
+        let work: Cow<'_, RgbImage> = if (ow, oh) == img.dimensions() {
+            Cow::Borrowed(img)
+        } else {
+            Cow::Owned(resize_rgb(img, ow, oh))
+        };
         let (w, h) = (ow as usize, oh as usize);
         let mut masks: Vec<MaskInfo> = Vec::new();
         let mut regions: Vec<Region> = Vec::new();
@@ -139,20 +177,35 @@ impl OnnxPerceiver {
         if let Some(clip) = &self.clip {
             let crops: Vec<RgbImage> = regions
                 .iter()
-                .map(|r| masked_square_crop(&work, &r.mask, r.x0, r.y0).unwrap_or_else(|| RgbImage::new(1, 1)))
+                .map(|r| {
+                    masked_square_crop(&work, &r.mask, r.x0, r.y0)
+                        .unwrap_or_else(|| RgbImage::new(1, 1))
+                })
                 .collect();
             for (m, f) in masks.iter_mut().zip(clip.embed_images(&crops, &mut t)?) {
                 m.feature = f;
             }
         }
-        let mut categories: Vec<String> = self.cfg.fixed_categories.iter().map(|c| c.trim().to_lowercase()).collect();
+        let mut categories: Vec<String> = self
+            .cfg
+            .fixed_categories
+            .iter()
+            .map(|c| c.trim().to_lowercase())
+            .collect();
         if let Some(vlm) = &self.vlm {
-            let url = if vlm.cfg.send_images { Some(jpeg_data_url(img, vlm.cfg.image_max_side)?) } else { None };
+            let url = if vlm.cfg.send_images {
+                Some(jpeg_data_url(img, vlm.cfg.image_max_side)?)
+            } else {
+                None
+            };
             let v0 = Instant::now();
             let found = vlm.block_on(vlm.categories(url.as_deref()));
             t.vlm += v0.elapsed();
             for c in found? {
-                if !categories.contains(&c) && categories.len() < vlm.cfg.max_categories.max(self.cfg.fixed_categories.len()) {
+                if !categories.contains(&c)
+                    && categories.len()
+                        < vlm.cfg.max_categories.max(self.cfg.fixed_categories.len())
+                {
                     categories.push(c);
                 }
             }
@@ -163,10 +216,15 @@ impl OnnxPerceiver {
         {
             let dets = det.detect(img, &categories, &mut t)?;
             let boxes: Vec<[f32; 4]> = dets.iter().map(|d| d.bbox).collect();
-            let box_masks = sam.box_masks(emb, &boxes, img.width(), img.height(), ow, oh, &mut t)?;
-            let (sx, sy) = (ow as f32 / img.width() as f32, oh as f32 / img.height() as f32);
+            let box_masks = sam.box_masks(emb, &boxes, img.dimensions(), (ow, oh), &mut t)?;
+            let (sx, sy) = (
+                ow as f32 / img.width() as f32,
+                oh as f32 / img.height() as f32,
+            );
             for (d, m) in dets.iter().zip(box_masks) {
-                let matched = m.as_ref().and_then(|(r, _)| best_region_match(r, regions.iter()));
+                let matched = m
+                    .as_ref()
+                    .and_then(|(r, _)| best_region_match(r, regions.iter()));
                 let Some((idx, _)) = matched else {
                     tracing::debug!(image = name, category = %categories[d.category], "detection matches no automatic mask; dropped");
                     continue;
@@ -175,7 +233,12 @@ impl OnnxPerceiver {
                     category: categories[d.category].clone(),
                     caption: String::new(),
                     mask: idx as u32,
-                    bbox: [d.bbox[0] * sx, d.bbox[1] * sy, d.bbox[2] * sx, d.bbox[3] * sy],
+                    bbox: [
+                        d.bbox[0] * sx,
+                        d.bbox[1] * sy,
+                        d.bbox[2] * sx,
+                        d.bbox[3] * sy,
+                    ],
                     score: d.score,
                 });
             }
@@ -200,17 +263,29 @@ impl OnnxPerceiver {
             let send = vlm.cfg.send_images;
             let urls = objects
                 .iter()
-                .map(|o| if send { jpeg_data_url(&crop(&work, o.bbox), side).map(Some) } else { Ok(None) })
+                .map(|o| {
+                    if send {
+                        jpeg_data_url(&crop(&work, o.bbox), side).map(Some)
+                    } else {
+                        Ok(None)
+                    }
+                })
                 .collect::<Result<Vec<_>, _>>()?;
             let v0 = Instant::now();
             let captions = vlm.block_on(futures::future::join_all(
-                objects.iter().zip(&urls).map(|(o, u)| vlm.caption(&o.category, u.as_deref())),
+                objects
+                    .iter()
+                    .zip(&urls)
+                    .map(|(o, u)| vlm.caption(&o.category, u.as_deref())),
             ));
             for (o, c) in objects.iter_mut().zip(captions) {
                 o.caption = c?;
             }
             t.vlm += v0.elapsed();
-            let feats: Vec<Vec<f32>> = objects.iter().map(|o| masks[o.mask as usize].feature.clone()).collect();
+            let feats: Vec<Vec<f32>> = objects
+                .iter()
+                .map(|o| masks[o.mask as usize].feature.clone())
+                .collect();
             let boxes: Vec<[f32; 4]> = objects.iter().map(|o| o.bbox).collect();
             let pairs = select_pairs(&boxes, &feats, ow, oh, &self.cfg.pairs);
             let thick = (ow.max(oh) / 200).max(2);
@@ -227,19 +302,36 @@ impl OnnxPerceiver {
                 })
                 .collect::<Result<Vec<_>, _>>()?;
             let v0 = Instant::now();
-            let answers = vlm.block_on(futures::future::join_all(
-                pairs.iter().zip(&marked).map(|((i, j), u)| vlm.relation(&objects[*i].category, &objects[*j].category, u.as_deref())),
-            ));
+            let answers = vlm.block_on(futures::future::join_all(pairs.iter().zip(&marked).map(
+                |((i, j), u)| {
+                    vlm.relation(&objects[*i].category, &objects[*j].category, u.as_deref())
+                },
+            )));
             t.vlm += v0.elapsed();
             for ((i, j), a) in pairs.iter().zip(answers) {
                 if let Some(tr) = a? {
                     let (s, o) = orient(&tr, &objects[*i].category, &objects[*j].category, *i, *j);
-                    relations.push(Relation { subject: s as u32, predicate: tr.predicate, object: o as u32 });
+                    relations.push(Relation {
+                        subject: s as u32,
+                        predicate: tr.predicate,
+                        object: o as u32,
+                    });
                 }
             }
         }
         t.total = start.elapsed();
-        Ok((ImagePerception { image: name.to_string(), width: ow, height: oh, levels, masks, objects, relations }, t))
+        Ok((
+            ImagePerception {
+                image: name.to_string(),
+                width: ow,
+                height: oh,
+                levels,
+                masks,
+                objects,
+                relations,
+            },
+            t,
+        ))
     }
 }
 
@@ -300,7 +392,10 @@ pub struct Progress<'a> {
 const LEVELS_MAGIC: &[u8; 4] = b"GGLV";
 
 fn io_err(p: &Path, e: std::io::Error) -> PerceiveError {
-    PerceiveError::Io { file: p.display().to_string(), source: e }
+    PerceiveError::Io {
+        file: p.display().to_string(),
+        source: e,
+    }
 }
 
 /// Write one result: `<dir>/<key>.levels` (binary mask maps), then `<dir>/<key>.json` (the
@@ -321,10 +416,17 @@ pub fn save_cached(dir: &Path, key: &str, p: &ImagePerception) -> Result<PathBuf
     let tmp = dir.join(format!(".{key}.levels.tmp"));
     std::fs::write(&tmp, &buf).map_err(|e| io_err(&tmp, e))?;
     std::fs::rename(&tmp, &lv).map_err(|e| io_err(&lv, e))?;
-    let meta = ImagePerception { levels: Vec::new(), ..p.clone() };
+    let meta = ImagePerception {
+        levels: Vec::new(),
+        ..p.clone()
+    };
     let js = dir.join(format!("{key}.json"));
     let tmp = dir.join(format!(".{key}.json.tmp"));
-    let text = serde_json::to_vec(&meta).map_err(|e| PerceiveError::Malformed { file: js.display().to_string(), location: "serialise".into(), message: e.to_string() })?;
+    let text = serde_json::to_vec(&meta).map_err(|e| PerceiveError::Malformed {
+        file: js.display().to_string(),
+        location: "serialise".into(),
+        message: e.to_string(),
+    })?;
     std::fs::write(&tmp, text).map_err(|e| io_err(&tmp, e))?;
     std::fs::rename(&tmp, &js).map_err(|e| io_err(&js, e))?;
     Ok(js)
@@ -332,22 +434,54 @@ pub fn save_cached(dir: &Path, key: &str, p: &ImagePerception) -> Result<PathBuf
 
 /// Read a result written by [`save_cached`], validating the mask maps.
 pub fn load_cached(json_path: &Path) -> Result<ImagePerception, PerceiveError> {
-    let bad = |f: &Path, loc: &str, m: String| PerceiveError::Malformed { file: f.display().to_string(), location: loc.into(), message: m };
+    let bad = |f: &Path, loc: &str, m: String| PerceiveError::Malformed {
+        file: f.display().to_string(),
+        location: loc.into(),
+        message: m,
+    };
     let text = std::fs::read(json_path).map_err(|e| io_err(json_path, e))?;
-    let mut p: ImagePerception = serde_json::from_slice(&text).map_err(|e| bad(json_path, &format!("line {} column {}", e.line(), e.column()), e.to_string()))?;
+    let mut p: ImagePerception = serde_json::from_slice(&text).map_err(|e| {
+        bad(
+            json_path,
+            &format!("line {} column {}", e.line(), e.column()),
+            e.to_string(),
+        )
+    })?;
     let lv = json_path.with_extension("levels");
     let bytes = std::fs::read(&lv).map_err(|e| io_err(&lv, e))?;
     if bytes.len() < 16 || &bytes[..4] != LEVELS_MAGIC {
         return Err(bad(&lv, "header", "not a gaussiangraph levels file".into()));
     }
-    let word = |i: usize| u32::from_le_bytes([bytes[4 + 4 * i], bytes[5 + 4 * i], bytes[6 + 4 * i], bytes[7 + 4 * i]]);
+    let word = |i: usize| {
+        u32::from_le_bytes([
+            bytes[4 + 4 * i],
+            bytes[5 + 4 * i],
+            bytes[6 + 4 * i],
+            bytes[7 + 4 * i],
+        ])
+    };
     let (n, w, h) = (word(0) as usize, word(1), word(2));
     if (w, h) != (p.width, p.height) {
-        return Err(bad(&lv, "header", format!("size {w}×{h} differs from the json's {}×{}", p.width, p.height)));
+        return Err(bad(
+            &lv,
+            "header",
+            format!(
+                "size {w}×{h} differs from the json's {}×{}",
+                p.width, p.height
+            ),
+        ));
     }
     let plane = w as usize * h as usize;
     if bytes.len() != 16 + n * plane * 4 {
-        return Err(bad(&lv, "data", format!("{n} levels of {w}×{h} need {} bytes, file has {}", 16 + n * plane * 4, bytes.len())));
+        return Err(bad(
+            &lv,
+            "data",
+            format!(
+                "{n} levels of {w}×{h} need {} bytes, file has {}",
+                16 + n * plane * 4,
+                bytes.len()
+            ),
+        ));
     }
     p.levels = (0..n)
         .map(|l| {
@@ -359,7 +493,11 @@ pub fn load_cached(json_path: &Path) -> Result<ImagePerception, PerceiveError> {
         .collect();
     for (l, map) in p.levels.iter().enumerate() {
         if let Some(bad_id) = map.iter().find(|v| **v < -1 || **v >= p.masks.len() as i32) {
-            return Err(bad(&lv, &format!("level {l}"), format!("mask id {bad_id} outside 0..{}", p.masks.len())));
+            return Err(bad(
+                &lv,
+                &format!("level {l}"),
+                format!("mask id {bad_id} outside 0..{}", p.masks.len()),
+            ));
         }
     }
     Ok(p)
@@ -387,8 +525,18 @@ pub fn perceive_dataset(
             save_cached(cache_dir, &key, &p)?;
             tracing::info!(image = %name, done = done + 1, total = images.len(), "perceived");
         }
-        out.push(CacheEntry { image: name.clone(), key, path: js, cached });
-        let flow = progress(&Progress { done: done + 1, total: images.len(), image: name, cached });
+        out.push(CacheEntry {
+            image: name.clone(),
+            key,
+            path: js,
+            cached,
+        });
+        let flow = progress(&Progress {
+            done: done + 1,
+            total: images.len(),
+            image: name,
+            cached,
+        });
         if flow.is_break() {
             break;
         }
@@ -407,10 +555,28 @@ mod tests {
             height: 2,
             levels: vec![vec![0, 0, -1, 1, 1, -1], vec![-1; 6]],
             masks: vec![
-                MaskInfo { level: 0, bbox: [0.0, 0.0, 2.0, 1.0], area: 2, confidence: 0.9, feature: vec![1.0, 0.0] },
-                MaskInfo { level: 0, bbox: [0.0, 1.0, 2.0, 2.0], area: 2, confidence: 0.8, feature: vec![] },
+                MaskInfo {
+                    level: 0,
+                    bbox: [0.0, 0.0, 2.0, 1.0],
+                    area: 2,
+                    confidence: 0.9,
+                    feature: vec![1.0, 0.0],
+                },
+                MaskInfo {
+                    level: 0,
+                    bbox: [0.0, 1.0, 2.0, 2.0],
+                    area: 2,
+                    confidence: 0.8,
+                    feature: vec![],
+                },
             ],
-            objects: vec![ObjectInfo { category: "mug".into(), caption: "red".into(), mask: 1, bbox: [0.0, 1.0, 2.0, 2.0], score: 0.7 }],
+            objects: vec![ObjectInfo {
+                category: "mug".into(),
+                caption: "red".into(),
+                mask: 1,
+                bbox: [0.0, 1.0, 2.0, 2.0],
+                score: 0.7,
+            }],
             relations: vec![],
         }
     }
@@ -430,9 +596,19 @@ mod tests {
         let mut q = sample();
         q.levels[1][0] = 5;
         let js = save_cached(dir.path(), "q", &q).unwrap();
-        assert!(load_cached(&js).unwrap_err().to_string().contains("mask id 5"));
+        assert!(
+            load_cached(&js)
+                .unwrap_err()
+                .to_string()
+                .contains("mask id 5")
+        );
         std::fs::write(dir.path().join("q.levels"), b"nope").unwrap();
-        assert!(load_cached(&js).unwrap_err().to_string().contains("not a gaussiangraph"));
+        assert!(
+            load_cached(&js)
+                .unwrap_err()
+                .to_string()
+                .contains("not a gaussiangraph")
+        );
     }
 
     #[test]
@@ -446,11 +622,23 @@ mod tests {
 
     #[test]
     fn orient_swaps_only_when_names_are_reversed() {
-        let t = Triple { subject: "table".into(), predicate: "under".into(), object: "cup".into() };
+        let t = Triple {
+            subject: "table".into(),
+            predicate: "under".into(),
+            object: "cup".into(),
+        };
         assert_eq!(orient(&t, "cup", "table", 0, 1), (1, 0));
-        let t = Triple { subject: "cup".into(), predicate: "on".into(), object: "table".into() };
+        let t = Triple {
+            subject: "cup".into(),
+            predicate: "on".into(),
+            object: "table".into(),
+        };
         assert_eq!(orient(&t, "cup", "table", 0, 1), (0, 1));
-        let t = Triple { subject: "thing".into(), predicate: "near".into(), object: "stuff".into() };
+        let t = Triple {
+            subject: "thing".into(),
+            predicate: "near".into(),
+            object: "stuff".into(),
+        };
         assert_eq!(orient(&t, "cup", "table", 0, 1), (0, 1));
     }
 
@@ -461,7 +649,10 @@ mod tests {
         }
         fn perceive(&self, image_name: &str, _e: &[u8]) -> Result<ImagePerception, PerceiveError> {
             self.0.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
-            Ok(ImagePerception { image: image_name.into(), ..sample() })
+            Ok(ImagePerception {
+                image: image_name.into(),
+                ..sample()
+            })
         }
     }
 
@@ -478,7 +669,14 @@ mod tests {
         let cache = dir.path().join("cache");
         let src = Counting(Default::default());
         // Interrupted after the first image.
-        let first = perceive_dataset(&src, &imgs, &cache, &mut |p| if p.done == 1 { ControlFlow::Break(()) } else { ControlFlow::Continue(()) }).unwrap();
+        let first = perceive_dataset(&src, &imgs, &cache, &mut |p| {
+            if p.done == 1 {
+                ControlFlow::Break(())
+            } else {
+                ControlFlow::Continue(())
+            }
+        })
+        .unwrap();
         assert_eq!(first.len(), 1);
         let mut seen = Vec::new();
         let all = perceive_dataset(&src, &imgs, &cache, &mut |p| {
@@ -487,10 +685,15 @@ mod tests {
         })
         .unwrap();
         assert_eq!(seen, vec![(1, true), (2, false), (3, false)]);
-        assert_eq!(src.0.load(std::sync::atomic::Ordering::SeqCst), 3, "each image computed once");
+        assert_eq!(
+            src.0.load(std::sync::atomic::Ordering::SeqCst),
+            3,
+            "each image computed once"
+        );
         assert_eq!(load_cached(&all[2].path).unwrap().image, "2.jpg");
         // A re-run recomputes nothing.
-        let again = perceive_dataset(&src, &imgs, &cache, &mut |_| ControlFlow::Continue(())).unwrap();
+        let again =
+            perceive_dataset(&src, &imgs, &cache, &mut |_| ControlFlow::Continue(())).unwrap();
         assert!(again.iter().all(|e| e.cached));
         assert_eq!(src.0.load(std::sync::atomic::Ordering::SeqCst), 3);
     }

@@ -19,7 +19,11 @@ pub struct Mask {
 
 impl Mask {
     pub fn new(w: usize, h: usize) -> Mask {
-        Mask { w, h, data: vec![false; w * h] }
+        Mask {
+            w,
+            h,
+            data: vec![false; w * h],
+        }
     }
     pub fn area(&self) -> usize {
         self.data.iter().filter(|b| **b).count()
@@ -37,7 +41,7 @@ impl Mask {
                 y1 = y + 1;
             }
         }
-        (x0 != usize::MAX).then(|| [x0 as f32, y0 as f32, x1 as f32, y1 as f32])
+        (x0 != usize::MAX).then_some([x0 as f32, y0 as f32, x1 as f32, y1 as f32])
     }
 }
 
@@ -57,13 +61,23 @@ impl Region {
         let (x0, y0, x1, y1) = (b[0] as usize, b[1] as usize, b[2] as usize, b[3] as usize);
         let mut local = Mask::new(x1 - x0, y1 - y0);
         for y in y0..y1 {
-            local.data[(y - y0) * local.w..(y - y0 + 1) * local.w].copy_from_slice(&m.data[y * m.w + x0..y * m.w + x1]);
+            local.data[(y - y0) * local.w..(y - y0 + 1) * local.w]
+                .copy_from_slice(&m.data[y * m.w + x0..y * m.w + x1]);
         }
-        Some(Region { x0: ox + x0, y0: oy + y0, mask: local })
+        Some(Region {
+            x0: ox + x0,
+            y0: oy + y0,
+            mask: local,
+        })
     }
     /// Box in frame pixels, exclusive max.
     pub fn bbox(&self) -> [f32; 4] {
-        [self.x0 as f32, self.y0 as f32, (self.x0 + self.mask.w) as f32, (self.y0 + self.mask.h) as f32]
+        [
+            self.x0 as f32,
+            self.y0 as f32,
+            (self.x0 + self.mask.w) as f32,
+            (self.y0 + self.mask.h) as f32,
+        ]
     }
     pub fn area(&self) -> usize {
         self.mask.area()
@@ -101,9 +115,16 @@ impl Region {
         let a = remove_small_regions_inner(&mut padded, area_thresh, RegionMode::Holes, true);
         let b = remove_small_regions_inner(&mut padded, area_thresh, RegionMode::Islands, false);
         if a || b {
-            let (ox, oy) = ((self.x0 as isize - 1) as usize, (self.y0 as isize - 1) as usize);
+            let (ox, oy) = (
+                (self.x0 as isize - 1) as usize,
+                (self.y0 as isize - 1) as usize,
+            );
             if let Some(r) = Region::from_mask(&padded, 0, 0) {
-                *self = Region { x0: r.x0.wrapping_add(ox), y0: r.y0.wrapping_add(oy), mask: r.mask };
+                *self = Region {
+                    x0: r.x0.wrapping_add(ox),
+                    y0: r.y0.wrapping_add(oy),
+                    mask: r.mask,
+                };
             }
         }
         a || b
@@ -113,7 +134,12 @@ impl Region {
 /// IoU of two regions of the same frame.
 pub fn region_iou(a: &Region, b: &Region) -> f32 {
     let (ba, bb) = (a.bbox(), b.bbox());
-    let inter_box = [ba[0].max(bb[0]), ba[1].max(bb[1]), ba[2].min(bb[2]), ba[3].min(bb[3])];
+    let inter_box = [
+        ba[0].max(bb[0]),
+        ba[1].max(bb[1]),
+        ba[2].min(bb[2]),
+        ba[3].min(bb[3]),
+    ];
     let mut inter = 0usize;
     if inter_box[2] > inter_box[0] && inter_box[3] > inter_box[1] {
         for y in inter_box[1] as usize..inter_box[3] as usize {
@@ -123,11 +149,18 @@ pub fn region_iou(a: &Region, b: &Region) -> f32 {
         }
     }
     let union = a.area() + b.area() - inter;
-    if union == 0 { 0.0 } else { inter as f32 / union as f32 }
+    if union == 0 {
+        0.0
+    } else {
+        inter as f32 / union as f32
+    }
 }
 
 /// Eq. 1 on regions: index of the candidate with the highest IoU with `target` (> 0).
-pub fn best_region_match<'a>(target: &Region, candidates: impl IntoIterator<Item = &'a Region>) -> Option<(usize, f32)> {
+pub fn best_region_match<'a>(
+    target: &Region,
+    candidates: impl IntoIterator<Item = &'a Region>,
+) -> Option<(usize, f32)> {
     let mut best: Option<(usize, f32)> = None;
     for (j, c) in candidates.into_iter().enumerate() {
         let iou = region_iou(target, c);
@@ -165,7 +198,10 @@ pub fn nms(boxes: &[[f32; 4]], scores: &[f32], iou_thresh: f32) -> Vec<usize> {
     order.sort_by(|a, b| scores[*b].total_cmp(&scores[*a]).then(a.cmp(b)));
     let mut keep: Vec<usize> = Vec::new();
     for i in order {
-        if keep.iter().all(|k| box_iou(&boxes[*k], &boxes[i]) <= iou_thresh) {
+        if keep
+            .iter()
+            .all(|k| box_iou(&boxes[*k], &boxes[i]) <= iou_thresh)
+        {
             keep.push(i);
         }
     }
@@ -183,7 +219,11 @@ pub fn stability_score(logits: &[f32], threshold: f32, offset: f32) -> f32 {
             union += 1;
         }
     }
-    if union == 0 { 1.0 } else { inter as f32 / union as f32 }
+    if union == 0 {
+        1.0
+    } else {
+        inter as f32 / union as f32
+    }
 }
 
 /// `n × n` points at cell centres of the unit square, row by row (`[x, y]` in [0, 1]).
@@ -241,7 +281,10 @@ pub fn mask_iou(a: &Mask, b: &Mask) -> f32 {
 
 /// Eq. 1: the index of the candidate with the highest IoU with `target`, and that IoU.
 /// `None` when there are no candidates or none overlaps.
-pub fn best_match<'a>(target: &Mask, candidates: impl IntoIterator<Item = &'a Mask>) -> Option<(usize, f32)> {
+pub fn best_match<'a>(
+    target: &Mask,
+    candidates: impl IntoIterator<Item = &'a Mask>,
+) -> Option<(usize, f32)> {
     let mut best: Option<(usize, f32)> = None;
     for (j, c) in candidates.into_iter().enumerate() {
         let iou = mask_iou(target, c);
@@ -304,7 +347,12 @@ pub fn remove_small_regions(mask: &mut Mask, area_thresh: usize, mode: RegionMod
 
 /// As [`remove_small_regions`]; with `protect_border`, components touching the mask's border
 /// are never removed (used on padded regions, whose border is the outside world).
-fn remove_small_regions_inner(mask: &mut Mask, area_thresh: usize, mode: RegionMode, protect_border: bool) -> bool {
+fn remove_small_regions_inner(
+    mask: &mut Mask,
+    area_thresh: usize,
+    mode: RegionMode,
+    protect_border: bool,
+) -> bool {
     let (w, h) = (mask.w, mask.h);
     let fg: Vec<bool> = match mode {
         RegionMode::Holes => mask.data.iter().map(|b| !*b).collect(),
@@ -325,7 +373,9 @@ fn remove_small_regions_inner(mask: &mut Mask, area_thresh: usize, mode: RegionM
     }
     if mode == RegionMode::Islands && sizes.len() > 1 && drop[1..].iter().all(|d| *d) {
         // Keep the largest island rather than deleting the whole mask.
-        let largest = (1..sizes.len()).max_by_key(|i| (sizes[*i], usize::MAX - i)).unwrap_or(1);
+        let largest = (1..sizes.len())
+            .max_by_key(|i| (sizes[*i], usize::MAX - i))
+            .unwrap_or(1);
         drop[largest] = false;
     }
     if !drop.iter().any(|d| *d) {
@@ -344,7 +394,13 @@ fn remove_small_regions_inner(mask: &mut Mask, area_thresh: usize, mode: RegionM
 /// Eq. 2: object pairs `(i, j)`, `i < j`, whose features have cosine > θ, whose boxes overlap,
 /// or (when configured) whose box centres are closer than `ratio × diagonal`. At most
 /// `max_pairs`, closest centres first.
-pub fn select_pairs(boxes: &[[f32; 4]], features: &[Vec<f32>], w: u32, h: u32, cfg: &PairConfig) -> Vec<(usize, usize)> {
+pub fn select_pairs(
+    boxes: &[[f32; 4]],
+    features: &[Vec<f32>],
+    w: u32,
+    h: u32,
+    cfg: &PairConfig,
+) -> Vec<(usize, usize)> {
     let diag = ((w as f32).powi(2) + (h as f32).powi(2)).sqrt();
     let centre = |b: &[f32; 4]| [(b[0] + b[2]) / 2.0, (b[1] + b[3]) / 2.0];
     let mut pairs: Vec<(f32, usize, usize)> = Vec::new();
@@ -375,7 +431,14 @@ mod tests {
     fn mask_from(rows: &[&str]) -> Mask {
         let h = rows.len();
         let w = rows[0].len();
-        Mask { w, h, data: rows.iter().flat_map(|r| r.chars().map(|c| c == '#')).collect() }
+        Mask {
+            w,
+            h,
+            data: rows
+                .iter()
+                .flat_map(|r| r.chars().map(|c| c == '#'))
+                .collect(),
+        }
     }
 
     #[test]
@@ -388,7 +451,12 @@ mod tests {
 
     #[test]
     fn nms_suppresses_overlaps_above_threshold_only() {
-        let boxes = [[0.0, 0.0, 10.0, 10.0], [1.0, 0.0, 11.0, 10.0], [20.0, 20.0, 30.0, 30.0], [0.0, 0.0, 10.0, 5.0]];
+        let boxes = [
+            [0.0, 0.0, 10.0, 10.0],
+            [1.0, 0.0, 11.0, 10.0],
+            [20.0, 20.0, 30.0, 30.0],
+            [0.0, 0.0, 10.0, 5.0],
+        ];
         let scores = [0.9, 0.95, 0.5, 0.8];
         // IoU(0,1) = 90/110 = 0.818; IoU(1,3) = 45/105 = 0.43; IoU(0,3) = 0.5.
         assert_eq!(nms(&boxes, &scores, 0.7), vec![1, 3, 2]);
@@ -413,7 +481,10 @@ mod tests {
     #[test]
     fn point_grid_has_cell_centres() {
         let g = point_grid(2);
-        assert_eq!(g, vec![[0.25, 0.25], [0.75, 0.25], [0.25, 0.75], [0.75, 0.75]]);
+        assert_eq!(
+            g,
+            vec![[0.25, 0.25], [0.75, 0.25], [0.25, 0.75], [0.75, 0.75]]
+        );
         assert_eq!(point_grid(1), vec![[0.5, 0.5]]);
         let g4 = point_grid(4);
         assert_eq!(g4.len(), 16);
@@ -434,8 +505,20 @@ mod tests {
     #[test]
     fn near_crop_edge_ignores_image_border() {
         let crop = [0, 0, 50, 50];
-        assert!(!near_crop_edge(&[0.0, 0.0, 10.0, 10.0], &crop, 100, 100, 2.0));
-        assert!(near_crop_edge(&[10.0, 10.0, 49.0, 20.0], &crop, 100, 100, 2.0));
+        assert!(!near_crop_edge(
+            &[0.0, 0.0, 10.0, 10.0],
+            &crop,
+            100,
+            100,
+            2.0
+        ));
+        assert!(near_crop_edge(
+            &[10.0, 10.0, 49.0, 20.0],
+            &crop,
+            100,
+            100,
+            2.0
+        ));
     }
 
     #[test]
@@ -475,7 +558,10 @@ mod tests {
     fn region_iou_equals_full_frame_iou() {
         let a = mask_from(&["##...", "##...", ".....", "....."]);
         let b = mask_from(&[".###.", ".###.", ".....", "....."]);
-        let (ra, rb) = (Region::from_mask(&a, 0, 0).unwrap(), Region::from_mask(&b, 0, 0).unwrap());
+        let (ra, rb) = (
+            Region::from_mask(&a, 0, 0).unwrap(),
+            Region::from_mask(&b, 0, 0).unwrap(),
+        );
         assert_eq!(ra.bbox(), [0.0, 0.0, 2.0, 2.0]);
         assert_eq!(region_iou(&ra, &rb), mask_iou(&a, &b));
         assert_eq!(region_iou(&ra, &rb), 2.0 / 8.0);
@@ -486,7 +572,9 @@ mod tests {
     #[test]
     fn region_clean_keeps_open_notch_and_fills_hole() {
         // A notch open at the top edge of the box is not a hole; the enclosed pixel is.
-        let m = mask_from(&[".......", ".##.###", ".######", ".##.###", ".######", "......."]);
+        let m = mask_from(&[
+            ".......", ".##.###", ".######", ".##.###", ".######", ".......",
+        ]);
         let mut r = Region::from_mask(&m, 10, 20).unwrap();
         assert!(r.clean(3));
         let f = r.to_frame(30, 30);
@@ -508,15 +596,39 @@ mod tests {
 
     #[test]
     fn select_pairs_uses_similarity_overlap_and_distance() {
-        let cfg = PairConfig { clip_threshold: 0.8, centre_distance_ratio: None, max_pairs: 10 };
-        let boxes = [[0.0, 0.0, 10.0, 10.0], [5.0, 5.0, 15.0, 15.0], [80.0, 80.0, 90.0, 90.0], [0.0, 80.0, 10.0, 90.0]];
-        let f = vec![vec![1.0, 0.0], vec![0.0, 1.0], vec![0.9, 0.1], vec![0.0, 1.0]];
+        let cfg = PairConfig {
+            clip_threshold: 0.8,
+            centre_distance_ratio: None,
+            max_pairs: 10,
+        };
+        let boxes = [
+            [0.0, 0.0, 10.0, 10.0],
+            [5.0, 5.0, 15.0, 15.0],
+            [80.0, 80.0, 90.0, 90.0],
+            [0.0, 80.0, 10.0, 90.0],
+        ];
+        let f = vec![
+            vec![1.0, 0.0],
+            vec![0.0, 1.0],
+            vec![0.9, 0.1],
+            vec![0.0, 1.0],
+        ];
         // (0,1) overlap; (0,2) cos = 0.994 > 0.8; (1,3) cos = 1.
-        assert_eq!(select_pairs(&boxes, &f, 100, 100, &cfg), vec![(0, 1), (1, 3), (0, 2)]);
-        let near = PairConfig { clip_threshold: 2.0, centre_distance_ratio: Some(0.3), ..cfg.clone() };
+        assert_eq!(
+            select_pairs(&boxes, &f, 100, 100, &cfg),
+            vec![(0, 1), (1, 3), (0, 2)]
+        );
+        let near = PairConfig {
+            clip_threshold: 2.0,
+            centre_distance_ratio: Some(0.3),
+            ..cfg.clone()
+        };
         // diagonal 141.4 → 42.4: (0,1) dist 7.1; (0,3) dist 80 no; (2,3) dist 80 no.
         assert_eq!(select_pairs(&boxes, &f, 100, 100, &near), vec![(0, 1)]);
-        let capped = PairConfig { max_pairs: 1, ..cfg };
+        let capped = PairConfig {
+            max_pairs: 1,
+            ..cfg
+        };
         assert_eq!(select_pairs(&boxes, &f, 100, 100, &capped), vec![(0, 1)]);
     }
 }

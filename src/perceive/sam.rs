@@ -19,11 +19,11 @@ use std::time::{Duration, Instant};
 use image::RgbImage;
 use ort::value::TensorElementType as Ty;
 
+use super::PerceiveError;
 use super::config::{Level, PerceiveConfig, SamConfig};
 use super::image::{to_chw_normalized, upsample_threshold_window};
 use super::onnx::{OnnxModel, Port, tensor};
 use super::post::{Region, crop_boxes, near_crop_edge, nms, point_grid, stability_score};
-use super::PerceiveError;
 
 const IMAGENET_MEAN: [f32; 3] = [0.485, 0.456, 0.406];
 const IMAGENET_STD: [f32; 3] = [0.229, 0.224, 0.225];
@@ -95,6 +95,9 @@ pub struct GenMask {
     pub output: usize,
 }
 
+/// Generated masks per configured level, in level order.
+pub type LevelMasks = Vec<(Level, Vec<GenMask>)>;
+
 /// Loaded encoder + decoder.
 #[derive(Debug)]
 pub struct Sam {
@@ -106,7 +109,10 @@ pub struct Sam {
 
 impl Sam {
     pub fn load(pcfg: &PerceiveConfig, cfg: &SamConfig) -> Result<Sam, PerceiveError> {
-        let f = |name| Port { name, ty: Ty::Float32 };
+        let f = |name| Port {
+            name,
+            ty: Ty::Float32,
+        };
         let encoder = OnnxModel::load(pcfg, &cfg.encoder)?;
         encoder.require(&[f("image")], &EMBED_OUTPUTS.map(f))?;
         let decoder = OnnxModel::load(pcfg, &cfg.decoder)?;
@@ -129,7 +135,10 @@ impl Sam {
         {
             return Err(PerceiveError::Model {
                 model: cfg.encoder.display().to_string(),
-                message: format!("input is {}², config sam.input_size is {}", s[2], cfg.input_size),
+                message: format!(
+                    "input is {}², config sam.input_size is {}",
+                    s[2], cfg.input_size
+                ),
             });
         }
         let mi = decoder.input_shape("mask_input").unwrap_or(&[]);
@@ -138,45 +147,77 @@ impl Sam {
             [_, _, h, w] if *h > 0 && *w > 0 => (*h as usize, *w as usize),
             _ => (side, side),
         };
-        Ok(Sam { cfg: cfg.clone(), encoder, decoder, mask_input_hw })
+        Ok(Sam {
+            cfg: cfg.clone(),
+            encoder,
+            decoder,
+            mask_input_hw,
+        })
     }
 
     /// Encode the `region` of `img` (stretched to the square input, as SAM 2 does).
-    pub fn embed(&self, img: &RgbImage, region: [u32; 4], t: &mut Timings) -> Result<Embedding, PerceiveError> {
+    pub fn embed(
+        &self,
+        img: &RgbImage,
+        region: [u32; 4],
+        t: &mut Timings,
+    ) -> Result<Embedding, PerceiveError> {
         let s = self.cfg.input_size as usize;
         let chw = to_chw_normalized(img, region, s, s, IMAGENET_MEAN, IMAGENET_STD);
         let start = Instant::now();
-        let feats = self.encoder.run_f32(vec![("image", tensor(&[1, 3, s, s], chw)?)], &EMBED_OUTPUTS)?;
+        let feats = self
+            .encoder
+            .run_f32(vec![("image", tensor(&[1, 3, s, s], chw)?)], &EMBED_OUTPUTS)?;
         t.model += start.elapsed();
         t.model_calls += 1;
         Ok(Embedding { feats })
     }
 
     /// Run the decoder on prompts of equal point count, in batches of `points_per_batch`.
-    pub fn decode(&self, emb: &Embedding, prompts: &[Prompt], t: &mut Timings) -> Result<Vec<Decoded>, PerceiveError> {
+    pub fn decode(
+        &self,
+        emb: &Embedding,
+        prompts: &[Prompt],
+        t: &mut Timings,
+    ) -> Result<Vec<Decoded>, PerceiveError> {
         let mut out = Vec::with_capacity(prompts.len());
         let (mh, mw) = self.mask_input_hw;
         for batch in prompts.chunks(self.cfg.points_per_batch as usize) {
             let n = batch[0].points.len();
-            if batch.iter().any(|p| p.points.len() != n || p.labels.len() != n) {
+            if batch
+                .iter()
+                .any(|p| p.points.len() != n || p.labels.len() != n)
+            {
                 return Err(PerceiveError::Model {
                     model: self.cfg.decoder.display().to_string(),
-                    message: "prompts in one batch must have the same number of points and labels".into(),
+                    message: "prompts in one batch must have the same number of points and labels"
+                        .into(),
                 });
             }
             let b = batch.len();
-            let coords: Vec<f32> = batch.iter().flat_map(|p| p.points.iter().flat_map(|q| [q[0], q[1]])).collect();
-            let labels: Vec<f32> = batch.iter().flat_map(|p| p.labels.iter().copied()).collect();
+            let coords: Vec<f32> = batch
+                .iter()
+                .flat_map(|p| p.points.iter().flat_map(|q| [q[0], q[1]]))
+                .collect();
+            let labels: Vec<f32> = batch
+                .iter()
+                .flat_map(|p| p.labels.iter().copied())
+                .collect();
             let mut inputs = Vec::new();
             for (name, (shape, data)) in EMBED_OUTPUTS.iter().zip(&emb.feats) {
                 inputs.push((*name, tensor(shape, data.clone())?));
             }
             inputs.push(("point_coords", tensor(&[b, n, 2], coords)?));
             inputs.push(("point_labels", tensor(&[b, n], labels)?));
-            inputs.push(("mask_input", tensor(&[b, 1, mh, mw], vec![0f32; b * mh * mw])?));
+            inputs.push((
+                "mask_input",
+                tensor(&[b, 1, mh, mw], vec![0f32; b * mh * mw])?,
+            ));
             inputs.push(("has_mask_input", tensor(&[b], vec![0f32; b])?));
             let start = Instant::now();
-            let res = self.decoder.run_f32(inputs, &["masks", "iou_predictions"])?;
+            let res = self
+                .decoder
+                .run_f32(inputs, &["masks", "iou_predictions"])?;
             t.model += start.elapsed();
             t.model_calls += 1;
             let (ms, md) = &res[0];
@@ -184,7 +225,9 @@ impl Sam {
             if ms.len() != 4 || ms[0] != b || is.len() != 2 || is[0] != b || is[1] != ms[1] {
                 return Err(PerceiveError::Model {
                     model: self.cfg.decoder.display().to_string(),
-                    message: format!("outputs masks {ms:?} / iou_predictions {is:?} do not match batch {b}"),
+                    message: format!(
+                        "outputs masks {ms:?} / iou_predictions {is:?} do not match batch {b}"
+                    ),
                 });
             }
             let (k, h, w) = (ms[1], ms[2], ms[3]);
@@ -202,7 +245,15 @@ impl Sam {
     }
 
     /// The mask of output `i` of `d`, upsampled into a `dw × dh` frame placed at `(ox, oy)`.
-    fn upsample(&self, d: &Decoded, i: usize, dw: usize, dh: usize, ox: usize, oy: usize) -> Option<Region> {
+    fn upsample(
+        &self,
+        d: &Decoded,
+        i: usize,
+        dw: usize,
+        dh: usize,
+        ox: usize,
+        oy: usize,
+    ) -> Option<Region> {
         let map = d.map(i);
         let thr = self.cfg.mask_threshold;
         // Low-res support, grown by one low-res pixel: bilinear cannot reach further.
@@ -238,9 +289,12 @@ impl Sam {
         out_w: u32,
         out_h: u32,
         t: &mut Timings,
-    ) -> Result<(Embedding, Vec<(Level, Vec<GenMask>)>), PerceiveError> {
+    ) -> Result<(Embedding, LevelMasks), PerceiveError> {
         let cfg = &self.cfg;
-        let (sx, sy) = (img.width() as f64 / out_w as f64, img.height() as f64 / out_h as f64);
+        let (sx, sy) = (
+            img.width() as f64 / out_w as f64,
+            img.height() as f64 / out_h as f64,
+        );
         let crops = crop_boxes(out_w, out_h, cfg.crop_n_layers, cfg.crop_overlap_ratio);
         let s = cfg.input_size as f32;
         let mut whole: Option<Embedding> = None;
@@ -254,25 +308,50 @@ impl Sam {
                 ((cb[3] as f64 * sy).ceil() as u32).min(img.height()),
             ];
             let emb = self.embed(img, img_region, t)?;
-            let n = (cfg.points_per_side / cfg.crop_n_points_downscale_factor.pow(*layer)).max(1) as usize;
-            let prompts: Vec<Prompt> =
-                point_grid(n).iter().map(|p| Prompt { points: vec![[p[0] * s, p[1] * s]], labels: vec![1.0] }).collect();
-            let decoded = self.decode(&emb, &prompts, t)?;
+            let n = (cfg.points_per_side / cfg.crop_n_points_downscale_factor.pow(*layer)).max(1)
+                as usize;
+            let prompts: Vec<Prompt> = point_grid(n)
+                .iter()
+                .map(|p| Prompt {
+                    points: vec![[p[0] * s, p[1] * s]],
+                    labels: vec![1.0],
+                })
+                .collect();
             let (cw, ch) = ((cb[2] - cb[0]) as usize, (cb[3] - cb[1]) as usize);
-            for d in &decoded {
-                for i in 0..d.k {
-                    if d.iou[i] <= cfg.pred_iou_thresh {
-                        continue;
+            // One decoder batch at a time: the logits of a whole grid would not fit in memory.
+            for batch in prompts.chunks(cfg.points_per_batch as usize) {
+                for d in &self.decode(&emb, batch, t)? {
+                    for i in 0..d.k {
+                        if d.iou[i] <= cfg.pred_iou_thresh {
+                            continue;
+                        }
+                        let stab = stability_score(
+                            d.map(i),
+                            cfg.mask_threshold,
+                            cfg.stability_score_offset,
+                        );
+                        if stab < cfg.stability_score_thresh {
+                            continue;
+                        }
+                        let Some(region) =
+                            self.upsample(d, i, cw, ch, cb[0] as usize, cb[1] as usize)
+                        else {
+                            continue;
+                        };
+                        if crops.len() > 1 && near_crop_edge(&region.bbox(), cb, out_w, out_h, 20.0)
+                        {
+                            continue;
+                        }
+                        cands.push((
+                            ci,
+                            GenMask {
+                                region,
+                                pred_iou: d.iou[i],
+                                stability: stab,
+                                output: i,
+                            },
+                        ));
                     }
-                    let stab = stability_score(d.map(i), cfg.mask_threshold, cfg.stability_score_offset);
-                    if stab < cfg.stability_score_thresh {
-                        continue;
-                    }
-                    let Some(region) = self.upsample(d, i, cw, ch, cb[0] as usize, cb[1] as usize) else { continue };
-                    if crops.len() > 1 && near_crop_edge(&region.bbox(), cb, out_w, out_h, 20.0) {
-                        continue;
-                    }
-                    cands.push((ci, GenMask { region, pred_iou: d.iou[i], stability: stab, output: i }));
                 }
             }
             if ci == 0 {
@@ -305,10 +384,15 @@ impl Sam {
         let cfg = &self.cfg;
         let mut kept: Vec<&(usize, GenMask)> = Vec::new();
         for ci in 0..crops.len() {
-            let in_crop: Vec<&(usize, GenMask)> = pick.iter().copied().filter(|(c, _)| *c == ci).collect();
+            let in_crop: Vec<&(usize, GenMask)> =
+                pick.iter().copied().filter(|(c, _)| *c == ci).collect();
             let boxes: Vec<[f32; 4]> = in_crop.iter().map(|(_, g)| g.region.bbox()).collect();
             let scores: Vec<f32> = in_crop.iter().map(|(_, g)| g.pred_iou).collect();
-            kept.extend(nms(&boxes, &scores, cfg.box_nms_thresh).into_iter().map(|i| in_crop[i]));
+            kept.extend(
+                nms(&boxes, &scores, cfg.box_nms_thresh)
+                    .into_iter()
+                    .map(|i| in_crop[i]),
+            );
         }
         if crops.len() > 1 {
             let boxes: Vec<[f32; 4]> = kept.iter().map(|(_, g)| g.region.bbox()).collect();
@@ -319,7 +403,10 @@ impl Sam {
                     1.0 / ((b[2] - b[0]) as f32 * (b[3] - b[1]) as f32).max(1.0)
                 })
                 .collect();
-            kept = nms(&boxes, &scores, cfg.crop_nms_thresh).into_iter().map(|i| kept[i]).collect();
+            kept = nms(&boxes, &scores, cfg.crop_nms_thresh)
+                .into_iter()
+                .map(|i| kept[i])
+                .collect();
         }
         let mut masks: Vec<GenMask> = kept.into_iter().map(|(_, g)| g.clone()).collect();
         if cfg.min_mask_region_area > 0 && !masks.is_empty() {
@@ -337,16 +424,14 @@ impl Sam {
         masks
     }
 
-    /// Box-prompted masks: one per box (`[x0, y0, x1, y1]` in `img_w × img_h` pixels), the
-    /// multimask output with the highest predicted IoU, in an `out_w × out_h` frame.
+    /// Box-prompted masks: one per box (`[x0, y0, x1, y1]` in pixels of an image of size
+    /// `img`), the multimask output with the highest predicted IoU, in a frame of size `out`.
     pub fn box_masks(
         &self,
         emb: &Embedding,
         boxes: &[[f32; 4]],
-        img_w: u32,
-        img_h: u32,
-        out_w: u32,
-        out_h: u32,
+        (img_w, img_h): (u32, u32),
+        (out_w, out_h): (u32, u32),
         t: &mut Timings,
     ) -> Result<Vec<Option<(Region, f32)>>, PerceiveError> {
         if boxes.is_empty() {
@@ -356,14 +441,19 @@ impl Sam {
         let (fx, fy) = (s / img_w as f32, s / img_h as f32);
         let prompts: Vec<Prompt> = boxes
             .iter()
-            .map(|b| Prompt { points: vec![[b[0] * fx, b[1] * fy], [b[2] * fx, b[3] * fy]], labels: vec![2.0, 3.0] })
+            .map(|b| Prompt {
+                points: vec![[b[0] * fx, b[1] * fy], [b[2] * fx, b[3] * fy]],
+                labels: vec![2.0, 3.0],
+            })
             .collect();
         let decoded = self.decode(emb, &prompts, t)?;
         Ok(decoded
             .iter()
             .map(|d| {
-                let best = (0..d.k).max_by(|a, b| d.iou[*a].total_cmp(&d.iou[*b]).then(b.cmp(a)))?;
-                self.upsample(d, best, out_w as usize, out_h as usize, 0, 0).map(|r| (r, d.iou[best]))
+                let best =
+                    (0..d.k).max_by(|a, b| d.iou[*a].total_cmp(&d.iou[*b]).then(b.cmp(a)))?;
+                self.upsample(d, best, out_w as usize, out_h as usize, 0, 0)
+                    .map(|r| (r, d.iou[best]))
             })
             .collect())
     }

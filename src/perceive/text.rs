@@ -45,58 +45,109 @@ impl TextEncoder {
     /// Load from a model and tokenizer file, with the default runtime settings (CPU, the
     /// library named by `ORT_DYLIB_PATH`).
     pub fn load(model: &Path, tokenizer: &Path) -> Result<TextEncoder, PerceiveError> {
-        let t = TextModelConfig { model: model.into(), tokenizer: tokenizer.into(), max_len: 128 };
+        let t = TextModelConfig {
+            model: model.into(),
+            tokenizer: tokenizer.into(),
+            max_len: 128,
+        };
         TextEncoder::from_config(&PerceiveConfig::default(), &t)
     }
 
     /// Load `<dir>/minilm/model.onnx` + `<dir>/minilm/tokenizer.json` (setup_models.sh's layout).
     pub fn from_model_dir(dir: &Path) -> Result<TextEncoder, PerceiveError> {
-        TextEncoder::load(&dir.join("minilm/model.onnx"), &dir.join("minilm/tokenizer.json"))
+        TextEncoder::load(
+            &dir.join("minilm/model.onnx"),
+            &dir.join("minilm/tokenizer.json"),
+        )
     }
 
-    pub fn from_config(cfg: &PerceiveConfig, t: &TextModelConfig) -> Result<TextEncoder, PerceiveError> {
+    pub fn from_config(
+        cfg: &PerceiveConfig,
+        t: &TextModelConfig,
+    ) -> Result<TextEncoder, PerceiveError> {
         let model = OnnxModel::load(cfg, &t.model)?;
         model.require(
-            &[Port { name: "input_ids", ty: Ty::Int64 }, Port { name: "attention_mask", ty: Ty::Int64 }],
+            &[
+                Port {
+                    name: "input_ids",
+                    ty: Ty::Int64,
+                },
+                Port {
+                    name: "attention_mask",
+                    ty: Ty::Int64,
+                },
+            ],
             &[],
         )?;
-        let (out_name, out_ty, out_shape) = model.outputs.first().cloned().ok_or_else(|| PerceiveError::Model {
-            model: t.model.display().to_string(),
-            message: "model has no outputs".into(),
-        })?;
+        let (out_name, out_ty, out_shape) =
+            model
+                .outputs
+                .first()
+                .cloned()
+                .ok_or_else(|| PerceiveError::Model {
+                    model: t.model.display().to_string(),
+                    message: "model has no outputs".into(),
+                })?;
         if out_ty != Ty::Float32 || out_shape.len() != 3 || out_shape[2] <= 0 {
             return Err(PerceiveError::Model {
                 model: t.model.display().to_string(),
-                message: format!("output {out_name:?} is {out_ty:?} {out_shape:?}, expected f32 [batch, seq, dim]"),
+                message: format!(
+                    "output {out_name:?} is {out_ty:?} {out_shape:?}, expected f32 [batch, seq, dim]"
+                ),
             });
         }
         let has_type_ids = model.input_type("token_type_ids").is_some();
         let mut tokenizer = load_tokenizer(&t.tokenizer)?;
         // Pad to the batch's longest text, not the file's fixed 128: same result under the
         // attention mask, less work.
-        tokenizer.with_padding(Some(PaddingParams { strategy: PaddingStrategy::BatchLongest, ..Default::default() }));
+        tokenizer.with_padding(Some(PaddingParams {
+            strategy: PaddingStrategy::BatchLongest,
+            ..Default::default()
+        }));
         tokenizer
-            .with_truncation(Some(TruncationParams { max_length: t.max_len, ..Default::default() }))
+            .with_truncation(Some(TruncationParams {
+                max_length: t.max_len,
+                ..Default::default()
+            }))
             .map_err(|e| PerceiveError::Malformed {
                 file: t.tokenizer.display().to_string(),
                 location: "truncation".into(),
                 message: e.to_string(),
             })?;
-        Ok(TextEncoder { dim: out_shape[2] as usize, model, tokenizer, has_type_ids })
+        Ok(TextEncoder {
+            dim: out_shape[2] as usize,
+            model,
+            tokenizer,
+            has_type_ids,
+        })
     }
 
     fn embed_batch(&self, texts: &[&str]) -> Result<Vec<Vec<f32>>, PerceiveError> {
-        let enc = self.tokenizer.encode_batch(texts.to_vec(), true).map_err(|e| PerceiveError::Model {
-            model: self.model.path.display().to_string(),
-            message: format!("tokenizer: {e}"),
-        })?;
+        let enc = self
+            .tokenizer
+            .encode_batch(texts.to_vec(), true)
+            .map_err(|e| PerceiveError::Model {
+                model: self.model.path.display().to_string(),
+                message: format!("tokenizer: {e}"),
+            })?;
         let b = enc.len();
-        let seq = enc.iter().map(|e| e.get_ids().len()).max().unwrap_or(0).max(1);
+        let seq = enc
+            .iter()
+            .map(|e| e.get_ids().len())
+            .max()
+            .unwrap_or(0)
+            .max(1);
         let mut ids = vec![0i64; b * seq];
         let mut mask = vec![0i64; b * seq];
         let mut types = vec![0i64; b * seq];
         for (i, e) in enc.iter().enumerate() {
-            for (j, ((id, m), t)) in e.get_ids().iter().zip(e.get_attention_mask()).zip(e.get_type_ids()).enumerate() {
+            for (j, ((id, m), t)) in e
+                .get_ids()
+                .iter()
+                .zip(e.get_attention_mask())
+                .zip(e.get_type_ids())
+                .enumerate()
+            {
                 ids[i * seq + j] = *id as i64;
                 mask[i * seq + j] = *m as i64;
                 types[i * seq + j] = *t as i64;
@@ -118,7 +169,15 @@ impl TextEncoder {
                 message: format!("output shape {oshape:?}, expected {:?}", [b, seq, self.dim]),
             });
         }
-        Ok((0..b).map(|i| mean_pool(&hidden[i * seq * self.dim..(i + 1) * seq * self.dim], &mask[i * seq..(i + 1) * seq], self.dim)).collect())
+        Ok((0..b)
+            .map(|i| {
+                mean_pool(
+                    &hidden[i * seq * self.dim..(i + 1) * seq * self.dim],
+                    &mask[i * seq..(i + 1) * seq],
+                    self.dim,
+                )
+            })
+            .collect())
     }
 }
 
@@ -141,7 +200,11 @@ pub fn mean_pool(hidden: &[f32], mask: &[i64], dim: usize) -> Vec<f32> {
 
 /// Scale to unit length (a zero vector stays zero).
 pub fn l2_normalize(mut v: Vec<f32>) -> Vec<f32> {
-    let n = v.iter().map(|x| (*x as f64) * (*x as f64)).sum::<f64>().sqrt();
+    let n = v
+        .iter()
+        .map(|x| (*x as f64) * (*x as f64))
+        .sum::<f64>()
+        .sqrt();
     if n > 1e-12 {
         for x in &mut v {
             *x = (*x as f64 / n) as f32;
@@ -158,7 +221,11 @@ pub fn cosine(a: &[f32], b: &[f32]) -> f32 {
         aa += (*x as f64) * (*x as f64);
         bb += (*y as f64) * (*y as f64);
     }
-    if aa <= 0.0 || bb <= 0.0 { 0.0 } else { (ab / (aa.sqrt() * bb.sqrt())) as f32 }
+    if aa <= 0.0 || bb <= 0.0 {
+        0.0
+    } else {
+        (ab / (aa.sqrt() * bb.sqrt())) as f32
+    }
 }
 
 impl TextEmbedder for TextEncoder {

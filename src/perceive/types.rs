@@ -59,11 +59,23 @@ pub enum PerceiveError {
     #[error("model {model}: {message}")]
     Model { model: String, message: String },
     #[error("{file}: {location}: {message}")]
-    Malformed { file: String, location: String, message: String },
+    Malformed {
+        file: String,
+        location: String,
+        message: String,
+    },
     #[error("endpoint {endpoint}: {message}")]
-    Endpoint { endpoint: String, message: String, transient: bool },
+    Endpoint {
+        endpoint: String,
+        message: String,
+        transient: bool,
+    },
     #[error("i/o error on {file}: {source}")]
-    Io { file: String, #[source] source: std::io::Error },
+    Io {
+        file: String,
+        #[source]
+        source: std::io::Error,
+    },
 }
 
 /// A text encoder into the semantic space that mask features live in.

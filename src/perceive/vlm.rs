@@ -20,8 +20,8 @@ use std::time::Duration;
 use serde_json::{Value, json};
 use tokio::sync::Semaphore;
 
-use super::config::{ResponseFormat, VlmConfig};
 use super::PerceiveError;
+use super::config::{ResponseFormat, VlmConfig};
 
 pub const CATEGORIES_PROMPT: &str =
     "Describe visible object categories in front of you. Only provide the category names.";
@@ -61,12 +61,19 @@ pub struct VlmClient {
 }
 
 fn endpoint_err(endpoint: &str, message: impl Into<String>, transient: bool) -> PerceiveError {
-    PerceiveError::Endpoint { endpoint: endpoint.into(), message: message.into(), transient }
+    PerceiveError::Endpoint {
+        endpoint: endpoint.into(),
+        message: message.into(),
+        transient,
+    }
 }
 
 impl VlmClient {
     pub fn new(cfg: &VlmConfig) -> Result<VlmClient, PerceiveError> {
-        let url = format!("{}/v1/chat/completions", cfg.endpoint.trim_end_matches('/').trim_end_matches("/v1"));
+        let url = format!(
+            "{}/v1/chat/completions",
+            cfg.endpoint.trim_end_matches('/').trim_end_matches("/v1")
+        );
         let http = reqwest::Client::builder()
             .timeout(Duration::from_secs_f64(cfg.timeout_s))
             .connect_timeout(Duration::from_secs_f64(cfg.timeout_s.min(10.0)))
@@ -78,7 +85,13 @@ impl VlmClient {
             .enable_all()
             .build()
             .map_err(|e| endpoint_err(&url, format!("runtime: {e}"), false))?;
-        Ok(VlmClient { cfg: cfg.clone(), http, url, sem: Arc::new(Semaphore::new(cfg.max_concurrency)), rt })
+        Ok(VlmClient {
+            cfg: cfg.clone(),
+            http,
+            url,
+            sem: Arc::new(Semaphore::new(cfg.max_concurrency)),
+            rt,
+        })
     }
 
     /// Run a future of this client on its own runtime (from synchronous code only).
@@ -119,17 +132,33 @@ impl VlmClient {
     }
 
     /// One chat completion with retries; returns the assistant message text.
-    pub async fn chat(&self, prompt: &str, image_url: Option<&str>, schema: &Value) -> Result<String, PerceiveError> {
+    pub async fn chat(
+        &self,
+        prompt: &str,
+        image_url: Option<&str>,
+        schema: &Value,
+    ) -> Result<String, PerceiveError> {
         let body = self.request_body(prompt, image_url, schema);
-        let _permit = self.sem.acquire().await.map_err(|_| endpoint_err(&self.url, "client closed", false))?;
+        let _permit = self
+            .sem
+            .acquire()
+            .await
+            .map_err(|_| endpoint_err(&self.url, "client closed", false))?;
         let mut attempt = 0;
         loop {
             match self.once(&body, image_url.is_some()).await {
                 Ok(text) => return Ok(text),
-                Err(PerceiveError::Endpoint { transient: true, message, .. }) if attempt < self.cfg.retries => {
+                Err(PerceiveError::Endpoint {
+                    transient: true,
+                    message,
+                    ..
+                }) if attempt < self.cfg.retries => {
                     attempt += 1;
                     tracing::warn!(endpoint = %self.url, attempt, %message, "VLM request failed; retrying");
-                    tokio::time::sleep(Duration::from_millis(self.cfg.retry_backoff_ms * (1 << attempt.min(6)))).await;
+                    tokio::time::sleep(Duration::from_millis(
+                        self.cfg.retry_backoff_ms * (1 << attempt.min(6)),
+                    ))
+                    .await;
                 }
                 Err(e) => return Err(e),
             }
@@ -144,31 +173,73 @@ impl VlmClient {
             req = req.bearer_auth(key);
         }
         let resp = req.send().await.map_err(|e| {
-            let kind = if e.is_timeout() { "timed out" } else if e.is_connect() { "connection failed" } else { "request failed" };
+            let kind = if e.is_timeout() {
+                "timed out"
+            } else if e.is_connect() {
+                "connection failed"
+            } else {
+                "request failed"
+            };
             endpoint_err(&self.url, format!("{kind}: {e}"), true)
         })?;
         let status = resp.status();
         let text = resp.text().await.map_err(|e| {
-            endpoint_err(&self.url, format!("reading the body failed: {e}"), e.is_timeout() || e.is_body())
+            endpoint_err(
+                &self.url,
+                format!("reading the body failed: {e}"),
+                e.is_timeout() || e.is_body(),
+            )
         })?;
         if !status.is_success() {
             let detail: String = text.chars().take(300).collect();
             let code = status.as_u16();
             let transient = code == 408 || code == 429 || status.is_server_error();
             let lower = detail.to_lowercase();
-            if with_image && status.is_client_error() && (lower.contains("image") || lower.contains("multimodal") || lower.contains("vision")) {
-                return Err(endpoint_err(&self.url, format!("endpoint refused the image (HTTP {code}): {detail}"), false));
+            if with_image
+                && status.is_client_error()
+                && (lower.contains("image")
+                    || lower.contains("multimodal")
+                    || lower.contains("vision"))
+            {
+                return Err(endpoint_err(
+                    &self.url,
+                    format!("endpoint refused the image (HTTP {code}): {detail}"),
+                    false,
+                ));
             }
-            return Err(endpoint_err(&self.url, format!("HTTP {code}: {detail}"), transient));
+            return Err(endpoint_err(
+                &self.url,
+                format!("HTTP {code}: {detail}"),
+                transient,
+            ));
         }
-        let v: Value = serde_json::from_str(&text)
-            .map_err(|e| endpoint_err(&self.url, format!("answer is not JSON ({e}): {}", text.chars().take(200).collect::<String>()), true))?;
+        let v: Value = serde_json::from_str(&text).map_err(|e| {
+            endpoint_err(
+                &self.url,
+                format!(
+                    "answer is not JSON ({e}): {}",
+                    text.chars().take(200).collect::<String>()
+                ),
+                true,
+            )
+        })?;
         let content = &v["choices"][0]["message"]["content"];
         match content {
             Value::String(s) => Ok(s.clone()),
             // Some servers answer with content parts.
-            Value::Array(parts) => Ok(parts.iter().filter_map(|p| p["text"].as_str()).collect::<Vec<_>>().join("")),
-            _ => Err(endpoint_err(&self.url, format!("answer has no choices[0].message.content: {}", text.chars().take(200).collect::<String>()), true)),
+            Value::Array(parts) => Ok(parts
+                .iter()
+                .filter_map(|p| p["text"].as_str())
+                .collect::<Vec<_>>()
+                .join("")),
+            _ => Err(endpoint_err(
+                &self.url,
+                format!(
+                    "answer has no choices[0].message.content: {}",
+                    text.chars().take(200).collect::<String>()
+                ),
+                true,
+            )),
         }
     }
 
@@ -180,19 +251,32 @@ impl VlmClient {
     }
 
     /// Dense caption of one object's crop.
-    pub async fn caption(&self, category: &str, crop_url: Option<&str>) -> Result<String, PerceiveError> {
+    pub async fn caption(
+        &self,
+        category: &str,
+        crop_url: Option<&str>,
+    ) -> Result<String, PerceiveError> {
         let schema = json!({"type": "object", "properties": {"caption": {"type": "string"}}, "required": ["caption"]});
-        let ans = self.chat(&caption_prompt(category), crop_url, &schema).await?;
+        let ans = self
+            .chat(&caption_prompt(category), crop_url, &schema)
+            .await?;
         Ok(parse_caption(&ans))
     }
 
     /// The relation between the red-boxed subject and the green-boxed object, if the answer
     /// contains one.
-    pub async fn relation(&self, subject: &str, object: &str, marked_url: Option<&str>) -> Result<Option<Triple>, PerceiveError> {
+    pub async fn relation(
+        &self,
+        subject: &str,
+        object: &str,
+        marked_url: Option<&str>,
+    ) -> Result<Option<Triple>, PerceiveError> {
         let schema = json!({"type": "object", "properties": {
             "subject": {"type": "string"}, "predicate": {"type": "string"}, "object": {"type": "string"}},
             "required": ["subject", "predicate", "object"]});
-        let ans = self.chat(&relation_prompt(subject, object), marked_url, &schema).await?;
+        let ans = self
+            .chat(&relation_prompt(subject, object), marked_url, &schema)
+            .await?;
         Ok(parse_triple(&ans))
     }
 }
@@ -224,9 +308,14 @@ fn clean_item(s: &str) -> String {
         t = &t[digits + 1..];
     }
     t = t.trim_start_matches(['-', '*', '•', ' ', '\t']);
-    let t = t.trim_matches(|c: char| c == '"' || c == '\'' || c == '`' || c == '.' || c.is_whitespace());
+    let t = t
+        .trim_matches(|c: char| c == '"' || c == '\'' || c == '`' || c == '.' || c.is_whitespace());
     let lower = t.to_lowercase();
-    let lower = lower.strip_prefix("a ").or_else(|| lower.strip_prefix("an ")).or_else(|| lower.strip_prefix("the ")).unwrap_or(&lower);
+    let lower = lower
+        .strip_prefix("a ")
+        .or_else(|| lower.strip_prefix("an "))
+        .or_else(|| lower.strip_prefix("the "))
+        .unwrap_or(&lower);
     lower.split_whitespace().collect::<Vec<_>>().join(" ")
 }
 
@@ -237,14 +326,34 @@ pub fn parse_categories(answer: &str, max: usize) -> Vec<String> {
             .get("categories")
             .or_else(|| o.values().find(|v| v.is_array()))
             .and_then(|v| v.as_array())
-            .map(|a| a.iter().filter_map(|x| x.as_str().map(str::to_string)).collect())
+            .map(|a| {
+                a.iter()
+                    .filter_map(|x| x.as_str().map(str::to_string))
+                    .collect()
+            })
             .unwrap_or_default(),
-        Some(Value::Array(a)) => a.iter().filter_map(|x| x.as_str().map(str::to_string)).collect(),
+        Some(Value::Array(a)) => a
+            .iter()
+            .filter_map(|x| x.as_str().map(str::to_string))
+            .collect(),
         _ => {
             // Drop a lead-in line such as "Here is a list of …:" and split the rest.
-            let body: Vec<&str> = answer.lines().filter(|l| !l.trim_end().ends_with(':')).collect();
+            let body: Vec<&str> = answer
+                .lines()
+                .filter(|l| !l.trim_end().ends_with(':'))
+                .collect();
             let body = body.join("\n");
-            let body = body.split_once(':').map(|(a, b)| if a.len() < 40 && !a.contains('\n') { b } else { answer }).unwrap_or(&body).to_string();
+            let body = body
+                .split_once(':')
+                .map(|(a, b)| {
+                    if a.len() < 40 && !a.contains('\n') {
+                        b
+                    } else {
+                        answer
+                    }
+                })
+                .unwrap_or(&body)
+                .to_string();
             body.split(['\n', ',', ';']).map(str::to_string).collect()
         }
     };
@@ -254,7 +363,9 @@ pub fn parse_categories(answer: &str, max: usize) -> Vec<String> {
         let words = it.split_whitespace().count();
         let ok = (1..=4).contains(&words)
             && it.chars().any(|c| c.is_alphabetic())
-            && it.chars().all(|c| c.is_alphanumeric() || " -'/&".contains(c))
+            && it
+                .chars()
+                .all(|c| c.is_alphanumeric() || " -'/&".contains(c))
             && !it.contains("image");
         if ok && !out.contains(&it) {
             out.push(it);
@@ -269,17 +380,20 @@ pub fn parse_categories(answer: &str, max: usize) -> Vec<String> {
 /// A caption from a JSON answer (`{"caption": …}`) or the text itself, without a label prefix.
 pub fn parse_caption(answer: &str) -> String {
     if let Some(Value::Object(o)) = extract_json(answer)
-        && let Some(c) = o.get("caption").or_else(|| o.values().find(|v| v.is_string())).and_then(|v| v.as_str())
+        && let Some(c) = o
+            .get("caption")
+            .or_else(|| o.values().find(|v| v.is_string()))
+            .and_then(|v| v.as_str())
     {
         return c.trim().to_string();
     }
     let t = answer.trim();
-    let t = ["caption:", "description:"].iter().fold(t, |t, p| {
-        match t.get(..p.len()) {
+    let t = ["caption:", "description:"]
+        .iter()
+        .fold(t, |t, p| match t.get(..p.len()) {
             Some(head) if head.eq_ignore_ascii_case(p) => t[p.len()..].trim(),
             _ => t,
-        }
-    });
+        });
     t.split_whitespace().collect::<Vec<_>>().join(" ")
 }
 
@@ -287,7 +401,11 @@ pub fn parse_caption(answer: &str) -> String {
 pub fn parse_triple(answer: &str) -> Option<Triple> {
     let mk = |s: &str, p: &str, o: &str| {
         let (s, p, o) = (clean_item(s), clean_item(p), clean_item(o));
-        (!s.is_empty() && !p.is_empty() && !o.is_empty()).then_some(Triple { subject: s, predicate: p, object: o })
+        (!s.is_empty() && !p.is_empty() && !o.is_empty()).then_some(Triple {
+            subject: s,
+            predicate: p,
+            object: o,
+        })
     };
     if let Some(Value::Object(o)) = extract_json(answer) {
         let g = |k: &str| o.get(k).and_then(|v| v.as_str()).unwrap_or("");
@@ -295,7 +413,10 @@ pub fn parse_triple(answer: &str) -> Option<Triple> {
             return Some(t);
         }
     }
-    let inner = match (answer.find('<'), answer[answer.find('<').unwrap_or(0)..].find('>')) {
+    let inner = match (
+        answer.find('<'),
+        answer[answer.find('<').unwrap_or(0)..].find('>'),
+    ) {
         (Some(a), Some(b)) => &answer[a + 1..a + b],
         _ => answer,
     };
@@ -311,7 +432,8 @@ pub fn parse_triple(answer: &str) -> Option<Triple> {
         answer.lines().find_map(|l| {
             let l = l.trim().trim_start_matches(['-', '*', ' ']);
             let head = l.get(..k.len())?;
-            (head.eq_ignore_ascii_case(k) && l[k.len()..].starts_with(':')).then(|| l[k.len() + 1..].trim().to_string())
+            (head.eq_ignore_ascii_case(k) && l[k.len()..].starts_with(':'))
+                .then(|| l[k.len() + 1..].trim().to_string())
         })
     };
     match (field("subject"), field("predicate"), field("object")) {
@@ -326,11 +448,23 @@ mod tests {
 
     #[test]
     fn parse_categories_reads_json_and_lists() {
-        assert_eq!(parse_categories(r#"{"categories": ["Mug", "the Chair", "mug"]}"#, 10), vec!["mug", "chair"]);
-        assert_eq!(parse_categories("```json\n[\"lamp\", \"sofa\"]\n```", 10), vec!["lamp", "sofa"]);
+        assert_eq!(
+            parse_categories(r#"{"categories": ["Mug", "the Chair", "mug"]}"#, 10),
+            vec!["mug", "chair"]
+        );
+        assert_eq!(
+            parse_categories("```json\n[\"lamp\", \"sofa\"]\n```", 10),
+            vec!["lamp", "sofa"]
+        );
         let free = "Here is a list of object categories:\n1. Coffee mug\n2. Wooden table.\n- a plant\n* Books";
-        assert_eq!(parse_categories(free, 10), vec!["coffee mug", "wooden table", "plant", "books"]);
-        assert_eq!(parse_categories("Categories: cup, fork; knife", 2), vec!["cup", "fork"]);
+        assert_eq!(
+            parse_categories(free, 10),
+            vec!["coffee mug", "wooden table", "plant", "books"]
+        );
+        assert_eq!(
+            parse_categories("Categories: cup, fork; knife", 2),
+            vec!["cup", "fork"]
+        );
     }
 
     #[test]
@@ -344,17 +478,33 @@ mod tests {
 
     #[test]
     fn parse_caption_reads_json_or_text() {
-        assert_eq!(parse_caption(r#"{"caption": " A red ceramic mug. "}"#), "A red ceramic mug.");
-        assert_eq!(parse_caption("Caption: a small   wooden\nchair"), "a small wooden chair");
+        assert_eq!(
+            parse_caption(r#"{"caption": " A red ceramic mug. "}"#),
+            "A red ceramic mug."
+        );
+        assert_eq!(
+            parse_caption("Caption: a small   wooden\nchair"),
+            "a small wooden chair"
+        );
     }
 
     #[test]
     fn parse_triple_reads_all_forms() {
-        let want = Some(Triple { subject: "cup".into(), predicate: "on".into(), object: "table".into() });
-        assert_eq!(parse_triple(r#"{"subject": "cup", "predicate": "on", "object": "table"}"#), want);
+        let want = Some(Triple {
+            subject: "cup".into(),
+            predicate: "on".into(),
+            object: "table".into(),
+        });
+        assert_eq!(
+            parse_triple(r#"{"subject": "cup", "predicate": "on", "object": "table"}"#),
+            want
+        );
         assert_eq!(parse_triple("The answer is <cup | on | table>."), want);
         assert_eq!(parse_triple("cup | on | the table"), want);
-        assert_eq!(parse_triple("Subject: cup\nPredicate: on\nObject: table"), want);
+        assert_eq!(
+            parse_triple("Subject: cup\nPredicate: on\nObject: table"),
+            want
+        );
         assert_eq!(parse_triple("I cannot tell."), None);
         assert_eq!(parse_triple("ツツツ: x\nsubjeツ: y"), None);
         assert_eq!(parse_caption("ツツ"), "ツツ");
@@ -364,12 +514,18 @@ mod tests {
     #[test]
     fn request_body_speaks_both_response_formats() {
         let schema = json!({"type": "object"});
-        let mut cfg = VlmConfig { response_format: ResponseFormat::JsonObject, ..Default::default() };
+        let mut cfg = VlmConfig {
+            response_format: ResponseFormat::JsonObject,
+            ..Default::default()
+        };
         let c = VlmClient::new(&cfg).unwrap();
         let b = c.request_body("hi", Some("data:image/jpeg;base64,AAAA"), &schema);
         assert_eq!(b["response_format"]["type"], "json_object");
         assert_eq!(b["response_format"]["schema"], schema);
-        assert_eq!(b["messages"][0]["content"][1]["image_url"]["url"], "data:image/jpeg;base64,AAAA");
+        assert_eq!(
+            b["messages"][0]["content"][1]["image_url"]["url"],
+            "data:image/jpeg;base64,AAAA"
+        );
         cfg.response_format = ResponseFormat::JsonSchema;
         let c = VlmClient::new(&cfg).unwrap();
         let b = c.request_body("hi", None, &schema);
@@ -377,6 +533,12 @@ mod tests {
         assert_eq!(b["response_format"]["json_schema"]["schema"], schema);
         assert_eq!(b["messages"][0]["content"], "hi");
         cfg.response_format = ResponseFormat::None;
-        assert!(VlmClient::new(&cfg).unwrap().request_body("hi", None, &schema).get("response_format").is_none());
+        assert!(
+            VlmClient::new(&cfg)
+                .unwrap()
+                .request_body("hi", None, &schema)
+                .get("response_format")
+                .is_none()
+        );
     }
 }

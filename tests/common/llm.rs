@@ -25,7 +25,9 @@ pub struct LlmServer {
 }
 
 fn ci() -> bool {
-    std::env::var("CI").map(|v| v == "true" || v == "1").unwrap_or(false)
+    std::env::var("CI")
+        .map(|v| v == "true" || v == "1")
+        .unwrap_or(false)
 }
 
 fn missing(what: &str) -> Option<LlmServer> {
@@ -38,7 +40,9 @@ fn missing(what: &str) -> Option<LlmServer> {
 }
 
 fn http_status(port: u16, path: &str) -> Option<u16> {
-    let mut s = TcpStream::connect_timeout(&([127, 0, 0, 1], port).into(), Duration::from_millis(500)).ok()?;
+    let mut s =
+        TcpStream::connect_timeout(&([127, 0, 0, 1], port).into(), Duration::from_millis(500))
+            .ok()?;
     s.set_read_timeout(Some(Duration::from_secs(5))).ok()?;
     write!(s, "GET {path} HTTP/1.0\r\nHost: 127.0.0.1\r\n\r\n").ok()?;
     let mut buf = [0u8; 64];
@@ -50,15 +54,25 @@ fn http_status(port: u16, path: &str) -> Option<u16> {
 impl LlmServer {
     /// Start a server, or skip (`None`, loud) / panic under CI when it is not installed.
     pub fn start() -> Option<LlmServer> {
-        let Some(model) = std::env::var_os("GG_LLM_MODEL").map(PathBuf::from).filter(|p| p.is_file()) else {
+        let Some(model) = std::env::var_os("GG_LLM_MODEL")
+            .map(PathBuf::from)
+            .filter(|p| p.is_file())
+        else {
             return missing("GG_LLM_MODEL does not name the SmolLM2 .gguf");
         };
         let python = std::env::var("GG_PYTHON").unwrap_or_else(|_| "python3".into());
-        let ok = Command::new(&python).args(["-c", "import llama_cpp.server"]).stdout(Stdio::null()).stderr(Stdio::null()).status();
+        let ok = Command::new(&python)
+            .args(["-c", "import llama_cpp.server"])
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .status();
         if !ok.map(|s| s.success()).unwrap_or(false) {
             return missing(&format!("{python} cannot import llama_cpp.server"));
         }
-        let port = TcpListener::bind("127.0.0.1:0").and_then(|l| l.local_addr()).map(|a| a.port()).expect("free port");
+        let port = TcpListener::bind("127.0.0.1:0")
+            .and_then(|l| l.local_addr())
+            .map(|a| a.port())
+            .expect("free port");
         let log = std::env::temp_dir().join(format!("gg-llm-{}-{port}.log", std::process::id()));
         let script = format!(
             "\"$0\" -m llama_cpp.server --model \"$1\" --host 127.0.0.1 --port {port} --n_ctx 2048 >\"$2\" 2>&1 & c=$!; \
@@ -73,7 +87,13 @@ impl LlmServer {
             .stdin(Stdio::null())
             .spawn()
             .expect("spawn sh");
-        let mut server = LlmServer { child, port, base_url: format!("http://127.0.0.1:{port}"), model, log };
+        let mut server = LlmServer {
+            child,
+            port,
+            base_url: format!("http://127.0.0.1:{port}"),
+            model,
+            log,
+        };
         let deadline = Instant::now() + Duration::from_secs(120);
         loop {
             if http_status(port, "/v1/models") == Some(200) {
@@ -95,7 +115,9 @@ impl LlmServer {
 impl Drop for LlmServer {
     fn drop(&mut self) {
         // SIGTERM to the watchdog shell, which kills the server and exits.
-        let _ = Command::new("kill").arg(self.child.id().to_string()).status();
+        let _ = Command::new("kill")
+            .arg(self.child.id().to_string())
+            .status();
         let _ = self.child.wait();
     }
 }

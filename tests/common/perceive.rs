@@ -7,7 +7,9 @@ use std::path::PathBuf;
 
 /// True when running in CI, where a missing prerequisite is an error, not a skip.
 pub fn in_ci() -> bool {
-    std::env::var("CI").map(|v| v == "true" || v == "1").unwrap_or(false)
+    std::env::var("CI")
+        .map(|v| v == "true" || v == "1")
+        .unwrap_or(false)
 }
 
 /// Report a missing prerequisite: panic in CI, otherwise print a loud skip line.
@@ -26,7 +28,9 @@ pub fn missing<T>(what: &str) -> Option<T> {
 
 /// The model cache directory with ONNX Runtime available, or `None` (after [`missing`]).
 pub fn model_dir() -> Option<PathBuf> {
-    let ort_ok = std::env::var_os("ORT_DYLIB_PATH").map(|p| PathBuf::from(p).is_file()).unwrap_or(false);
+    let ort_ok = std::env::var_os("ORT_DYLIB_PATH")
+        .map(|p| PathBuf::from(p).is_file())
+        .unwrap_or(false);
     if !ort_ok {
         return missing("ORT_DYLIB_PATH does not name the onnxruntime shared library");
     }
