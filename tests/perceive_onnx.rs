@@ -301,7 +301,10 @@ fn detector_and_objects_tie_to_masks() {
             .to_string()
             .contains("0001.jpg")
     );
-    let _ = bytes;
+    let via_trait = p.perceive("0001.jpg", &bytes).unwrap();
+    let decoded = image::load_from_memory(&bytes).unwrap().to_rgb8();
+    assert_eq!(via_trait, p.perceive_image("0001.jpg", &decoded).unwrap().0);
+    assert_eq!((via_trait.width, via_trait.height), (144, 256));
 }
 
 #[test]
