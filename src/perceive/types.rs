@@ -59,11 +59,23 @@ pub enum PerceiveError {
     #[error("model {model}: {message}")]
     Model { model: String, message: String },
     #[error("{file}: {location}: {message}")]
-    Malformed { file: String, location: String, message: String },
+    Malformed {
+        file: String,
+        location: String,
+        message: String,
+    },
     #[error("endpoint {endpoint}: {message}")]
-    Endpoint { endpoint: String, message: String, transient: bool },
+    Endpoint {
+        endpoint: String,
+        message: String,
+        transient: bool,
+    },
     #[error("i/o error on {file}: {source}")]
-    Io { file: String, #[source] source: std::io::Error },
+    Io {
+        file: String,
+        #[source]
+        source: std::io::Error,
+    },
 }
 
 /// A text encoder into the semantic space that mask features live in.
@@ -72,4 +84,15 @@ pub trait TextEmbedder: Send + Sync {
     fn dim(&self) -> usize;
     /// One L2-normalised embedding per text.
     fn embed(&self, texts: &[&str]) -> Result<Vec<Vec<f32>>, PerceiveError>;
+}
+
+/// A source of per-image perception: the ONNX + VLM pipeline, imported precomputed files, or
+/// the ground-truth oracle. `perceive_dataset` runs any source with caching and progress.
+pub trait PerceptionSource: Send + Sync {
+    /// Identifies the source and every setting that changes its output; it is part of the
+    /// per-image cache key, so a different model or threshold recomputes.
+    fn fingerprint(&self) -> String;
+    /// Perceive one image. `encoded` is the image file's bytes (sources that only need the
+    /// name, such as imports, may ignore them).
+    fn perceive(&self, image_name: &str, encoded: &[u8]) -> Result<ImagePerception, PerceiveError>;
 }
