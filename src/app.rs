@@ -16,7 +16,8 @@ use crate::config::Settings;
 use crate::jobs::Registry;
 use crate::scene::{Dataset, LoadOptions, SceneError};
 use crate::store::{
-    BlobRow, CameraSummary, JobEvent, JobRecord, SceneRecord, SceneState, Store, StoreError, SubmitRefusal, now_ms,
+    BlobRow, CameraSummary, JobEvent, JobRecord, SceneRecord, SceneState, Store, StoreError,
+    SubmitRefusal, now_ms,
 };
 
 /// Errors an API caller can see. `Internal` details are logged, not returned.
@@ -25,7 +26,11 @@ pub enum AppError {
     #[error("{what} {id} not found")]
     NotFound { what: &'static str, id: String },
     #[error("{message}")]
-    BadInput { code: &'static str, message: String, details: serde_json::Value },
+    BadInput {
+        code: &'static str,
+        message: String,
+        details: serde_json::Value,
+    },
     #[error("{message}")]
     TooLarge { message: String },
     #[error("queue is full ({depth} jobs queued or running); retry later")]
@@ -40,10 +45,16 @@ pub enum AppError {
 
 impl AppError {
     pub fn bad(code: &'static str, message: impl Into<String>) -> Self {
-        AppError::BadInput { code, message: message.into(), details: serde_json::Value::Null }
+        AppError::BadInput {
+            code,
+            message: message.into(),
+            details: serde_json::Value::Null,
+        }
     }
     pub fn internal(message: impl std::fmt::Display) -> Self {
-        AppError::Internal { message: message.to_string() }
+        AppError::Internal {
+            message: message.to_string(),
+        }
     }
     /// Stable machine-readable code for the error body.
     pub fn code(&self) -> &'static str {
@@ -79,12 +90,20 @@ impl From<StoreError> for AppError {
 impl From<SceneError> for AppError {
     fn from(e: SceneError) -> Self {
         let details = match &e {
-            SceneError::Malformed { file, location, .. } => serde_json::json!({ "file": file, "location": location }),
-            SceneError::Missing { file, .. } | SceneError::Invalid { file, .. } => serde_json::json!({ "file": file }),
+            SceneError::Malformed { file, location, .. } => {
+                serde_json::json!({ "file": file, "location": location })
+            }
+            SceneError::Missing { file, .. } | SceneError::Invalid { file, .. } => {
+                serde_json::json!({ "file": file })
+            }
             SceneError::Io { .. } => serde_json::Value::Null,
         };
         if e.is_user_error() {
-            AppError::BadInput { code: "invalid_input", message: e.to_string(), details }
+            AppError::BadInput {
+                code: "invalid_input",
+                message: e.to_string(),
+                details,
+            }
         } else {
             AppError::internal(e)
         }
@@ -153,7 +172,10 @@ impl Staging {
         self.bytes += n;
         if self.bytes > self.limit {
             return Err(AppError::TooLarge {
-                message: format!("upload exceeds limits.max_upload_bytes = {} bytes", self.limit),
+                message: format!(
+                    "upload exceeds limits.max_upload_bytes = {} bytes",
+                    self.limit
+                ),
             });
         }
         Ok(())
@@ -164,7 +186,10 @@ impl Staging {
         let rel = safe_relative_path(rel)?;
         let path = self.input_dir().join(&rel);
         if path.exists() {
-            return Err(AppError::bad("duplicate_file", format!("{}: sent twice in one upload", rel.display())));
+            return Err(AppError::bad(
+                "duplicate_file",
+                format!("{}: sent twice in one upload", rel.display()),
+            ));
         }
         if let Some(parent) = path.parent() {
             std::fs::create_dir_all(parent).map_err(AppError::internal)?;
@@ -186,15 +211,28 @@ impl Staging {
     }
 
     /// Extracts an archive (already on disk) into `input/`, with the archive limits.
-    pub fn extract(&mut self, archive: &Path, format: ArchiveFormat, max_entries: usize) -> AppResult<()> {
+    pub fn extract(
+        &mut self,
+        archive: &Path,
+        format: ArchiveFormat,
+        max_entries: usize,
+    ) -> AppResult<()> {
         let file = std::fs::File::open(archive).map_err(AppError::internal)?;
         let kind = match format {
             ArchiveFormat::Zip => crate::scene::ArchiveKind::Zip,
             ArchiveFormat::Tar => crate::scene::ArchiveKind::Tar,
             ArchiveFormat::TarGz => crate::scene::ArchiveKind::TarGz,
         };
-        let limits = crate::scene::ArchiveLimits { max_entries, max_total_bytes: self.limit };
-        let files = crate::scene::extract_archive(std::io::BufReader::new(file), kind, &self.input_dir(), &limits)?;
+        let limits = crate::scene::ArchiveLimits {
+            max_entries,
+            max_total_bytes: self.limit,
+        };
+        let files = crate::scene::extract_archive(
+            std::io::BufReader::new(file),
+            kind,
+            &self.input_dir(),
+            &limits,
+        )?;
         self.files += files.len();
         let _ = std::fs::remove_file(archive);
         Ok(())
@@ -225,7 +263,9 @@ pub fn safe_relative_path(rel: &str) -> AppResult<PathBuf> {
             Component::Normal(s) => out.push(s),
             Component::CurDir => {}
             Component::ParentDir => return Err(bad("file path must not contain '..'")),
-            Component::RootDir | Component::Prefix(_) => return Err(bad("file path must be relative")),
+            Component::RootDir | Component::Prefix(_) => {
+                return Err(bad("file path must be relative"));
+            }
         }
     }
     if out.as_os_str().is_empty() {
@@ -245,17 +285,32 @@ pub struct App {
 
 impl App {
     pub fn new(settings: Arc<Settings>, store: Store, registry: Registry) -> App {
-        App { settings, store, registry, submitted: Arc::new(tokio::sync::Notify::new()) }
+        App {
+            settings,
+            store,
+            registry,
+            submitted: Arc::new(tokio::sync::Notify::new()),
+        }
     }
 
     pub fn begin_upload(&self) -> AppResult<Staging> {
         let dir = self.store.staging_dir()?;
         std::fs::create_dir_all(dir.join("input")).map_err(AppError::internal)?;
-        Ok(Staging { dir, bytes: 0, limit: self.settings.limits.max_upload_bytes, files: 0, consumed: false })
+        Ok(Staging {
+            dir,
+            bytes: 0,
+            limit: self.settings.limits.max_upload_bytes,
+            files: 0,
+            consumed: false,
+        })
     }
 
     /// Validates a staged dataset and stores it as a new scene (and queues its ingest).
-    pub async fn finish_upload(&self, mut staging: Staging, opts: UploadOptions) -> AppResult<UploadResult> {
+    pub async fn finish_upload(
+        &self,
+        mut staging: Staging,
+        opts: UploadOptions,
+    ) -> AppResult<UploadResult> {
         if staging.files == 0 {
             return Err(AppError::bad("empty_upload", "the upload holds no files"));
         }
@@ -265,16 +320,25 @@ impl App {
             let bytes = tokio::fs::read(&ply).await.map_err(AppError::internal)?;
             drop(staging);
             let name = opts.name.unwrap_or_else(|| file_stem(&ply));
-            return self.create_gaussian_scene(&name, bytes).await.map(|scene| UploadResult {
-                scene,
-                warnings: vec![],
-                ingest_job: None,
-            });
+            return self
+                .create_gaussian_scene(&name, bytes)
+                .await
+                .map(|scene| UploadResult {
+                    scene,
+                    warnings: vec![],
+                    ingest_job: None,
+                });
         }
         let strict = opts.strict;
         let root = input.clone();
         let dataset: Dataset = tokio::task::spawn_blocking(move || {
-            crate::scene::load_dataset(&root, &LoadOptions { strict, decode_images: true })
+            crate::scene::load_dataset(
+                &root,
+                &LoadOptions {
+                    strict,
+                    decode_images: true,
+                },
+            )
         })
         .await
         .map_err(AppError::internal)??;
@@ -292,9 +356,16 @@ impl App {
         let blobs = list_files(&staging.dir, "input").map_err(AppError::internal)?;
         let scene = SceneRecord {
             id: id.clone(),
-            name: opts.name.clone().filter(|n| !n.trim().is_empty()).unwrap_or_else(|| format!("scene-{}", &id[..8])),
+            name: opts
+                .name
+                .clone()
+                .filter(|n| !n.trim().is_empty())
+                .unwrap_or_else(|| format!("scene-{}", &id[..8])),
             state: SceneState::Uploaded,
-            format: serde_json::to_value(dataset.format).ok().and_then(|v| v.as_str().map(String::from)).unwrap_or_default(),
+            format: serde_json::to_value(dataset.format)
+                .ok()
+                .and_then(|v| v.as_str().map(String::from))
+                .unwrap_or_default(),
             n_views: dataset.views.len() as u32,
             n_points: dataset.points.len() as u64,
             n_gaussians: 0,
@@ -307,13 +378,17 @@ impl App {
         };
         check_name(&scene.name)?;
         staging.consumed = true;
-        self.store.create_scene(&scene, &dataset.views, &staging.dir, &blobs).await?;
+        self.store
+            .create_scene(&scene, &dataset.views, &staging.dir, &blobs)
+            .await?;
         let mut warnings = dataset.warnings;
         let ingest_job = if opts.ingest.unwrap_or(true) {
             match self.submit_job(&id, "ingest", serde_json::json!({})).await {
                 Ok(j) => Some(j),
                 Err(AppError::QueueFull { depth }) => {
-                    warnings.push(format!("ingest not queued: queue full ({depth} jobs); submit it later"));
+                    warnings.push(format!(
+                        "ingest not queued: queue full ({depth} jobs); submit it later"
+                    ));
                     None
                 }
                 Err(e) => return Err(e),
@@ -321,7 +396,11 @@ impl App {
         } else {
             None
         };
-        Ok(UploadResult { scene, warnings, ingest_job })
+        Ok(UploadResult {
+            scene,
+            warnings,
+            ingest_job,
+        })
     }
 
     /// Creates a scene whose content is a trained Inria 3DGS `.ply`.
@@ -347,8 +426,16 @@ impl App {
             created_at_ms: now,
             updated_at_ms: now,
         };
-        let blob = BlobRow { kind: "gaussians".into(), path: "gaussians.ply".into(), bytes: ply.len() as u64 };
-        if let Err(e) = self.store.create_scene(&scene, &[], &staging, &[blob]).await {
+        let blob = BlobRow {
+            kind: "gaussians".into(),
+            path: "gaussians.ply".into(),
+            bytes: ply.len() as u64,
+        };
+        if let Err(e) = self
+            .store
+            .create_scene(&scene, &[], &staging, &[blob])
+            .await
+        {
             let _ = std::fs::remove_dir_all(&staging);
             return Err(e.into());
         }
@@ -361,9 +448,19 @@ impl App {
         let (ply, cloud) = parse_ply(ply, "gaussians.ply").await?;
         let dest = self.store.scene_dir(scene_id).join("gaussians.ply");
         Store::write_atomic(&dest, &ply)?;
-        let blob = BlobRow { kind: "gaussians".into(), path: "gaussians.ply".into(), bytes: ply.len() as u64 };
-        let bounds = if scene.bounds.is_none() { gaussian_bounds(&cloud) } else { None };
-        self.store.set_gaussians(scene_id, cloud.len() as u64, &blob, bounds.as_ref()).await?;
+        let blob = BlobRow {
+            kind: "gaussians".into(),
+            path: "gaussians.ply".into(),
+            bytes: ply.len() as u64,
+        };
+        let bounds = if scene.bounds.is_none() {
+            gaussian_bounds(&cloud)
+        } else {
+            None
+        };
+        self.store
+            .set_gaussians(scene_id, cloud.len() as u64, &blob, bounds.as_ref())
+            .await?;
         Ok(self.store.get_scene(scene_id).await?)
     }
 
@@ -372,7 +469,10 @@ impl App {
         let scene = self.store.get_scene(scene_id).await?;
         let p = self.store.scene_dir(scene_id).join("gaussians.ply");
         if scene.n_gaussians == 0 || !p.is_file() {
-            return Err(AppError::NotFound { what: "gaussians of scene", id: scene_id.into() });
+            return Err(AppError::NotFound {
+                what: "gaussians of scene",
+                id: scene_id.into(),
+            });
         }
         Ok(p)
     }
@@ -383,16 +483,32 @@ impl App {
 
     pub async fn get_scene(&self, id: &str) -> AppResult<SceneDetail> {
         let scene = self.store.get_scene(id).await?;
-        let views = self.store.scene_views(id).await?.into_iter().map(|v| v.name).collect();
+        let views = self
+            .store
+            .scene_views(id)
+            .await?
+            .into_iter()
+            .map(|v| v.name)
+            .collect();
         let blobs = self.store.scene_blobs(id).await?;
-        Ok(SceneDetail { scene, views, blobs: blobs.len() as u64, blob_bytes: blobs.iter().map(|b| b.bytes).sum() })
+        Ok(SceneDetail {
+            scene,
+            views,
+            blobs: blobs.len() as u64,
+            blob_bytes: blobs.iter().map(|b| b.bytes).sum(),
+        })
     }
 
     pub async fn delete_scene(&self, id: &str) -> AppResult<()> {
         Ok(self.store.delete_scene(id).await?)
     }
 
-    pub async fn submit_job(&self, scene_id: &str, kind: &str, params: serde_json::Value) -> AppResult<JobRecord> {
+    pub async fn submit_job(
+        &self,
+        scene_id: &str,
+        kind: &str,
+        params: serde_json::Value,
+    ) -> AppResult<JobRecord> {
         let Some(k) = self.registry.get(kind) else {
             return Err(AppError::BadInput {
                 code: "unknown_job_kind",
@@ -400,16 +516,28 @@ impl App {
                 details: serde_json::json!({ "known": self.registry.names() }),
             });
         };
-        let params = if params.is_null() { serde_json::json!({}) } else { params };
-        k.validate_params(&params).map_err(|m| AppError::bad("invalid_params", m))?;
+        let params = if params.is_null() {
+            serde_json::json!({})
+        } else {
+            params
+        };
+        k.validate_params(&params)
+            .map_err(|m| AppError::bad("invalid_params", m))?;
         let s = &self.settings.queue;
-        match self.store.submit_job(scene_id, kind, &params, s.max_attempts, s.max_depth).await? {
+        match self
+            .store
+            .submit_job(scene_id, kind, &params, s.max_attempts, s.max_depth)
+            .await?
+        {
             Ok(job) => {
                 self.submitted.notify_waiters();
                 Ok(job)
             }
             Err(SubmitRefusal::QueueFull { depth }) => Err(AppError::QueueFull { depth }),
-            Err(SubmitRefusal::UnknownScene) => Err(AppError::NotFound { what: "scene", id: scene_id.into() }),
+            Err(SubmitRefusal::UnknownScene) => Err(AppError::NotFound {
+                what: "scene",
+                id: scene_id.into(),
+            }),
         }
     }
 
@@ -455,7 +583,10 @@ impl App {
 
 fn check_name(name: &str) -> AppResult<()> {
     if name.len() > 200 || name.chars().any(|c| c.is_control()) {
-        return Err(AppError::bad("bad_name", "name: at most 200 characters, no control characters"));
+        return Err(AppError::bad(
+            "bad_name",
+            "name: at most 200 characters, no control characters",
+        ));
     }
     Ok(())
 }
@@ -465,7 +596,10 @@ async fn parse_ply(ply: Vec<u8>, name: &str) -> AppResult<(Vec<u8>, crate::scene
     tokio::task::spawn_blocking(move || {
         let cloud = crate::scene::read_ply(&ply, &name)?;
         if cloud.is_empty() {
-            return Err(AppError::bad("invalid_input", format!("{name}: holds no Gaussians")));
+            return Err(AppError::bad(
+                "invalid_input",
+                format!("{name}: holds no Gaussians"),
+            ));
         }
         Ok((ply, cloud))
     })
@@ -474,13 +608,22 @@ async fn parse_ply(ply: Vec<u8>, name: &str) -> AppResult<(Vec<u8>, crate::scene
 }
 
 fn gaussian_bounds(cloud: &crate::scene::GaussianCloud) -> Option<crate::store::SceneBounds> {
-    let pts: Vec<crate::scene::Point3> =
-        cloud.positions.iter().map(|p| crate::scene::Point3 { xyz: p.map(f64::from), rgb: [0; 3] }).collect();
+    let pts: Vec<crate::scene::Point3> = cloud
+        .positions
+        .iter()
+        .map(|p| crate::scene::Point3 {
+            xyz: p.map(f64::from),
+            rgb: [0; 3],
+        })
+        .collect();
     crate::jobs::ingest_bounds(&[], &pts)
 }
 
 fn lone_ply(input: &Path) -> Option<PathBuf> {
-    let entries: Vec<_> = std::fs::read_dir(input).ok()?.filter_map(|e| e.ok()).collect();
+    let entries: Vec<_> = std::fs::read_dir(input)
+        .ok()?
+        .filter_map(|e| e.ok())
+        .collect();
     if entries.len() != 1 {
         return None;
     }
@@ -489,7 +632,9 @@ fn lone_ply(input: &Path) -> Option<PathBuf> {
 }
 
 fn file_stem(p: &Path) -> String {
-    p.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_else(|| "gaussians".into())
+    p.file_stem()
+        .map(|s| s.to_string_lossy().into_owned())
+        .unwrap_or_else(|| "gaussians".into())
 }
 
 fn list_files(root: &Path, sub: &str) -> std::io::Result<Vec<BlobRow>> {
@@ -502,8 +647,16 @@ fn list_files(root: &Path, sub: &str) -> std::io::Result<Vec<BlobRow>> {
             if ft.is_dir() {
                 stack.push(e.path());
             } else if ft.is_file() {
-                let rel = e.path().strip_prefix(root).map(|p| p.to_string_lossy().replace('\\', "/")).unwrap_or_default();
-                out.push(BlobRow { kind: "input".into(), path: rel, bytes: e.metadata()?.len() });
+                let rel = e
+                    .path()
+                    .strip_prefix(root)
+                    .map(|p| p.to_string_lossy().replace('\\', "/"))
+                    .unwrap_or_default();
+                out.push(BlobRow {
+                    kind: "input".into(),
+                    path: rel,
+                    bytes: e.metadata()?.len(),
+                });
             }
         }
     }
@@ -520,7 +673,10 @@ fn camera_summaries(d: &Dataset) -> Vec<CameraSummary> {
             crate::scene::Distortion::Radial { .. } => "radial",
             crate::scene::Distortion::OpenCv { .. } => "open_cv",
         };
-        let key = format!("{}x{} {:.6} {:.6} {:.6} {:.6} {:?}", k.width, k.height, k.fx, k.fy, k.cx, k.cy, k.distortion);
+        let key = format!(
+            "{}x{} {:.6} {:.6} {:.6} {:.6} {:?}",
+            k.width, k.height, k.fx, k.fy, k.cx, k.cy, k.distortion
+        );
         groups
             .entry(key)
             .or_insert(CameraSummary {
@@ -545,8 +701,19 @@ mod tests {
     #[test]
     fn safe_relative_path_refuses_escapes() {
         assert!(safe_relative_path("images/a.jpg").is_ok());
-        assert_eq!(safe_relative_path("./images/a.jpg").unwrap(), PathBuf::from("images/a.jpg"));
-        for bad in ["../etc/passwd", "/etc/passwd", "images/../../x", "", ".", "a\\b", "a\0b"] {
+        assert_eq!(
+            safe_relative_path("./images/a.jpg").unwrap(),
+            PathBuf::from("images/a.jpg")
+        );
+        for bad in [
+            "../etc/passwd",
+            "/etc/passwd",
+            "images/../../x",
+            "",
+            ".",
+            "a\\b",
+            "a\0b",
+        ] {
             assert!(safe_relative_path(bad).is_err(), "{bad:?} accepted");
         }
     }

@@ -34,7 +34,10 @@ impl BenchRow {
 
 /// Print the row as JSON on stdout and a readable summary on stderr.
 pub fn emit(row: &BenchRow) {
-    println!("{}", serde_json::to_string(row).expect("bench rows serialise"));
+    println!(
+        "{}",
+        serde_json::to_string(row).expect("bench rows serialise")
+    );
     let extra: Vec<String> = row.extra.iter().map(|(k, v)| format!("{k}={v}")).collect();
     eprintln!(
         "[{}] {} = {:.4} {} ({}) {}",

@@ -7,7 +7,11 @@ use clap::{Parser, Subcommand};
 pub type CliResult = Result<(), Box<dyn std::error::Error + Send + Sync>>;
 
 #[derive(Debug, Parser)]
-#[command(name = "gaussiangraph", version, about = "3D Gaussian scene graphs from posed photos")]
+#[command(
+    name = "gaussiangraph",
+    version,
+    about = "3D Gaussian scene graphs from posed photos"
+)]
 pub struct Cli {
     #[command(subcommand)]
     pub command: Command,

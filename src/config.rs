@@ -118,13 +118,21 @@ impl Default for ServerSettings {
 
 impl Default for StorageSettings {
     fn default() -> Self {
-        StorageSettings { data_dir: PathBuf::from("./gg-data") }
+        StorageSettings {
+            data_dir: PathBuf::from("./gg-data"),
+        }
     }
 }
 
 impl Default for QueueSettings {
     fn default() -> Self {
-        QueueSettings { max_depth: 256, lease_secs: 30.0, max_attempts: 3, retry_base_ms: 2000, poll_ms: 500 }
+        QueueSettings {
+            max_depth: 256,
+            lease_secs: 30.0,
+            max_attempts: 3,
+            retry_base_ms: 2000,
+            poll_ms: 500,
+        }
     }
 }
 
@@ -140,11 +148,16 @@ impl Default for LimitSettings {
 
 impl Default for LogSettings {
     fn default() -> Self {
-        LogSettings { filter: "info".into(), format: "text".into() }
+        LogSettings {
+            filter: "info".into(),
+            format: "text".into(),
+        }
     }
 }
 
-fn tokens_from_list_or_csv<'de, D: serde::Deserializer<'de>>(d: D) -> Result<Vec<String>, D::Error> {
+fn tokens_from_list_or_csv<'de, D: serde::Deserializer<'de>>(
+    d: D,
+) -> Result<Vec<String>, D::Error> {
     #[derive(Deserialize)]
     #[serde(untagged)]
     enum Tokens {
@@ -153,7 +166,12 @@ fn tokens_from_list_or_csv<'de, D: serde::Deserializer<'de>>(d: D) -> Result<Vec
     }
     Ok(match Tokens::deserialize(d)? {
         Tokens::List(v) => v,
-        Tokens::Csv(s) => s.split(',').map(str::trim).filter(|t| !t.is_empty()).map(String::from).collect(),
+        Tokens::Csv(s) => s
+            .split(',')
+            .map(str::trim)
+            .filter(|t| !t.is_empty())
+            .map(String::from)
+            .collect(),
     })
 }
 
@@ -186,13 +204,17 @@ impl Settings {
         let mut fig = Figment::from(Serialized::defaults(Settings::default()));
         if let Some(path) = file {
             if !path.is_file() {
-                return Err(ConfigError::File { path: path.display().to_string(), message: "no such file".into() });
+                return Err(ConfigError::File {
+                    path: path.display().to_string(),
+                    message: "no such file".into(),
+                });
             }
             fig = fig.merge(Toml::file_exact(path));
         }
         fig = fig.merge(Env::prefixed("GG__").split("__"));
         let mut nested = serde_json::Map::new();
-        let ov = serde_json::to_value(overrides).map_err(|e| ConfigError::Invalid(e.to_string()))?;
+        let ov =
+            serde_json::to_value(overrides).map_err(|e| ConfigError::Invalid(e.to_string()))?;
         let ov = ov.as_object().cloned().unwrap_or_default();
         let mut server = serde_json::Map::new();
         for (k, v) in ov {
@@ -213,7 +235,9 @@ impl Settings {
             nested.insert("server".into(), serde_json::Value::Object(server));
         }
         fig = fig.merge(Serialized::defaults(serde_json::Value::Object(nested)));
-        let settings: Settings = fig.extract().map_err(|e| ConfigError::Invalid(describe(&e)))?;
+        let settings: Settings = fig
+            .extract()
+            .map_err(|e| ConfigError::Invalid(describe(&e)))?;
         settings.validate()?;
         Ok(settings)
     }
@@ -258,7 +282,11 @@ fn describe(e: &figment::Error) -> String {
         .into_iter()
         .map(|err| {
             let key = err.path.join(".");
-            let src = err.metadata.as_ref().map(|m| m.name.to_string()).unwrap_or_default();
+            let src = err
+                .metadata
+                .as_ref()
+                .map(|m| m.name.to_string())
+                .unwrap_or_default();
             if key.is_empty() {
                 format!("{} ({src})", err.kind)
             } else {
@@ -270,6 +298,8 @@ fn describe(e: &figment::Error) -> String {
 }
 
 #[cfg(test)]
+// figment's Jail closures return its (large) error type; that is its API, not ours.
+#[allow(clippy::result_large_err)]
 mod tests {
     use super::*;
     use figment::Jail;
@@ -297,16 +327,38 @@ mod tests {
             jail.set_env("GG__SERVER__HTTP_ADDR", "127.0.0.1:0");
             jail.set_env("GG__AUTH__TOKENS", "tok-aaaaaaaa, tok-bbbbbbbb");
             let file = Path::new("gg.toml");
-            let ov = Overrides { data_dir: Some("/tmp/x".into()), ..Default::default() };
+            let ov = Overrides {
+                data_dir: Some("/tmp/x".into()),
+                ..Default::default()
+            };
             let s = Settings::load(Some(file), &ov).unwrap();
-            assert_eq!(s.server.http_addr.to_string(), "127.0.0.1:0", "env beats file");
-            assert_eq!(s.server.grpc_addr.to_string(), "127.0.0.1:9001", "file beats default");
+            assert_eq!(
+                s.server.http_addr.to_string(),
+                "127.0.0.1:0",
+                "env beats file"
+            );
+            assert_eq!(
+                s.server.grpc_addr.to_string(),
+                "127.0.0.1:9001",
+                "file beats default"
+            );
             assert_eq!(s.queue.max_depth, 7);
-            assert_eq!(s.storage.data_dir, PathBuf::from("/tmp/x"), "flag beats all");
+            assert_eq!(
+                s.storage.data_dir,
+                PathBuf::from("/tmp/x"),
+                "flag beats all"
+            );
             assert_eq!(s.auth.tokens, vec!["tok-aaaaaaaa", "tok-bbbbbbbb"]);
-            let ov = Overrides { http_addr: Some("127.0.0.1:1234".parse().unwrap()), ..Default::default() };
+            let ov = Overrides {
+                http_addr: Some("127.0.0.1:1234".parse().unwrap()),
+                ..Default::default()
+            };
             let s = Settings::load(Some(file), &ov).unwrap();
-            assert_eq!(s.server.http_addr.to_string(), "127.0.0.1:1234", "flag beats env");
+            assert_eq!(
+                s.server.http_addr.to_string(),
+                "127.0.0.1:1234",
+                "flag beats env"
+            );
             Ok(())
         });
     }
@@ -325,7 +377,8 @@ mod tests {
     fn unknown_key_in_file_is_refused_naming_it() {
         Jail::expect_with(|jail| {
             jail.create_file("gg.toml", "[queue]\nmax_dept = 3\n")?;
-            let err = Settings::load(Some(Path::new("gg.toml")), &Overrides::default()).unwrap_err();
+            let err =
+                Settings::load(Some(Path::new("gg.toml")), &Overrides::default()).unwrap_err();
             assert!(err.to_string().contains("max_dept"), "{err}");
             Ok(())
         });
@@ -335,7 +388,8 @@ mod tests {
     fn nonsensical_value_is_refused_naming_the_key() {
         Jail::expect_with(|jail| {
             jail.create_file("gg.toml", "[queue]\nmax_depth = 0\n")?;
-            let err = Settings::load(Some(Path::new("gg.toml")), &Overrides::default()).unwrap_err();
+            let err =
+                Settings::load(Some(Path::new("gg.toml")), &Overrides::default()).unwrap_err();
             assert!(err.to_string().contains("queue.max_depth"), "{err}");
             Ok(())
         });
@@ -344,7 +398,11 @@ mod tests {
     #[test]
     fn missing_config_file_is_refused_naming_it() {
         Jail::expect_with(|_| {
-            let err = Settings::load(Some(Path::new("/nonexistent/gg.toml")), &Overrides::default()).unwrap_err();
+            let err = Settings::load(
+                Some(Path::new("/nonexistent/gg.toml")),
+                &Overrides::default(),
+            )
+            .unwrap_err();
             assert!(err.to_string().contains("/nonexistent/gg.toml"), "{err}");
             Ok(())
         });

@@ -11,7 +11,10 @@ fn fox(rel: &str) -> Vec<u8> {
 
 /// Three real images (a valid upload warns about the 47 others).
 fn images() -> Vec<(String, Vec<u8>)> {
-    ["0001.jpg", "0002.jpg", "0003.jpg"].iter().map(|n| (format!("images/{n}"), fox(&format!("images/{n}")))).collect()
+    ["0001.jpg", "0002.jpg", "0003.jpg"]
+        .iter()
+        .map(|n| (format!("images/{n}"), fox(&format!("images/{n}"))))
+        .collect()
 }
 
 fn tar_with(extra: Vec<(String, Vec<u8>)>) -> Vec<u8> {
@@ -42,16 +45,45 @@ fn tar_with_raw_name(name: &[u8]) -> Vec<u8> {
     out
 }
 
-async fn expect_refused(d: &TestDaemon, what: &str, status: u16, body: &serde_json::Value, must_mention: &[&str]) {
-    assert!((400..500).contains(&status), "{what}: expected 4xx, got {status}: {body}");
-    let msg = body["error"]["message"].as_str().unwrap_or_else(|| panic!("{what}: no error message: {body}"));
+async fn expect_refused(
+    d: &TestDaemon,
+    what: &str,
+    status: u16,
+    body: &serde_json::Value,
+    must_mention: &[&str],
+) {
+    assert!(
+        (400..500).contains(&status),
+        "{what}: expected 4xx, got {status}: {body}"
+    );
+    let msg = body["error"]["message"]
+        .as_str()
+        .unwrap_or_else(|| panic!("{what}: no error message: {body}"));
     for m in must_mention {
-        assert!(msg.contains(m), "{what}: message {msg:?} does not mention {m:?}");
+        assert!(
+            msg.contains(m),
+            "{what}: message {msg:?} does not mention {m:?}"
+        );
     }
     assert!(body["error"]["code"].is_string(), "{what}: {body}");
-    let list: serde_json::Value = d.http.get(d.url("/v1/scenes")).send().await.unwrap().json().await.unwrap();
-    assert!(list["scenes"].as_array().unwrap().is_empty(), "{what}: a scene row was left behind");
-    assert!(d.blob_entries().is_empty(), "{what}: files were left behind: {:?}", d.blob_entries());
+    let list: serde_json::Value = d
+        .http
+        .get(d.url("/v1/scenes"))
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    assert!(
+        list["scenes"].as_array().unwrap().is_empty(),
+        "{what}: a scene row was left behind"
+    );
+    assert!(
+        d.blob_entries().is_empty(),
+        "{what}: files were left behind: {:?}",
+        d.blob_entries()
+    );
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -69,21 +101,45 @@ async fn malformed_uploads_answer_4xx_naming_the_file_and_change_nothing() {
     };
 
     // The valid subset is accepted (so the refusals below are about the defects alone).
-    let (s, body) = upload_tar(&d, tar_with(colmap(cameras.clone(), imgs.clone())), "?ingest=false").await;
+    let (s, body) = upload_tar(
+        &d,
+        tar_with(colmap(cameras.clone(), imgs.clone())),
+        "?ingest=false",
+    )
+    .await;
     assert_eq!(s, 201, "{body}");
     let id = body["scene"]["id"].as_str().unwrap();
-    assert_eq!(d.http.delete(d.url(&format!("/v1/scenes/{id}"))).send().await.unwrap().status(), 204);
+    assert_eq!(
+        d.http
+            .delete(d.url(&format!("/v1/scenes/{id}")))
+            .send()
+            .await
+            .unwrap()
+            .status(),
+        204
+    );
 
     let cases: Vec<(&str, Vec<u8>, &str, Vec<&str>)> = vec![
-        ("truncated cameras.bin", tar_with(colmap(cameras[..cameras.len() / 2].to_vec(), imgs.clone())), "application/x-tar", vec!["cameras.bin"]),
-        ("truncated images.bin", tar_with(colmap(cameras.clone(), imgs[..imgs.len() - 7].to_vec())), "application/x-tar", vec!["images.bin"]),
+        (
+            "truncated cameras.bin",
+            tar_with(colmap(cameras[..cameras.len() / 2].to_vec(), imgs.clone())),
+            "application/x-tar",
+            vec!["cameras.bin"],
+        ),
+        (
+            "truncated images.bin",
+            tar_with(colmap(cameras.clone(), imgs[..imgs.len() - 7].to_vec())),
+            "application/x-tar",
+            vec!["images.bin"],
+        ),
         (
             "undecodable image",
             {
                 let mut t = images();
                 t[1].1 = b"\xff\xd8\xff\xe0 this is not a jpeg".to_vec();
                 t.push(("transforms.json".into(), fox("transforms.json")));
-                let refs: Vec<(&str, Vec<u8>)> = t.iter().map(|(p, d)| (p.as_str(), d.clone())).collect();
+                let refs: Vec<(&str, Vec<u8>)> =
+                    t.iter().map(|(p, d)| (p.as_str(), d.clone())).collect();
                 tar_of(&refs)
             },
             "application/x-tar",
@@ -91,28 +147,71 @@ async fn malformed_uploads_answer_4xx_naming_the_file_and_change_nothing() {
         ),
         (
             "NaN in a transform",
-            tar_with(vec![("transforms.json".into(), transforms_with(|v| v["frames"][0]["transform_matrix"][0][0] = serde_json::json!(null)))]),
+            tar_with(vec![(
+                "transforms.json".into(),
+                transforms_with(|v| {
+                    v["frames"][0]["transform_matrix"][0][0] = serde_json::json!(null)
+                }),
+            )]),
             "application/x-tar",
             vec!["transforms.json", "frame 0"],
         ),
         (
             "non-orthonormal rotation",
-            tar_with(vec![("transforms.json".into(), transforms_with(|v| v["frames"][2]["transform_matrix"][0][0] = serde_json::json!(3.0)))]),
+            tar_with(vec![(
+                "transforms.json".into(),
+                transforms_with(|v| {
+                    v["frames"][2]["transform_matrix"][0][0] = serde_json::json!(3.0)
+                }),
+            )]),
             "application/x-tar",
             vec!["transforms.json", "frame 2"],
         ),
         (
             "wrong field type",
-            tar_with(vec![("transforms.json".into(), transforms_with(|v| v["fl_x"] = serde_json::json!("wide")))]),
+            tar_with(vec![(
+                "transforms.json".into(),
+                transforms_with(|v| v["fl_x"] = serde_json::json!("wide")),
+            )]),
             "application/x-tar",
             vec!["transforms.json", "fl_x"],
         ),
-        ("no poses at all", tar_with(vec![]), "application/x-tar", vec![]),
-        ("zip-slip entry", tar_with_raw_name(b"../evil.txt"), "application/x-tar", vec!["..", "evil.txt"]),
-        ("absolute entry", tar_with_raw_name(b"/etc/evil.txt"), "application/x-tar", vec!["evil.txt"]),
-        ("empty archive", vec![0u8; 1024], "application/x-tar", vec![]),
-        ("garbage zip", b"PK\x03\x04 not really a zip".to_vec(), "application/zip", vec![]),
-        ("wrong PLY magic", b"plx\nformat binary_little_endian 1.0\nend_header\n".to_vec(), "application/octet-stream", vec!["ply"]),
+        (
+            "no poses at all",
+            tar_with(vec![]),
+            "application/x-tar",
+            vec![],
+        ),
+        (
+            "zip-slip entry",
+            tar_with_raw_name(b"../evil.txt"),
+            "application/x-tar",
+            vec!["..", "evil.txt"],
+        ),
+        (
+            "absolute entry",
+            tar_with_raw_name(b"/etc/evil.txt"),
+            "application/x-tar",
+            vec!["evil.txt"],
+        ),
+        (
+            "empty archive",
+            vec![0u8; 1024],
+            "application/x-tar",
+            vec![],
+        ),
+        (
+            "garbage zip",
+            b"PK\x03\x04 not really a zip".to_vec(),
+            "application/zip",
+            vec![],
+        ),
+        (
+            "wrong PLY magic",
+            b"plx\nformat binary_little_endian 1.0\nend_header\n".to_vec(),
+            "application/octet-stream",
+            vec!["ply"],
+        ),
         (
             "PLY with a wrong field type",
             {
@@ -135,10 +234,22 @@ async fn malformed_uploads_answer_4xx_naming_the_file_and_change_nothing() {
             "application/octet-stream",
             vec![],
         ),
-        ("unsupported content type", b"{}".to_vec(), "application/json", vec!["Content-Type"]),
+        (
+            "unsupported content type",
+            b"{}".to_vec(),
+            "application/json",
+            vec!["Content-Type"],
+        ),
     ];
     for (what, body, ct, mention) in cases {
-        let resp = d.http.post(d.url("/v1/scenes")).header("content-type", ct).body(body).send().await.unwrap();
+        let resp = d
+            .http
+            .post(d.url("/v1/scenes"))
+            .header("content-type", ct)
+            .body(body)
+            .send()
+            .await
+            .unwrap();
         let status = resp.status().as_u16();
         let json: serde_json::Value = resp.json().await.unwrap_or_default();
         expect_refused(&d, what, status, &json, &mention).await;
@@ -153,17 +264,41 @@ async fn malformed_multipart_answers_4xx_and_changes_nothing() {
     let form = |parts: Vec<(&str, Vec<u8>)>| {
         let mut f = reqwest::multipart::Form::new();
         for (name, data) in parts {
-            f = f.part("file", reqwest::multipart::Part::bytes(data).file_name(name.to_string()));
+            f = f.part(
+                "file",
+                reqwest::multipart::Part::bytes(data).file_name(name.to_string()),
+            );
         }
         f
     };
     let cases = vec![
-        ("duplicate names", form(vec![("images/0001.jpg", img.clone()), ("images/0001.jpg", img.clone())]), vec!["images/0001.jpg", "twice"]),
-        ("path escape", form(vec![("../0001.jpg", img.clone())]), vec![".."]),
-        ("absolute path", form(vec![("/tmp/0001.jpg", img.clone())]), vec!["relative"]),
+        (
+            "duplicate names",
+            form(vec![
+                ("images/0001.jpg", img.clone()),
+                ("images/0001.jpg", img.clone()),
+            ]),
+            vec!["images/0001.jpg", "twice"],
+        ),
+        (
+            "path escape",
+            form(vec![("../0001.jpg", img.clone())]),
+            vec![".."],
+        ),
+        (
+            "absolute path",
+            form(vec![("/tmp/0001.jpg", img.clone())]),
+            vec!["relative"],
+        ),
     ];
     for (what, f, mention) in cases {
-        let resp = d.http.post(d.url("/v1/scenes")).multipart(f).send().await.unwrap();
+        let resp = d
+            .http
+            .post(d.url("/v1/scenes"))
+            .multipart(f)
+            .send()
+            .await
+            .unwrap();
         let status = resp.status().as_u16();
         let json: serde_json::Value = resp.json().await.unwrap_or_default();
         expect_refused(&d, what, status, &json, &mention).await;
@@ -171,7 +306,13 @@ async fn malformed_multipart_answers_4xx_and_changes_nothing() {
     // And a valid multipart upload of the same files works.
     let mut parts = vec![("transforms.json", fox("transforms.json"))];
     parts.push(("images/0001.jpg", img));
-    let resp = d.http.post(d.url("/v1/scenes?ingest=false")).multipart(form(parts)).send().await.unwrap();
+    let resp = d
+        .http
+        .post(d.url("/v1/scenes?ingest=false"))
+        .multipart(form(parts))
+        .send()
+        .await
+        .unwrap();
     assert_eq!(resp.status(), 201);
     d.stop().await;
 }

@@ -24,7 +24,12 @@ impl JobKind for BlockJob {
         loop {
             ctx.check()?;
             i += 1;
-            ctx.progress(0.5, "blocking", format!("tick {i}"), serde_json::json!({ "ticks": i }));
+            ctx.progress(
+                0.5,
+                "blocking",
+                format!("tick {i}"),
+                serde_json::json!({ "ticks": i }),
+            );
             std::thread::park_timeout(std::time::Duration::from_millis(5));
         }
     }
@@ -50,7 +55,11 @@ impl JobKind for FlakyJob {
 }
 
 fn registry_with_test_jobs() -> Registry {
-    Registry::new(vec![Arc::new(IngestJob), Arc::new(BlockJob), Arc::new(FlakyJob(Arc::new(AtomicU32::new(0))))])
+    Registry::new(vec![
+        Arc::new(IngestJob),
+        Arc::new(BlockJob),
+        Arc::new(FlakyJob(Arc::new(AtomicU32::new(0)))),
+    ])
 }
 
 async fn json(resp: reqwest::Response) -> (u16, serde_json::Value) {
@@ -58,14 +67,36 @@ async fn json(resp: reqwest::Response) -> (u16, serde_json::Value) {
     (s, resp.json().await.unwrap_or(serde_json::Value::Null))
 }
 
-async fn submit(d: &TestDaemon, scene: &str, kind: &str, params: serde_json::Value) -> (u16, serde_json::Value) {
-    json(d.http.post(d.url(&format!("/v1/scenes/{scene}/jobs"))).json(&serde_json::json!({"kind": kind, "params": params})).send().await.unwrap()).await
+async fn submit(
+    d: &TestDaemon,
+    scene: &str,
+    kind: &str,
+    params: serde_json::Value,
+) -> (u16, serde_json::Value) {
+    json(
+        d.http
+            .post(d.url(&format!("/v1/scenes/{scene}/jobs")))
+            .json(&serde_json::json!({"kind": kind, "params": params}))
+            .send()
+            .await
+            .unwrap(),
+    )
+    .await
 }
 
 /// A small scene to hang test jobs on: donut's Gaussians.
 async fn donut_scene(d: &TestDaemon) -> String {
     let ply = std::fs::read(common::data_dir().join("donut/fused.ply")).unwrap();
-    let (s, body) = json(d.http.post(d.url("/v1/scenes?name=donut")).header("content-type", "application/octet-stream").body(ply).send().await.unwrap()).await;
+    let (s, body) = json(
+        d.http
+            .post(d.url("/v1/scenes?name=donut"))
+            .header("content-type", "application/octet-stream")
+            .body(ply)
+            .send()
+            .await
+            .unwrap(),
+    )
+    .await;
     assert_eq!(s, 201, "{body}");
     body["scene"]["id"].as_str().unwrap().to_string()
 }
@@ -82,7 +113,10 @@ async fn fox_colmap_upload_ingests_with_progress_events() {
     assert_eq!(scene["cameras"][0]["width"], 1080);
     assert_eq!(scene["cameras"][0]["distortion"], "open_cv");
     let id = scene["id"].as_str().unwrap();
-    let job = body["ingest_job"]["id"].as_str().expect("ingest queued").to_string();
+    let job = body["ingest_job"]["id"]
+        .as_str()
+        .expect("ingest queued")
+        .to_string();
 
     let events = d.events(&job).await;
     let last = events.last().unwrap();
@@ -92,14 +126,34 @@ async fn fox_colmap_upload_ingests_with_progress_events() {
         .filter(|e| e["metrics"]["images_done"].is_u64())
         .map(|e| e["progress"].as_f64().unwrap())
         .collect();
-    assert!(per_image.len() >= 5, "progress events per image: {per_image:?}");
-    assert!(per_image.windows(2).all(|w| w[0] <= w[1]), "progress never goes back: {per_image:?}");
+    assert!(
+        per_image.len() >= 5,
+        "progress events per image: {per_image:?}"
+    );
+    assert!(
+        per_image.windows(2).all(|w| w[0] <= w[1]),
+        "progress never goes back: {per_image:?}"
+    );
 
-    let (_, job) = json(d.http.get(d.url(&format!("/v1/jobs/{job}"))).send().await.unwrap()).await;
+    let (_, job) = json(
+        d.http
+            .get(d.url(&format!("/v1/jobs/{job}")))
+            .send()
+            .await
+            .unwrap(),
+    )
+    .await;
     assert_eq!(job["state"], "succeeded");
     assert_eq!(job["metrics"]["images"], 50);
     assert_eq!(job["completions"], 1);
-    let (_, detail) = json(d.http.get(d.url(&format!("/v1/scenes/{id}"))).send().await.unwrap()).await;
+    let (_, detail) = json(
+        d.http
+            .get(d.url(&format!("/v1/scenes/{id}")))
+            .send()
+            .await
+            .unwrap(),
+    )
+    .await;
     assert_eq!(detail["state"], "ingested");
     assert!(detail["bounds"]["extent"].as_f64().unwrap() > 0.0);
     let l3 = d.data().join("scenes").join(id).join("pyramid/L3/0001.png");
@@ -114,16 +168,34 @@ async fn fox_transforms_upload_reports_missing_images_or_refuses_when_strict() {
     let (status, body) = upload_tar(&d, fox_tar("transforms"), "?strict=true").await;
     assert_eq!(status, 400, "{body}");
     let msg = body["error"]["message"].as_str().unwrap();
-    assert!(msg.contains("transforms.json") && msg.contains("images/"), "{msg}");
-    assert!(d.blob_entries().iter().all(|e| e == "tmp/" || !e.starts_with("scenes/")), "{:?}", d.blob_entries());
+    assert!(
+        msg.contains("transforms.json") && msg.contains("images/"),
+        "{msg}"
+    );
+    assert!(
+        d.blob_entries()
+            .iter()
+            .all(|e| e == "tmp/" || !e.starts_with("scenes/")),
+        "{:?}",
+        d.blob_entries()
+    );
     let (_, list) = json(d.http.get(d.url("/v1/scenes")).send().await.unwrap()).await;
-    assert_eq!(list["scenes"].as_array().unwrap().len(), 0, "strict refusal stores nothing");
+    assert_eq!(
+        list["scenes"].as_array().unwrap().len(),
+        0,
+        "strict refusal stores nothing"
+    );
 
     let (status, body) = upload_tar(&d, fox_tar("transforms"), "?ingest=false").await;
     assert_eq!(status, 201, "{body}");
     assert_eq!(body["scene"]["n_views"], 50);
     assert_eq!(body["scene"]["format"], "transforms");
-    assert_eq!(body["warnings"].as_array().unwrap().len(), 17, "{}", body["warnings"]);
+    assert_eq!(
+        body["warnings"].as_array().unwrap().len(),
+        17,
+        "{}",
+        body["warnings"]
+    );
     assert!(body["ingest_job"].is_null());
     d.stop().await;
 }
@@ -133,16 +205,47 @@ async fn donut_ply_becomes_a_scene_and_downloads_identical() {
     let d = TestDaemon::start(|_| {}).await;
     let ply = std::fs::read(common::data_dir().join("donut/fused.ply")).unwrap();
     let id = donut_scene(&d).await;
-    let (_, detail) = json(d.http.get(d.url(&format!("/v1/scenes/{id}"))).send().await.unwrap()).await;
+    let (_, detail) = json(
+        d.http
+            .get(d.url(&format!("/v1/scenes/{id}")))
+            .send()
+            .await
+            .unwrap(),
+    )
+    .await;
     assert_eq!(detail["n_gaussians"], 45624);
     assert_eq!(detail["format"], "gaussians");
-    let got = d.http.get(d.url(&format!("/v1/scenes/{id}/gaussians"))).send().await.unwrap().bytes().await.unwrap();
+    let got = d
+        .http
+        .get(d.url(&format!("/v1/scenes/{id}/gaussians")))
+        .send()
+        .await
+        .unwrap()
+        .bytes()
+        .await
+        .unwrap();
     assert_eq!(got.as_ref(), ply.as_slice());
     // Replacing the Gaussians of a scene through POST /v1/scenes/{id}/gaussians.
-    let (s, body) = json(d.http.post(d.url(&format!("/v1/scenes/{id}/gaussians"))).body(ply.clone()).send().await.unwrap()).await;
+    let (s, body) = json(
+        d.http
+            .post(d.url(&format!("/v1/scenes/{id}/gaussians")))
+            .body(ply.clone())
+            .send()
+            .await
+            .unwrap(),
+    )
+    .await;
     assert_eq!(s, 200, "{body}");
     assert_eq!(body["n_gaussians"], 45624);
-    let (s, _) = json(d.http.post(d.url("/v1/scenes/nope/gaussians")).body(ply).send().await.unwrap()).await;
+    let (s, _) = json(
+        d.http
+            .post(d.url("/v1/scenes/nope/gaussians"))
+            .body(ply)
+            .send()
+            .await
+            .unwrap(),
+    )
+    .await;
     assert_eq!(s, 404);
     d.stop().await;
 }
@@ -151,14 +254,41 @@ async fn donut_ply_becomes_a_scene_and_downloads_identical() {
 async fn delete_scene_removes_rows_and_blobs() {
     let d = TestDaemon::start(|_| {}).await;
     let id = donut_scene(&d).await;
-    assert!(d.data().join("scenes").join(&id).join("gaussians.ply").is_file());
-    let s = d.http.delete(d.url(&format!("/v1/scenes/{id}"))).send().await.unwrap().status();
+    assert!(
+        d.data()
+            .join("scenes")
+            .join(&id)
+            .join("gaussians.ply")
+            .is_file()
+    );
+    let s = d
+        .http
+        .delete(d.url(&format!("/v1/scenes/{id}")))
+        .send()
+        .await
+        .unwrap()
+        .status();
     assert_eq!(s, 204);
     assert!(!d.data().join("scenes").join(&id).exists());
-    let (s, body) = json(d.http.get(d.url(&format!("/v1/scenes/{id}"))).send().await.unwrap()).await;
+    let (s, body) = json(
+        d.http
+            .get(d.url(&format!("/v1/scenes/{id}")))
+            .send()
+            .await
+            .unwrap(),
+    )
+    .await;
     assert_eq!(s, 404);
     assert_eq!(body["error"]["code"], "not_found");
-    assert_eq!(d.http.delete(d.url(&format!("/v1/scenes/{id}"))).send().await.unwrap().status(), 404);
+    assert_eq!(
+        d.http
+            .delete(d.url(&format!("/v1/scenes/{id}")))
+            .send()
+            .await
+            .unwrap()
+            .status(),
+        404
+    );
     d.stop().await;
 }
 
@@ -180,10 +310,10 @@ async fn cancel_stops_a_running_job_at_its_next_check() {
             client
                 .watch(&id, |e| {
                     states.push(e["state"].as_str().unwrap().to_string());
-                    if e["stage"] == "blocking" {
-                        if let Some(tx) = tx.take() {
-                            let _ = tx.send(());
-                        }
+                    if e["stage"] == "blocking"
+                        && let Some(tx) = tx.take()
+                    {
+                        let _ = tx.send(());
                     }
                 })
                 .await
@@ -192,14 +322,39 @@ async fn cancel_stops_a_running_job_at_its_next_check() {
         })
     };
     rx.await.unwrap();
-    let (s, body) = json(d.http.delete(d.url(&format!("/v1/jobs/{id}"))).send().await.unwrap()).await;
+    let (s, body) = json(
+        d.http
+            .delete(d.url(&format!("/v1/jobs/{id}")))
+            .send()
+            .await
+            .unwrap(),
+    )
+    .await;
     assert_eq!(s, 200, "{body}");
     assert_eq!(body["cancel_requested"], true);
     let states = watcher.await.unwrap();
-    assert_eq!(states.last().map(String::as_str), Some("cancelled"), "{states:?}");
-    let (_, job) = json(d.http.get(d.url(&format!("/v1/jobs/{id}"))).send().await.unwrap()).await;
+    assert_eq!(
+        states.last().map(String::as_str),
+        Some("cancelled"),
+        "{states:?}"
+    );
+    let (_, job) = json(
+        d.http
+            .get(d.url(&format!("/v1/jobs/{id}")))
+            .send()
+            .await
+            .unwrap(),
+    )
+    .await;
     assert_eq!(job["state"], "cancelled");
-    let (s, _) = json(d.http.delete(d.url(&format!("/v1/jobs/{id}"))).send().await.unwrap()).await;
+    let (s, _) = json(
+        d.http
+            .delete(d.url(&format!("/v1/jobs/{id}")))
+            .send()
+            .await
+            .unwrap(),
+    )
+    .await;
     assert_eq!(s, 409, "a finished job cannot be cancelled again");
     d.stop().await;
 }
@@ -223,8 +378,20 @@ async fn transient_failure_is_retried_and_succeeds() {
     let (_, job) = submit(&d, &scene, "flaky", serde_json::json!({})).await;
     let id = job["id"].as_str().unwrap();
     let events = d.events(id).await;
-    assert!(events.iter().any(|e| e["message"].as_str().unwrap_or("").contains("retrying")), "{events:?}");
-    let (_, job) = json(d.http.get(d.url(&format!("/v1/jobs/{id}"))).send().await.unwrap()).await;
+    assert!(
+        events
+            .iter()
+            .any(|e| e["message"].as_str().unwrap_or("").contains("retrying")),
+        "{events:?}"
+    );
+    let (_, job) = json(
+        d.http
+            .get(d.url(&format!("/v1/jobs/{id}")))
+            .send()
+            .await
+            .unwrap(),
+    )
+    .await;
     assert_eq!(job["state"], "succeeded");
     assert_eq!(job["attempts"], 2);
     assert_eq!(job["metrics"]["attempt"], 2);
@@ -238,35 +405,96 @@ async fn bad_job_requests_answer_4xx_with_the_field() {
     let (s, body) = submit(&d, &scene, "teleport", serde_json::json!({})).await;
     assert_eq!(s, 400);
     assert_eq!(body["error"]["code"], "unknown_job_kind");
-    assert!(body["error"]["details"]["known"].as_array().unwrap().iter().any(|k| k == "ingest"));
+    assert!(
+        body["error"]["details"]["known"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .any(|k| k == "ingest")
+    );
     let (s, body) = submit(&d, &scene, "ingest", serde_json::json!({"threads": "many"})).await;
     assert_eq!(s, 400);
-    assert!(body["error"]["message"].as_str().unwrap().contains("params.threads"), "{body}");
+    assert!(
+        body["error"]["message"]
+            .as_str()
+            .unwrap()
+            .contains("params.threads"),
+        "{body}"
+    );
     let (s, _) = submit(&d, "no-such-scene", "ingest", serde_json::json!({})).await;
     assert_eq!(s, 404);
-    let resp = d.http.post(d.url(&format!("/v1/scenes/{scene}/jobs"))).header("content-type", "application/json").body("{\"kind\": 3").send().await.unwrap();
+    let resp = d
+        .http
+        .post(d.url(&format!("/v1/scenes/{scene}/jobs")))
+        .header("content-type", "application/json")
+        .body("{\"kind\": 3")
+        .send()
+        .await
+        .unwrap();
     let (s, body) = json(resp).await;
     assert_eq!(s, 400);
     assert_eq!(body["error"]["code"], "bad_json");
-    assert_eq!(d.http.get(d.url("/v1/jobs/nope")).send().await.unwrap().status(), 404);
+    assert_eq!(
+        d.http
+            .get(d.url("/v1/jobs/nope"))
+            .send()
+            .await
+            .unwrap()
+            .status(),
+        404
+    );
     d.stop().await;
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn auth_tokens_guard_every_call_but_health() {
     let d = TestDaemon::start(|s| s.auth.tokens = vec!["test-token-123".into()]).await;
-    assert_eq!(d.http.get(d.url("/healthz")).send().await.unwrap().status(), 200);
-    assert_eq!(d.http.get(d.url("/readyz")).send().await.unwrap().status(), 200);
+    assert_eq!(
+        d.http.get(d.url("/healthz")).send().await.unwrap().status(),
+        200
+    );
+    assert_eq!(
+        d.http.get(d.url("/readyz")).send().await.unwrap().status(),
+        200
+    );
     let (s, body) = json(d.http.get(d.url("/v1/scenes")).send().await.unwrap()).await;
     assert_eq!(s, 401);
     assert_eq!(body["error"]["code"], "unauthenticated");
-    assert_eq!(d.http.get(d.url("/v1/scenes")).bearer_auth("wrong-token-000").send().await.unwrap().status(), 401);
-    assert_eq!(d.http.get(d.url("/v1/scenes")).bearer_auth("test-token-123").send().await.unwrap().status(), 200);
-    assert_eq!(d.http.get(d.url("/metrics")).send().await.unwrap().status(), 401);
+    assert_eq!(
+        d.http
+            .get(d.url("/v1/scenes"))
+            .bearer_auth("wrong-token-000")
+            .send()
+            .await
+            .unwrap()
+            .status(),
+        401
+    );
+    assert_eq!(
+        d.http
+            .get(d.url("/v1/scenes"))
+            .bearer_auth("test-token-123")
+            .send()
+            .await
+            .unwrap()
+            .status(),
+        200
+    );
+    assert_eq!(
+        d.http.get(d.url("/metrics")).send().await.unwrap().status(),
+        401
+    );
     // A small body: the daemon answers 401 before reading it (a large one would see the
     // connection closed mid-send).
     let tar = common::tar_of(&[("transforms.json", b"{}".to_vec())]);
-    let up = d.http.post(d.url("/v1/scenes")).header("content-type", "application/x-tar").body(tar).send().await.unwrap();
+    let up = d
+        .http
+        .post(d.url("/v1/scenes"))
+        .header("content-type", "application/x-tar")
+        .body(tar)
+        .send()
+        .await
+        .unwrap();
     assert_eq!(up.status(), 401, "uploads need the token too");
     assert!(d.blob_entries().iter().all(|e| !e.starts_with("scenes/")));
     d.stop().await;
@@ -280,14 +508,28 @@ async fn upload_and_image_limits_answer_413_and_store_nothing() {
     .await;
     let (s, body) = upload_tar(&d, fox_tar("colmap"), "").await;
     assert_eq!(s, 413, "{body}");
-    assert!(body["error"]["message"].as_str().unwrap().contains("limits.max_upload_bytes"));
-    assert!(d.blob_entries().iter().all(|e| !e.starts_with("scenes/")), "{:?}", d.blob_entries());
+    assert!(
+        body["error"]["message"]
+            .as_str()
+            .unwrap()
+            .contains("limits.max_upload_bytes")
+    );
+    assert!(
+        d.blob_entries().iter().all(|e| !e.starts_with("scenes/")),
+        "{:?}",
+        d.blob_entries()
+    );
     d.stop().await;
 
     let d = TestDaemon::start(|s| s.limits.max_images = 10).await;
     let (s, body) = upload_tar(&d, fox_tar("colmap"), "").await;
     assert_eq!(s, 413, "{body}");
-    assert!(body["error"]["message"].as_str().unwrap().contains("limits.max_images"));
+    assert!(
+        body["error"]["message"]
+            .as_str()
+            .unwrap()
+            .contains("limits.max_images")
+    );
     let (_, list) = json(d.http.get(d.url("/v1/scenes")).send().await.unwrap()).await;
     assert!(list["scenes"].as_array().unwrap().is_empty());
     d.stop().await;
@@ -297,14 +539,31 @@ async fn upload_and_image_limits_answer_413_and_store_nothing() {
 async fn metrics_and_openapi_describe_the_service() {
     let d = TestDaemon::start(|_| {}).await;
     donut_scene(&d).await;
-    let text = d.http.get(d.url("/metrics")).send().await.unwrap().text().await.unwrap();
+    let text = d
+        .http
+        .get(d.url("/metrics"))
+        .send()
+        .await
+        .unwrap()
+        .text()
+        .await
+        .unwrap();
     assert!(text.contains("gg_http_request_duration_seconds"), "{text}");
     assert!(text.contains("route=\"/v1/scenes\""), "{text}");
     assert!(text.contains("gg_queue_depth"), "{text}");
-    assert!(text.contains("gg_jobs{state=\"queued\",kind=\"ingest\"}"), "{text}");
+    assert!(
+        text.contains("gg_jobs{state=\"queued\",kind=\"ingest\"}"),
+        "{text}"
+    );
     let (s, doc) = json(d.http.get(d.url("/openapi.json")).send().await.unwrap()).await;
     assert_eq!(s, 200);
-    for path in ["/v1/scenes", "/v1/scenes/{id}", "/v1/scenes/{id}/jobs", "/v1/jobs/{id}", "/v1/jobs/{id}/events"] {
+    for path in [
+        "/v1/scenes",
+        "/v1/scenes/{id}",
+        "/v1/scenes/{id}/jobs",
+        "/v1/jobs/{id}",
+        "/v1/jobs/{id}/events",
+    ] {
         assert!(doc["paths"][path].is_object(), "openapi lacks {path}");
     }
     d.stop().await;

@@ -6,10 +6,15 @@ pub fn authorized(tokens: &[String], header: Option<&str>) -> bool {
     if tokens.is_empty() {
         return true;
     }
-    let Some(given) = header.and_then(|h| h.strip_prefix("Bearer ")).map(str::trim) else {
+    let Some(given) = header
+        .and_then(|h| h.strip_prefix("Bearer "))
+        .map(str::trim)
+    else {
         return false;
     };
-    tokens.iter().fold(false, |ok, t| ok | constant_time_eq(t.as_bytes(), given.as_bytes()))
+    tokens.iter().fold(false, |ok, t| {
+        ok | constant_time_eq(t.as_bytes(), given.as_bytes())
+    })
 }
 
 fn constant_time_eq(a: &[u8], b: &[u8]) -> bool {

@@ -117,16 +117,29 @@ pub enum JobCommand {
 pub fn init_tracing(log: &crate::config::LogSettings) {
     let filter = tracing_subscriber::EnvFilter::try_from_default_env()
         .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(&log.filter));
-    let builder = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr);
-    let _ = if log.format == "json" { builder.json().try_init() } else { builder.try_init() };
+    let builder = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr);
+    let _ = if log.format == "json" {
+        builder.json().try_init()
+    } else {
+        builder.try_init()
+    };
 }
 
 fn runtime() -> std::io::Result<tokio::runtime::Runtime> {
-    tokio::runtime::Builder::new_multi_thread().enable_all().build()
+    tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()
 }
 
 pub fn serve(a: ServeArgs) -> CliResult {
-    let overrides = Overrides { http_addr: a.http_addr, grpc_addr: a.grpc_addr, data_dir: a.data_dir, workers: a.workers };
+    let overrides = Overrides {
+        http_addr: a.http_addr,
+        grpc_addr: a.grpc_addr,
+        data_dir: a.data_dir,
+        workers: a.workers,
+    };
     let settings = Settings::load(a.config.as_deref(), &overrides)?;
     if a.print_config {
         println!("{}", toml::to_string_pretty(&settings)?);
@@ -135,7 +148,10 @@ pub fn serve(a: ServeArgs) -> CliResult {
     init_tracing(&settings.log);
     runtime()?.block_on(async move {
         let daemon = super::server::Daemon::start(settings).await?;
-        println!("REST http://{}  gRPC {}", daemon.http_addr, daemon.grpc_addr);
+        println!(
+            "REST http://{}  gRPC {}",
+            daemon.http_addr, daemon.grpc_addr
+        );
         super::server::wait_for_signal().await;
         daemon.shutdown().await;
         Ok(())
@@ -152,7 +168,11 @@ pub struct Client {
 
 impl Client {
     pub fn new(base: &str, token: Option<String>) -> Client {
-        Client { base: base.trim_end_matches('/').to_string(), token, http: reqwest::Client::new() }
+        Client {
+            base: base.trim_end_matches('/').to_string(),
+            token,
+            http: reqwest::Client::new(),
+        }
     }
 
     fn req(&self, method: reqwest::Method, path: &str) -> reqwest::RequestBuilder {
@@ -163,12 +183,20 @@ impl Client {
         }
     }
 
-    async fn json(r: reqwest::RequestBuilder) -> Result<serde_json::Value, Box<dyn std::error::Error + Send + Sync>> {
+    async fn json(
+        r: reqwest::RequestBuilder,
+    ) -> Result<serde_json::Value, Box<dyn std::error::Error + Send + Sync>> {
         let resp = r.send().await?;
         let status = resp.status();
-        let body: serde_json::Value = if status == reqwest::StatusCode::NO_CONTENT { serde_json::Value::Null } else { resp.json().await? };
+        let body: serde_json::Value = if status == reqwest::StatusCode::NO_CONTENT {
+            serde_json::Value::Null
+        } else {
+            resp.json().await?
+        };
         if !status.is_success() {
-            let msg = body["error"]["message"].as_str().unwrap_or("request failed");
+            let msg = body["error"]["message"]
+                .as_str()
+                .unwrap_or("request failed");
             return Err(format!("{status}: {msg}").into());
         }
         Ok(body)
@@ -194,19 +222,38 @@ impl Client {
             } else if name.ends_with(".ply") {
                 "application/octet-stream"
             } else {
-                return Err(format!("{}: expected a folder, .zip, .tar, .tar.gz or .ply", path.display()).into());
+                return Err(format!(
+                    "{}: expected a folder, .zip, .tar, .tar.gz or .ply",
+                    path.display()
+                )
+                .into());
             };
             let file = tokio::fs::File::open(path).await?;
-            (reqwest::Body::wrap_stream(tokio_util::io::ReaderStream::new(file)), ct)
+            (
+                reqwest::Body::wrap_stream(tokio_util::io::ReaderStream::new(file)),
+                ct,
+            )
         };
-        Self::json(self.req(reqwest::Method::POST, "/v1/scenes").query(query).header("content-type", ct).body(body)).await
+        Self::json(
+            self.req(reqwest::Method::POST, "/v1/scenes")
+                .query(query)
+                .header("content-type", ct)
+                .body(body),
+        )
+        .await
     }
 
-    pub async fn get(&self, path: &str) -> Result<serde_json::Value, Box<dyn std::error::Error + Send + Sync>> {
+    pub async fn get(
+        &self,
+        path: &str,
+    ) -> Result<serde_json::Value, Box<dyn std::error::Error + Send + Sync>> {
         Self::json(self.req(reqwest::Method::GET, path)).await
     }
 
-    pub async fn delete(&self, path: &str) -> Result<serde_json::Value, Box<dyn std::error::Error + Send + Sync>> {
+    pub async fn delete(
+        &self,
+        path: &str,
+    ) -> Result<serde_json::Value, Box<dyn std::error::Error + Send + Sync>> {
         Self::json(self.req(reqwest::Method::DELETE, path)).await
     }
 
@@ -238,11 +285,20 @@ impl Client {
         job_id: &str,
         mut on_event: impl FnMut(&serde_json::Value) -> bool,
     ) -> Result<serde_json::Value, Box<dyn std::error::Error + Send + Sync>> {
-        let resp = self.req(reqwest::Method::GET, &format!("/v1/jobs/{job_id}/events")).send().await?;
+        let resp = self
+            .req(reqwest::Method::GET, &format!("/v1/jobs/{job_id}/events"))
+            .send()
+            .await?;
         if !resp.status().is_success() {
             let status = resp.status();
             let body: serde_json::Value = resp.json().await.unwrap_or_default();
-            return Err(format!("{status}: {}", body["error"]["message"].as_str().unwrap_or("request failed")).into());
+            return Err(format!(
+                "{status}: {}",
+                body["error"]["message"]
+                    .as_str()
+                    .unwrap_or("request failed")
+            )
+            .into());
         }
         let mut stream = resp.bytes_stream();
         let mut buf = String::new();
@@ -300,9 +356,19 @@ fn print_json(v: &serde_json::Value) {
 pub fn scene(c: SceneCommand) -> CliResult {
     runtime()?.block_on(async move {
         match c {
-            SceneCommand::Upload { path, name, strict, no_ingest, watch, client } => {
+            SceneCommand::Upload {
+                path,
+                name,
+                strict,
+                no_ingest,
+                watch,
+                client,
+            } => {
                 let cl = Client::new(&client.server, client.token);
-                let mut q = vec![("strict", strict.to_string()), ("ingest", (!no_ingest).to_string())];
+                let mut q = vec![
+                    ("strict", strict.to_string()),
+                    ("ingest", (!no_ingest).to_string()),
+                ];
                 if let Some(n) = name {
                     q.push(("name", n));
                 }
@@ -322,7 +388,10 @@ pub fn scene(c: SceneCommand) -> CliResult {
             SceneCommand::List { client } => {
                 let cl = Client::new(&client.server, client.token);
                 let res = cl.get("/v1/scenes").await?;
-                println!("{:<36}  {:<10}  {:<14} {:>6} {:>9} {:>10}  name", "id", "state", "format", "views", "points", "gaussians");
+                println!(
+                    "{:<36}  {:<10}  {:<14} {:>6} {:>9} {:>10}  name",
+                    "id", "state", "format", "views", "points", "gaussians"
+                );
                 for s in res["scenes"].as_array().into_iter().flatten() {
                     println!(
                         "{:<36}  {:<10}  {:<14} {:>6} {:>9} {:>10}  {}",
@@ -338,11 +407,17 @@ pub fn scene(c: SceneCommand) -> CliResult {
                 Ok(())
             }
             SceneCommand::Get { id, client } => {
-                print_json(&Client::new(&client.server, client.token).get(&format!("/v1/scenes/{id}")).await?);
+                print_json(
+                    &Client::new(&client.server, client.token)
+                        .get(&format!("/v1/scenes/{id}"))
+                        .await?,
+                );
                 Ok(())
             }
             SceneCommand::Delete { id, client } => {
-                Client::new(&client.server, client.token).delete(&format!("/v1/scenes/{id}")).await?;
+                Client::new(&client.server, client.token)
+                    .delete(&format!("/v1/scenes/{id}"))
+                    .await?;
                 eprintln!("deleted {id}");
                 Ok(())
             }
@@ -353,8 +428,10 @@ pub fn scene(c: SceneCommand) -> CliResult {
 async fn watch_job(cl: &Client, id: &str) -> CliResult {
     let bar = indicatif::ProgressBar::new(1000);
     bar.set_style(
-        indicatif::ProgressStyle::with_template("{spinner} [{elapsed_precise}] {bar:40} {percent:>3}% {msg}")
-            .expect("valid template"),
+        indicatif::ProgressStyle::with_template(
+            "{spinner} [{elapsed_precise}] {bar:40} {percent:>3}% {msg}",
+        )
+        .expect("valid template"),
     );
     let last = cl
         .watch(id, |ev| {
@@ -371,7 +448,10 @@ async fn watch_job(cl: &Client, id: &str) -> CliResult {
     let state = job["state"].as_str().unwrap_or("");
     let _ = std::io::stderr().flush();
     if state != "succeeded" {
-        let why = job["error"].as_str().or(last["message"].as_str()).unwrap_or("");
+        let why = job["error"]
+            .as_str()
+            .or(last["message"].as_str())
+            .unwrap_or("");
         return Err(format!("job {id} {state}: {why}").into());
     }
     print_json(&job["metrics"]);
@@ -381,21 +461,43 @@ async fn watch_job(cl: &Client, id: &str) -> CliResult {
 pub fn job(c: JobCommand) -> CliResult {
     runtime()?.block_on(async move {
         match c {
-            JobCommand::Submit { scene, kind, params, client } => {
-                let params: serde_json::Value = serde_json::from_str(&params).map_err(|e| format!("--params: not JSON: {e}"))?;
+            JobCommand::Submit {
+                scene,
+                kind,
+                params,
+                client,
+            } => {
+                let params: serde_json::Value = serde_json::from_str(&params)
+                    .map_err(|e| format!("--params: not JSON: {e}"))?;
                 let cl = Client::new(&client.server, client.token);
-                print_json(&cl.post_json(&format!("/v1/scenes/{scene}/jobs"), &serde_json::json!({"kind": kind, "params": params})).await?);
+                print_json(
+                    &cl.post_json(
+                        &format!("/v1/scenes/{scene}/jobs"),
+                        &serde_json::json!({"kind": kind, "params": params}),
+                    )
+                    .await?,
+                );
                 Ok(())
             }
             JobCommand::Get { id, client } => {
-                print_json(&Client::new(&client.server, client.token).get(&format!("/v1/jobs/{id}")).await?);
+                print_json(
+                    &Client::new(&client.server, client.token)
+                        .get(&format!("/v1/jobs/{id}"))
+                        .await?,
+                );
                 Ok(())
             }
             JobCommand::Cancel { id, client } => {
-                print_json(&Client::new(&client.server, client.token).delete(&format!("/v1/jobs/{id}")).await?);
+                print_json(
+                    &Client::new(&client.server, client.token)
+                        .delete(&format!("/v1/jobs/{id}"))
+                        .await?,
+                );
                 Ok(())
             }
-            JobCommand::Watch { id, client } => watch_job(&Client::new(&client.server, client.token), &id).await,
+            JobCommand::Watch { id, client } => {
+                watch_job(&Client::new(&client.server, client.token), &id).await
+            }
         }
     })
 }

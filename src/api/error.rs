@@ -67,13 +67,23 @@ impl IntoResponse for ApiError {
             tracing::error!("internal error: {message}");
         }
         let status = http_status(&e);
-        let body = ErrorBody { error: ErrorInfo { code: e.code().into(), message: e.to_string(), details: e.details() } };
+        let body = ErrorBody {
+            error: ErrorInfo {
+                code: e.code().into(),
+                message: e.to_string(),
+                details: e.details(),
+            },
+        };
         let mut resp = (status, Json(body)).into_response();
         if matches!(e, AppError::QueueFull { .. }) {
-            resp.headers_mut().insert("retry-after", axum::http::HeaderValue::from_static("5"));
+            resp.headers_mut()
+                .insert("retry-after", axum::http::HeaderValue::from_static("5"));
         }
         if matches!(e, AppError::Unauthorized) {
-            resp.headers_mut().insert("www-authenticate", axum::http::HeaderValue::from_static("Bearer"));
+            resp.headers_mut().insert(
+                "www-authenticate",
+                axum::http::HeaderValue::from_static("Bearer"),
+            );
         }
         resp
     }

@@ -18,14 +18,18 @@ pub mod pb {
 }
 
 /// The encoded file descriptor set, for gRPC reflection.
-pub const FILE_DESCRIPTOR_SET: &[u8] = include_bytes!(concat!(env!("OUT_DIR"), "/gaussiangraph_descriptor.bin"));
+pub const FILE_DESCRIPTOR_SET: &[u8] =
+    include_bytes!(concat!(env!("OUT_DIR"), "/gaussiangraph_descriptor.bin"));
 
 fn st(e: impl Into<AppError>) -> Status {
     grpc_status(&e.into())
 }
 
 fn bounds(b: &Aabb) -> pb::Bounds {
-    pb::Bounds { min: b.min.to_vec(), max: b.max.to_vec() }
+    pb::Bounds {
+        min: b.min.to_vec(),
+        max: b.max.to_vec(),
+    }
 }
 
 pub fn scene_to_pb(s: &SceneRecord) -> pb::Scene {
@@ -111,9 +115,14 @@ impl pb::scene_service_server::SceneService for SceneSvc {
         req: Request<Streaming<pb::UploadSceneRequest>>,
     ) -> Result<Response<pb::UploadSceneResponse>, Status> {
         let mut stream = req.into_inner();
-        let first = stream.next().await.ok_or_else(|| Status::invalid_argument("empty upload stream"))??;
+        let first = stream
+            .next()
+            .await
+            .ok_or_else(|| Status::invalid_argument("empty upload stream"))??;
         let Some(pb::upload_scene_request::Part::Header(header)) = first.part else {
-            return Err(Status::invalid_argument("the first message of UploadScene must carry `header`"));
+            return Err(Status::invalid_argument(
+                "the first message of UploadScene must carry `header`",
+            ));
         };
         let archive = match header.archive.as_str() {
             "" => None,
@@ -131,7 +140,9 @@ impl pb::scene_service_server::SceneService for SceneSvc {
         let scratch = staging.scratch_path("upload.archive");
         let mut current: Option<(String, tokio::fs::File)> = None;
         if archive.is_some() {
-            let f = tokio::fs::File::create(&scratch).await.map_err(|e| st(AppError::internal(e)))?;
+            let f = tokio::fs::File::create(&scratch)
+                .await
+                .map_err(|e| st(AppError::internal(e)))?;
             current = Some((String::new(), f));
         }
         let mut n = 1usize;
@@ -139,7 +150,9 @@ impl pb::scene_service_server::SceneService for SceneSvc {
             let msg = msg?;
             n += 1;
             let Some(pb::upload_scene_request::Part::Chunk(chunk)) = msg.part else {
-                return Err(Status::invalid_argument(format!("message {n}: only the first message may carry a header")));
+                return Err(Status::invalid_argument(format!(
+                    "message {n}: only the first message may carry a header"
+                )));
             };
             staging.count(chunk.data.len() as u64).map_err(st)?;
             if archive.is_none() && current.as_ref().is_none_or(|(p, _)| *p != chunk.path) {
@@ -150,17 +163,23 @@ impl pb::scene_service_server::SceneService for SceneSvc {
                 current = Some((chunk.path.clone(), tokio::fs::File::from_std(f)));
             }
             let (_, f) = current.as_mut().expect("a file is open");
-            f.write_all(&chunk.data).await.map_err(|e| st(AppError::internal(e)))?;
+            f.write_all(&chunk.data)
+                .await
+                .map_err(|e| st(AppError::internal(e)))?;
         }
         if let Some((_, mut f)) = current.take() {
             f.flush().await.map_err(|e| st(AppError::internal(e)))?;
         }
         if let Some(format) = archive {
             let max_entries = app.settings.limits.max_archive_entries;
-            staging = tokio::task::spawn_blocking(move || staging.extract(&scratch, format, max_entries).map(|_| staging))
-                .await
-                .map_err(|e| st(AppError::internal(e)))?
-                .map_err(st)?;
+            staging = tokio::task::spawn_blocking(move || {
+                staging
+                    .extract(&scratch, format, max_entries)
+                    .map(|_| staging)
+            })
+            .await
+            .map_err(|e| st(AppError::internal(e)))?
+            .map_err(st)?;
         }
         let opts = UploadOptions {
             name: Some(header.name).filter(|n| !n.is_empty()),
@@ -175,17 +194,28 @@ impl pb::scene_service_server::SceneService for SceneSvc {
         }))
     }
 
-    async fn list_scenes(&self, _: Request<pb::ListScenesRequest>) -> Result<Response<pb::ListScenesResponse>, Status> {
+    async fn list_scenes(
+        &self,
+        _: Request<pb::ListScenesRequest>,
+    ) -> Result<Response<pb::ListScenesResponse>, Status> {
         let scenes = self.app.list_scenes().await.map_err(st)?;
-        Ok(Response::new(pb::ListScenesResponse { scenes: scenes.iter().map(scene_to_pb).collect() }))
+        Ok(Response::new(pb::ListScenesResponse {
+            scenes: scenes.iter().map(scene_to_pb).collect(),
+        }))
     }
 
-    async fn get_scene(&self, req: Request<pb::GetSceneRequest>) -> Result<Response<pb::Scene>, Status> {
+    async fn get_scene(
+        &self,
+        req: Request<pb::GetSceneRequest>,
+    ) -> Result<Response<pb::Scene>, Status> {
         let d = self.app.get_scene(&req.into_inner().id).await.map_err(st)?;
         Ok(Response::new(scene_to_pb(&d.scene)))
     }
 
-    async fn delete_scene(&self, req: Request<pb::DeleteSceneRequest>) -> Result<Response<pb::DeleteSceneResponse>, Status> {
+    async fn delete_scene(
+        &self,
+        req: Request<pb::DeleteSceneRequest>,
+    ) -> Result<Response<pb::DeleteSceneResponse>, Status> {
         let id = req.into_inner().id;
         self.app.delete_scene(&id).await.map_err(st)?;
         Ok(Response::new(pb::DeleteSceneResponse { id }))
@@ -205,12 +235,16 @@ impl pb::scene_service_server::SceneService for SceneSvc {
                 scene_id = msg.scene_id;
             }
             if (data.len() + msg.data.len()) as u64 > limit {
-                return Err(st(AppError::TooLarge { message: format!("upload exceeds limits.max_upload_bytes = {limit}") }));
+                return Err(st(AppError::TooLarge {
+                    message: format!("upload exceeds limits.max_upload_bytes = {limit}"),
+                }));
             }
             data.extend_from_slice(&msg.data);
         }
         if scene_id.is_empty() {
-            return Err(Status::invalid_argument("scene_id: required in the first message"));
+            return Err(Status::invalid_argument(
+                "scene_id: required in the first message",
+            ));
         }
         let scene = self.app.put_gaussians(&scene_id, data).await.map_err(st)?;
         Ok(Response::new(scene_to_pb(&scene)))
@@ -221,7 +255,10 @@ type EventStream = Pin<Box<dyn Stream<Item = Result<pb::JobEvent, Status>> + Sen
 
 #[tonic::async_trait]
 impl pb::job_service_server::JobService for JobSvc {
-    async fn submit_job(&self, req: Request<pb::SubmitJobRequest>) -> Result<Response<pb::Job>, Status> {
+    async fn submit_job(
+        &self,
+        req: Request<pb::SubmitJobRequest>,
+    ) -> Result<Response<pb::Job>, Status> {
         let r = req.into_inner();
         let params = if r.params_json.trim().is_empty() {
             serde_json::json!({})
@@ -229,22 +266,44 @@ impl pb::job_service_server::JobService for JobSvc {
             serde_json::from_str(&r.params_json)
                 .map_err(|e| Status::invalid_argument(format!("params_json: not JSON: {e}")))?
         };
-        let job = self.app.submit_job(&r.scene_id, &r.kind, params).await.map_err(st)?;
+        let job = self
+            .app
+            .submit_job(&r.scene_id, &r.kind, params)
+            .await
+            .map_err(st)?;
         Ok(Response::new(job_to_pb(&job)))
     }
 
     async fn get_job(&self, req: Request<pb::GetJobRequest>) -> Result<Response<pb::Job>, Status> {
-        Ok(Response::new(job_to_pb(&self.app.get_job(&req.into_inner().id).await.map_err(st)?)))
+        Ok(Response::new(job_to_pb(
+            &self.app.get_job(&req.into_inner().id).await.map_err(st)?,
+        )))
     }
 
-    async fn cancel_job(&self, req: Request<pb::CancelJobRequest>) -> Result<Response<pb::Job>, Status> {
-        Ok(Response::new(job_to_pb(&self.app.cancel_job(&req.into_inner().id).await.map_err(st)?)))
+    async fn cancel_job(
+        &self,
+        req: Request<pb::CancelJobRequest>,
+    ) -> Result<Response<pb::Job>, Status> {
+        Ok(Response::new(job_to_pb(
+            &self
+                .app
+                .cancel_job(&req.into_inner().id)
+                .await
+                .map_err(st)?,
+        )))
     }
 
     type WatchJobStream = EventStream;
 
-    async fn watch_job(&self, req: Request<pb::WatchJobRequest>) -> Result<Response<EventStream>, Status> {
-        let stream = self.app.watch_job(&req.into_inner().id, 0).await.map_err(st)?;
+    async fn watch_job(
+        &self,
+        req: Request<pb::WatchJobRequest>,
+    ) -> Result<Response<EventStream>, Status> {
+        let stream = self
+            .app
+            .watch_job(&req.into_inner().id, 0)
+            .await
+            .map_err(st)?;
         let s = stream.map(|r| r.map(|e| event_to_pb(&e)).map_err(st));
         Ok(Response::new(Box::pin(s)))
     }

@@ -52,36 +52,75 @@ impl std::fmt::Debug for Metrics {
 impl Default for Metrics {
     fn default() -> Self {
         let mut registry = Registry::default();
-        let http = Family::<HttpLabels, Histogram, fn() -> Histogram>::new_with_constructor(latency as fn() -> Histogram);
-        let grpc = Family::<GrpcLabels, Histogram, fn() -> Histogram>::new_with_constructor(latency as fn() -> Histogram);
+        let http = Family::<HttpLabels, Histogram, fn() -> Histogram>::new_with_constructor(
+            latency as fn() -> Histogram,
+        );
+        let grpc = Family::<GrpcLabels, Histogram, fn() -> Histogram>::new_with_constructor(
+            latency as fn() -> Histogram,
+        );
         let jobs = Family::<JobLabels, Gauge>::default();
         let queue_depth = Gauge::default();
-        registry.register("gg_http_request_duration_seconds", "REST request latency", http.clone());
-        registry.register("gg_grpc_request_duration_seconds", "gRPC request latency (to the response head)", grpc.clone());
+        registry.register(
+            "gg_http_request_duration_seconds",
+            "REST request latency",
+            http.clone(),
+        );
+        registry.register(
+            "gg_grpc_request_duration_seconds",
+            "gRPC request latency (to the response head)",
+            grpc.clone(),
+        );
         registry.register("gg_jobs", "Jobs by state and kind", jobs.clone());
-        registry.register("gg_queue_depth", "Jobs queued or running", queue_depth.clone());
-        Metrics { registry: Mutex::new(registry), http, grpc, jobs, queue_depth }
+        registry.register(
+            "gg_queue_depth",
+            "Jobs queued or running",
+            queue_depth.clone(),
+        );
+        Metrics {
+            registry: Mutex::new(registry),
+            http,
+            grpc,
+            jobs,
+            queue_depth,
+        }
     }
 }
 
 impl Metrics {
     /// Refreshes the job gauges from the store and renders the text exposition format.
-    pub async fn render(&self, store: &Store, kinds: &[&str]) -> Result<String, crate::store::StoreError> {
+    pub async fn render(
+        &self,
+        store: &Store,
+        kinds: &[&str],
+    ) -> Result<String, crate::store::StoreError> {
         let counts = store.job_counts().await?;
         let depth = store.queue_depth().await?;
         self.jobs.clear();
         for state in JobState::ALL {
             for kind in kinds {
-                self.jobs.get_or_create(&JobLabels { state: state.as_str().into(), kind: (*kind).into() }).set(0);
+                self.jobs
+                    .get_or_create(&JobLabels {
+                        state: state.as_str().into(),
+                        kind: (*kind).into(),
+                    })
+                    .set(0);
             }
         }
         for (state, kind, n) in counts {
-            self.jobs.get_or_create(&JobLabels { state: state.as_str().into(), kind }).set(n as i64);
+            self.jobs
+                .get_or_create(&JobLabels {
+                    state: state.as_str().into(),
+                    kind,
+                })
+                .set(n as i64);
         }
         self.queue_depth.set(depth as i64);
         let mut out = String::new();
-        prometheus_client::encoding::text::encode(&mut out, &self.registry.lock().expect("metrics registry"))
-            .expect("writing to a String cannot fail");
+        prometheus_client::encoding::text::encode(
+            &mut out,
+            &self.registry.lock().expect("metrics registry"),
+        )
+        .expect("writing to a String cannot fail");
         Ok(out)
     }
 }

@@ -62,10 +62,35 @@ pub struct JobList {
 
 #[derive(OpenApi)]
 #[openapi(
-    info(title = "gaussiangraph", description = "3D Gaussian scene graphs from posed photos"),
-    paths(upload_scene, list_scenes, get_scene, delete_scene, put_gaussians, get_gaussians, submit_job,
-          list_scene_jobs, get_job, cancel_job, job_events, healthz, readyz),
-    components(schemas(ErrorBody, UploadResult, SceneDetail, SceneList, JobList, SubmitJobBody, JobRecord, JobEvent))
+    info(
+        title = "gaussiangraph",
+        description = "3D Gaussian scene graphs from posed photos"
+    ),
+    paths(
+        upload_scene,
+        list_scenes,
+        get_scene,
+        delete_scene,
+        put_gaussians,
+        get_gaussians,
+        submit_job,
+        list_scene_jobs,
+        get_job,
+        cancel_job,
+        job_events,
+        healthz,
+        readyz
+    ),
+    components(schemas(
+        ErrorBody,
+        UploadResult,
+        SceneDetail,
+        SceneList,
+        JobList,
+        SubmitJobBody,
+        JobRecord,
+        JobEvent
+    ))
 )]
 pub struct ApiDoc;
 
@@ -73,10 +98,19 @@ pub struct ApiDoc;
 pub fn router(state: RestState) -> Router {
     let upload_limit = DefaultBodyLimit::disable();
     let protected = Router::new()
-        .route("/v1/scenes", post(upload_scene).get(list_scenes).layer(upload_limit))
+        .route(
+            "/v1/scenes",
+            post(upload_scene).get(list_scenes).layer(upload_limit),
+        )
         .route("/v1/scenes/{id}", get(get_scene).delete(delete_scene))
-        .route("/v1/scenes/{id}/gaussians", post(put_gaussians).get(get_gaussians).layer(upload_limit))
-        .route("/v1/scenes/{id}/jobs", post(submit_job).get(list_scene_jobs))
+        .route(
+            "/v1/scenes/{id}/gaussians",
+            post(put_gaussians).get(get_gaussians).layer(upload_limit),
+        )
+        .route(
+            "/v1/scenes/{id}/jobs",
+            post(submit_job).get(list_scene_jobs),
+        )
         .route("/v1/jobs/{id}", get(get_job).delete(cancel_job))
         .route("/v1/jobs/{id}/events", get(job_events))
         .route("/metrics", get(metrics))
@@ -93,7 +127,11 @@ pub fn router(state: RestState) -> Router {
 async fn observe(State(st): State<RestState>, req: Request, next: Next) -> Response {
     let start = Instant::now();
     let method = req.method().to_string();
-    let route = req.extensions().get::<MatchedPath>().map(|m| m.as_str().to_string()).unwrap_or_else(|| "unmatched".into());
+    let route = req
+        .extensions()
+        .get::<MatchedPath>()
+        .map(|m| m.as_str().to_string())
+        .unwrap_or_else(|| "unmatched".into());
     let span = tracing::info_span!("request", %method, %route);
     let resp = {
         let _enter = span.enter();
@@ -102,13 +140,23 @@ async fn observe(State(st): State<RestState>, req: Request, next: Next) -> Respo
         tracing::Instrument::instrument(next.run(req), span.clone()).await
     };
     let status = resp.status().as_u16();
-    st.metrics.http.get_or_create(&HttpLabels { method, route, status }).observe(start.elapsed().as_secs_f64());
+    st.metrics
+        .http
+        .get_or_create(&HttpLabels {
+            method,
+            route,
+            status,
+        })
+        .observe(start.elapsed().as_secs_f64());
     span.in_scope(|| tracing::info!(status, ms = start.elapsed().as_secs_f64() * 1e3, "response"));
     resp
 }
 
 async fn require_token(State(st): State<RestState>, req: Request, next: Next) -> Response {
-    let header = req.headers().get(header::AUTHORIZATION).and_then(|v| v.to_str().ok());
+    let header = req
+        .headers()
+        .get(header::AUTHORIZATION)
+        .and_then(|v| v.to_str().ok());
     if !super::auth::authorized(&st.app.settings.auth.tokens, header) {
         return ApiError(AppError::Unauthorized).into_response();
     }
@@ -119,26 +167,45 @@ fn content_type(headers: &HeaderMap) -> String {
     headers
         .get(header::CONTENT_TYPE)
         .and_then(|v| v.to_str().ok())
-        .map(|s| s.split(';').next().unwrap_or("").trim().to_ascii_lowercase())
+        .map(|s| {
+            s.split(';')
+                .next()
+                .unwrap_or("")
+                .trim()
+                .to_ascii_lowercase()
+        })
         .unwrap_or_default()
 }
 
 fn check_content_length(app: &App, headers: &HeaderMap) -> Result<(), ApiError> {
     let limit = app.settings.limits.max_upload_bytes;
-    if let Some(n) = headers.get(header::CONTENT_LENGTH).and_then(|v| v.to_str().ok()).and_then(|s| s.parse::<u64>().ok())
+    if let Some(n) = headers
+        .get(header::CONTENT_LENGTH)
+        .and_then(|v| v.to_str().ok())
+        .and_then(|s| s.parse::<u64>().ok())
         && n > limit
     {
-        return Err(AppError::TooLarge { message: format!("body of {n} bytes exceeds limits.max_upload_bytes = {limit}") }.into());
+        return Err(AppError::TooLarge {
+            message: format!("body of {n} bytes exceeds limits.max_upload_bytes = {limit}"),
+        }
+        .into());
     }
     Ok(())
 }
 
 /// Streams a body into a file, enforcing the upload limit as bytes arrive.
-async fn body_to_file(staging: &mut crate::app::Staging, body: Body, path: &std::path::Path) -> Result<(), ApiError> {
-    let mut file = tokio::fs::File::create(path).await.map_err(AppError::internal)?;
+async fn body_to_file(
+    staging: &mut crate::app::Staging,
+    body: Body,
+    path: &std::path::Path,
+) -> Result<(), ApiError> {
+    let mut file = tokio::fs::File::create(path)
+        .await
+        .map_err(AppError::internal)?;
     let mut stream = body.into_data_stream();
     while let Some(chunk) = stream.next().await {
-        let chunk = chunk.map_err(|e| AppError::bad("bad_body", format!("reading the request body: {e}")))?;
+        let chunk = chunk
+            .map_err(|e| AppError::bad("bad_body", format!("reading the request body: {e}")))?;
         staging.count(chunk.len() as u64)?;
         file.write_all(&chunk).await.map_err(AppError::internal)?;
     }
@@ -151,9 +218,13 @@ async fn body_to_vec(app: &App, body: Body) -> Result<Vec<u8>, ApiError> {
     let mut out = Vec::new();
     let mut stream = body.into_data_stream();
     while let Some(chunk) = stream.next().await {
-        let chunk = chunk.map_err(|e| AppError::bad("bad_body", format!("reading the request body: {e}")))?;
+        let chunk = chunk
+            .map_err(|e| AppError::bad("bad_body", format!("reading the request body: {e}")))?;
         if (out.len() + chunk.len()) as u64 > limit {
-            return Err(AppError::TooLarge { message: format!("body exceeds limits.max_upload_bytes = {limit}") }.into());
+            return Err(AppError::TooLarge {
+                message: format!("body exceeds limits.max_upload_bytes = {limit}"),
+            }
+            .into());
         }
         out.extend_from_slice(&chunk);
     }
@@ -174,12 +245,19 @@ async fn upload_scene(
 ) -> Result<(StatusCode, Json<UploadResult>), ApiError> {
     let app = &st.app;
     check_content_length(app, &headers)?;
-    let opts = UploadOptions { name: q.name, strict: q.strict, ingest: q.ingest };
+    let opts = UploadOptions {
+        name: q.name,
+        strict: q.strict,
+        ingest: q.ingest,
+    };
     let ct = content_type(&headers);
     let archive = match ct.as_str() {
         "application/zip" | "application/x-zip-compressed" => Some(ArchiveFormat::Zip),
         "application/x-tar" | "application/tar" => Some(ArchiveFormat::Tar),
-        "application/gzip" | "application/x-gzip" | "application/x-gtar" | "application/x-tar+gzip" => Some(ArchiveFormat::TarGz),
+        "application/gzip"
+        | "application/x-gzip"
+        | "application/x-gtar"
+        | "application/x-tar+gzip" => Some(ArchiveFormat::TarGz),
         _ => None,
     };
     let mut staging = app.begin_upload()?;
@@ -187,18 +265,30 @@ async fn upload_scene(
         let path = staging.scratch_path("upload.archive");
         body_to_file(&mut staging, req.into_body(), &path).await?;
         let max_entries = app.settings.limits.max_archive_entries;
-        let staging = tokio::task::spawn_blocking(move || staging.extract(&path, format, max_entries).map(|_| staging))
-            .await
-            .map_err(AppError::internal)??;
+        let staging = tokio::task::spawn_blocking(move || {
+            staging.extract(&path, format, max_entries).map(|_| staging)
+        })
+        .await
+        .map_err(AppError::internal)??;
         let res = app.finish_upload(staging, opts).await?;
         return Ok((StatusCode::CREATED, Json(res)));
     }
-    if matches!(ct.as_str(), "application/octet-stream" | "application/x-ply" | "application/ply" | "text/plain" | "") {
+    if matches!(
+        ct.as_str(),
+        "application/octet-stream" | "application/x-ply" | "application/ply" | "text/plain" | ""
+    ) {
         drop(staging);
         let bytes = body_to_vec(app, req.into_body()).await?;
         let name = opts.name.clone().unwrap_or_else(|| "gaussians".into());
         let scene = app.create_gaussian_scene(&name, bytes).await?;
-        return Ok((StatusCode::CREATED, Json(UploadResult { scene, warnings: vec![], ingest_job: None })));
+        return Ok((
+            StatusCode::CREATED,
+            Json(UploadResult {
+                scene,
+                warnings: vec![],
+                ingest_job: None,
+            }),
+        ));
     }
     if ct != "multipart/form-data" {
         return Err(AppError::bad(
@@ -211,17 +301,25 @@ async fn upload_scene(
         .await
         .map_err(|e| AppError::bad("bad_multipart", format!("multipart body: {e}")))?;
     let mut part_no = 0usize;
-    while let Some(mut field) =
-        mp.next_field().await.map_err(|e| AppError::bad("bad_multipart", format!("multipart part {part_no}: {e}")))?
+    while let Some(mut field) = mp
+        .next_field()
+        .await
+        .map_err(|e| AppError::bad("bad_multipart", format!("multipart part {part_no}: {e}")))?
     {
         part_no += 1;
         let Some(rel) = field.file_name().or(field.name()).map(str::to_string) else {
-            return Err(AppError::bad("bad_multipart", format!("multipart part {part_no}: no file name")).into());
+            return Err(AppError::bad(
+                "bad_multipart",
+                format!("multipart part {part_no}: no file name"),
+            )
+            .into());
         };
         let file = staging.create_file(&rel)?;
         let mut file = tokio::fs::File::from_std(file);
-        while let Some(chunk) =
-            field.chunk().await.map_err(|e| AppError::bad("bad_multipart", format!("multipart part {rel:?}: {e}")))?
+        while let Some(chunk) = field
+            .chunk()
+            .await
+            .map_err(|e| AppError::bad("bad_multipart", format!("multipart part {rel:?}: {e}")))?
         {
             staging.count(chunk.len() as u64)?;
             file.write_all(&chunk).await.map_err(AppError::internal)?;
@@ -234,18 +332,26 @@ async fn upload_scene(
 
 #[utoipa::path(get, path = "/v1/scenes", responses((status = 200, body = SceneList)))]
 async fn list_scenes(State(st): State<RestState>) -> Result<Json<SceneList>, ApiError> {
-    Ok(Json(SceneList { scenes: st.app.list_scenes().await? }))
+    Ok(Json(SceneList {
+        scenes: st.app.list_scenes().await?,
+    }))
 }
 
 #[utoipa::path(get, path = "/v1/scenes/{id}", params(("id" = String, Path)),
     responses((status = 200, body = SceneDetail), (status = 404, body = ErrorBody)))]
-async fn get_scene(State(st): State<RestState>, Path(id): Path<String>) -> Result<Json<SceneDetail>, ApiError> {
+async fn get_scene(
+    State(st): State<RestState>,
+    Path(id): Path<String>,
+) -> Result<Json<SceneDetail>, ApiError> {
     Ok(Json(st.app.get_scene(&id).await?))
 }
 
 #[utoipa::path(delete, path = "/v1/scenes/{id}", params(("id" = String, Path)),
     responses((status = 204), (status = 404, body = ErrorBody)))]
-async fn delete_scene(State(st): State<RestState>, Path(id): Path<String>) -> Result<StatusCode, ApiError> {
+async fn delete_scene(
+    State(st): State<RestState>,
+    Path(id): Path<String>,
+) -> Result<StatusCode, ApiError> {
     st.app.delete_scene(&id).await?;
     Ok(StatusCode::NO_CONTENT)
 }
@@ -267,9 +373,14 @@ async fn put_gaussians(
 /// The scene's Gaussians as an Inria 3DGS `.ply`.
 #[utoipa::path(get, path = "/v1/scenes/{id}/gaussians", params(("id" = String, Path)),
     responses((status = 200, content_type = "application/octet-stream"), (status = 404, body = ErrorBody)))]
-async fn get_gaussians(State(st): State<RestState>, Path(id): Path<String>) -> Result<Response, ApiError> {
+async fn get_gaussians(
+    State(st): State<RestState>,
+    Path(id): Path<String>,
+) -> Result<Response, ApiError> {
     let path = st.app.gaussians_path(&id).await?;
-    let file = tokio::fs::File::open(&path).await.map_err(AppError::internal)?;
+    let file = tokio::fs::File::open(&path)
+        .await
+        .map_err(AppError::internal)?;
     let body = Body::from_stream(tokio_util::io::ReaderStream::new(file));
     Ok(([(header::CONTENT_TYPE, "application/octet-stream")], body).into_response())
 }
@@ -282,26 +393,46 @@ async fn submit_job(
     Path(id): Path<String>,
     body: Result<Json<SubmitJobBody>, axum::extract::rejection::JsonRejection>,
 ) -> Result<(StatusCode, Json<JobRecord>), ApiError> {
-    let Json(body) = body.map_err(|e| AppError::bad("bad_json", format!("request body: {}", e.body_text())))?;
-    Ok((StatusCode::CREATED, Json(st.app.submit_job(&id, &body.kind, body.params).await?)))
+    let Json(body) =
+        body.map_err(|e| AppError::bad("bad_json", format!("request body: {}", e.body_text())))?;
+    Ok((
+        StatusCode::CREATED,
+        Json(st.app.submit_job(&id, &body.kind, body.params).await?),
+    ))
 }
 
 #[utoipa::path(get, path = "/v1/scenes/{id}/jobs", params(("id" = String, Path)), responses((status = 200, body = JobList)))]
-async fn list_scene_jobs(State(st): State<RestState>, Path(id): Path<String>) -> Result<Json<JobList>, ApiError> {
+async fn list_scene_jobs(
+    State(st): State<RestState>,
+    Path(id): Path<String>,
+) -> Result<Json<JobList>, ApiError> {
     st.app.store.get_scene(&id).await.map_err(AppError::from)?;
-    Ok(Json(JobList { jobs: st.app.store.list_jobs(Some(&id)).await.map_err(AppError::from)? }))
+    Ok(Json(JobList {
+        jobs: st
+            .app
+            .store
+            .list_jobs(Some(&id))
+            .await
+            .map_err(AppError::from)?,
+    }))
 }
 
 #[utoipa::path(get, path = "/v1/jobs/{id}", params(("id" = String, Path)),
     responses((status = 200, body = JobRecord), (status = 404, body = ErrorBody)))]
-async fn get_job(State(st): State<RestState>, Path(id): Path<String>) -> Result<Json<JobRecord>, ApiError> {
+async fn get_job(
+    State(st): State<RestState>,
+    Path(id): Path<String>,
+) -> Result<Json<JobRecord>, ApiError> {
     Ok(Json(st.app.get_job(&id).await?))
 }
 
 /// Cancel a job: a queued job ends at once, a running one at its next check.
 #[utoipa::path(delete, path = "/v1/jobs/{id}", params(("id" = String, Path)),
     responses((status = 200, body = JobRecord), (status = 404, body = ErrorBody), (status = 409, body = ErrorBody)))]
-async fn cancel_job(State(st): State<RestState>, Path(id): Path<String>) -> Result<Json<JobRecord>, ApiError> {
+async fn cancel_job(
+    State(st): State<RestState>,
+    Path(id): Path<String>,
+) -> Result<Json<JobRecord>, ApiError> {
     Ok(Json(st.app.cancel_job(&id).await?))
 }
 
@@ -314,13 +445,23 @@ async fn job_events(
     Path(id): Path<String>,
     headers: HeaderMap,
 ) -> Result<Sse<impl Stream<Item = Result<Event, Infallible>>>, ApiError> {
-    let after = headers.get("last-event-id").and_then(|v| v.to_str().ok()).and_then(|s| s.parse::<i64>().ok()).unwrap_or(0);
+    let after = headers
+        .get("last-event-id")
+        .and_then(|v| v.to_str().ok())
+        .and_then(|s| s.parse::<i64>().ok())
+        .unwrap_or(0);
     let stream = st.app.watch_job(&id, after).await?;
     let events = stream.map_ok(|ev| {
-        Event::default().id(ev.seq.to_string()).event(ev.state.as_str()).json_data(&ev).expect("events serialise")
+        Event::default()
+            .id(ev.seq.to_string())
+            .event(ev.state.as_str())
+            .json_data(&ev)
+            .expect("events serialise")
     });
     let events = events.map(|r| {
-        Ok::<_, Infallible>(r.unwrap_or_else(|e| Event::default().event("error").data(e.to_string())))
+        Ok::<_, Infallible>(
+            r.unwrap_or_else(|e| Event::default().event("error").data(e.to_string())),
+        )
     });
     Ok(Sse::new(events).keep_alive(KeepAlive::default()))
 }
@@ -344,8 +485,19 @@ async fn readyz(State(st): State<RestState>) -> Response {
 }
 
 async fn metrics(State(st): State<RestState>) -> Result<Response, ApiError> {
-    let text = st.metrics.render(&st.app.store, &st.app.registry.names()).await.map_err(AppError::from)?;
-    Ok(([(header::CONTENT_TYPE, "application/openmetrics-text; version=1.0.0; charset=utf-8")], text).into_response())
+    let text = st
+        .metrics
+        .render(&st.app.store, &st.app.registry.names())
+        .await
+        .map_err(AppError::from)?;
+    Ok((
+        [(
+            header::CONTENT_TYPE,
+            "application/openmetrics-text; version=1.0.0; charset=utf-8",
+        )],
+        text,
+    )
+        .into_response())
 }
 
 async fn openapi() -> Json<utoipa::openapi::OpenApi> {

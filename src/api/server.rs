@@ -21,9 +21,18 @@ use crate::store::Store;
 #[derive(Debug, thiserror::Error)]
 pub enum StartError {
     #[error("opening the data directory {dir}: {source}")]
-    Store { dir: String, #[source] source: crate::store::StoreError },
+    Store {
+        dir: String,
+        #[source]
+        source: crate::store::StoreError,
+    },
     #[error("binding {what} on {addr}: {source}")]
-    Bind { what: &'static str, addr: SocketAddr, #[source] source: std::io::Error },
+    Bind {
+        what: &'static str,
+        addr: SocketAddr,
+        #[source]
+        source: std::io::Error,
+    },
     #[error("gRPC reflection: {0}")]
     Reflection(String),
 }
@@ -49,49 +58,89 @@ impl Daemon {
     pub async fn start_with(settings: Settings, registry: Registry) -> Result<Daemon, StartError> {
         let settings = Arc::new(settings);
         let dir = &settings.storage.data_dir;
-        let store = Store::open(dir)
-            .await
-            .map_err(|source| StartError::Store { dir: dir.display().to_string(), source })?;
+        let store = Store::open(dir).await.map_err(|source| StartError::Store {
+            dir: dir.display().to_string(),
+            source,
+        })?;
         let app = App::new(settings.clone(), store.clone(), registry.clone());
         let metrics = Arc::new(Metrics::default());
 
-        let workers = if settings.workers.gpu == 0 { adapter_count().max(1) } else { settings.workers.gpu };
-        let pool = WorkerPool::start(store, settings.clone(), registry, workers, app.submitted.clone());
+        let workers = if settings.workers.gpu == 0 {
+            adapter_count().max(1)
+        } else {
+            settings.workers.gpu
+        };
+        let pool = WorkerPool::start(
+            store,
+            settings.clone(),
+            registry,
+            workers,
+            app.submitted.clone(),
+        );
         tracing::info!(workers, names = ?pool.worker_names(), "worker pool started");
 
         let http_listener = tokio::net::TcpListener::bind(settings.server.http_addr)
             .await
-            .map_err(|source| StartError::Bind { what: "REST", addr: settings.server.http_addr, source })?;
+            .map_err(|source| StartError::Bind {
+                what: "REST",
+                addr: settings.server.http_addr,
+                source,
+            })?;
         let grpc_listener = tokio::net::TcpListener::bind(settings.server.grpc_addr)
             .await
-            .map_err(|source| StartError::Bind { what: "gRPC", addr: settings.server.grpc_addr, source })?;
-        let http_addr = http_listener.local_addr().expect("bound socket has an address");
-        let grpc_addr = grpc_listener.local_addr().expect("bound socket has an address");
+            .map_err(|source| StartError::Bind {
+                what: "gRPC",
+                addr: settings.server.grpc_addr,
+                source,
+            })?;
+        let http_addr = http_listener
+            .local_addr()
+            .expect("bound socket has an address");
+        let grpc_addr = grpc_listener
+            .local_addr()
+            .expect("bound socket has an address");
 
         let shutdown = CancellationToken::new();
-        let rest = router(RestState { app: app.clone(), metrics: metrics.clone() });
+        let rest = router(RestState {
+            app: app.clone(),
+            metrics: metrics.clone(),
+        });
         let token = shutdown.clone();
         let http = tokio::spawn(async move {
-            if let Err(e) = axum::serve(http_listener, rest).with_graceful_shutdown(token.cancelled_owned()).await {
+            if let Err(e) = axum::serve(http_listener, rest)
+                .with_graceful_shutdown(token.cancelled_owned())
+                .await
+            {
                 tracing::error!("REST server stopped: {e}");
             }
         });
 
         let tokens = settings.auth.tokens.clone();
         let auth = move |req: tonic::Request<()>| {
-            let header = req.metadata().get("authorization").and_then(|v| v.to_str().ok());
+            let header = req
+                .metadata()
+                .get("authorization")
+                .and_then(|v| v.to_str().ok());
             if super::auth::authorized(&tokens, header) {
                 Ok(req)
             } else {
-                Err(tonic::Status::unauthenticated("missing or invalid bearer token"))
+                Err(tonic::Status::unauthenticated(
+                    "missing or invalid bearer token",
+                ))
             }
         };
         let reflection = tonic_reflection::server::Builder::configure()
             .register_encoded_file_descriptor_set(FILE_DESCRIPTOR_SET)
             .build_v1()
             .map_err(|e| StartError::Reflection(e.to_string()))?;
-        let scenes = pb::scene_service_server::SceneServiceServer::with_interceptor(SceneSvc { app: app.clone() }, auth.clone());
-        let jobs = pb::job_service_server::JobServiceServer::with_interceptor(JobSvc { app: app.clone() }, auth.clone());
+        let scenes = pb::scene_service_server::SceneServiceServer::with_interceptor(
+            SceneSvc { app: app.clone() },
+            auth.clone(),
+        );
+        let jobs = pb::job_service_server::JobServiceServer::with_interceptor(
+            JobSvc { app: app.clone() },
+            auth.clone(),
+        );
         let reflection = tonic::service::interceptor::InterceptedService::new(reflection, auth);
         let token = shutdown.clone();
         let layer = GrpcMetricsLayer { metrics };
@@ -109,7 +158,15 @@ impl Daemon {
             }
         });
         tracing::info!(%http_addr, %grpc_addr, data_dir = %dir.display(), "gaussiangraph is serving");
-        Ok(Daemon { http_addr, grpc_addr, app, shutdown, http, grpc, pool })
+        Ok(Daemon {
+            http_addr,
+            grpc_addr,
+            app,
+            shutdown,
+            http,
+            grpc,
+            pool,
+        })
     }
 
     /// Graceful stop: stop accepting, let in-flight requests finish, let running jobs release
@@ -123,7 +180,9 @@ impl Daemon {
         for (name, mut task) in [("REST", self.http), ("gRPC", self.grpc)] {
             let left = deadline.saturating_duration_since(Instant::now());
             if tokio::time::timeout(left, &mut task).await.is_err() {
-                tracing::warn!("{name} server still had open connections after {grace:?}; closing them");
+                tracing::warn!(
+                    "{name} server still had open connections after {grace:?}; closing them"
+                );
                 task.abort();
             }
         }
@@ -137,7 +196,8 @@ pub async fn wait_for_signal() {
     let ctrl_c = tokio::signal::ctrl_c();
     #[cfg(unix)]
     {
-        let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()).expect("SIGTERM handler");
+        let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())
+            .expect("SIGTERM handler");
         tokio::select! {
             _ = ctrl_c => {}
             _ = term.recv() => {}
@@ -158,7 +218,10 @@ struct GrpcMetricsLayer {
 impl<S> tower::Layer<S> for GrpcMetricsLayer {
     type Service = GrpcMetrics<S>;
     fn layer(&self, inner: S) -> Self::Service {
-        GrpcMetrics { inner, metrics: self.metrics.clone() }
+        GrpcMetrics {
+            inner,
+            metrics: self.metrics.clone(),
+        }
     }
 }
 
@@ -190,7 +253,10 @@ where
             let res = fut.await;
             let status = res.as_ref().map(|r| r.status().as_u16()).unwrap_or(500);
             tracing::info!(grpc_method = %method, status, ms = start.elapsed().as_secs_f64() * 1e3, "grpc response");
-            metrics.grpc.get_or_create(&GrpcLabels { method, status }).observe(start.elapsed().as_secs_f64());
+            metrics
+                .grpc
+                .get_or_create(&GrpcLabels { method, status })
+                .observe(start.elapsed().as_secs_f64());
             res
         })
     }

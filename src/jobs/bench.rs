@@ -33,7 +33,9 @@ fn default_dataset() -> PathBuf {
 
 pub fn ingest(a: IngestBenchArgs) -> CliResult {
     let dataset = a.dataset.unwrap_or_else(default_dataset);
-    let rt = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()?;
     rt.block_on(async move {
         let tmp = tempfile::tempdir()?;
         let mut settings = Settings::default();
@@ -43,16 +45,23 @@ pub fn ingest(a: IngestBenchArgs) -> CliResult {
         settings.workers.gpu = 1;
         let daemon = crate::api::server::Daemon::start(settings).await?;
         let client = Client::new(&format!("http://{}", daemon.http_addr), None);
-        let cores = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
+        let cores = std::thread::available_parallelism()
+            .map(|n| n.get())
+            .unwrap_or(1);
         for run in 0..a.repeat.max(1) {
             let tar = tar_dataset(&dataset)?;
             let tar_path = tmp.path().join("upload.tar");
             std::fs::write(&tar_path, &tar)?;
             let mb = tar.len() as f64 / 1e6;
             let t0 = Instant::now();
-            let res = client.upload(&tar_path, &[("ingest", "false".into())]).await?;
+            let res = client
+                .upload(&tar_path, &[("ingest", "false".into())])
+                .await?;
             let up_s = t0.elapsed().as_secs_f64();
-            let scene = res["scene"]["id"].as_str().ok_or("upload answered without a scene id")?.to_string();
+            let scene = res["scene"]["id"]
+                .as_str()
+                .ok_or("upload answered without a scene id")?
+                .to_string();
             let n_images = res["scene"]["n_views"].as_u64().unwrap_or(0);
             emit(
                 &BenchRow::new("ingest", "upload_mb_per_s", mb / up_s, "MB/s", "cpu")
@@ -66,8 +75,16 @@ pub fn ingest(a: IngestBenchArgs) -> CliResult {
                 params["threads"] = t.into();
             }
             let t1 = Instant::now();
-            let job = client.post_json(&format!("/v1/scenes/{scene}/jobs"), &serde_json::json!({"kind": "ingest", "params": params})).await?;
-            let id = job["id"].as_str().ok_or("submit answered without a job id")?.to_string();
+            let job = client
+                .post_json(
+                    &format!("/v1/scenes/{scene}/jobs"),
+                    &serde_json::json!({"kind": "ingest", "params": params}),
+                )
+                .await?;
+            let id = job["id"]
+                .as_str()
+                .ok_or("submit answered without a job id")?
+                .to_string();
             client.watch(&id, |_| {}).await?;
             let wall = t1.elapsed().as_secs_f64();
             let job = client.get(&format!("/v1/jobs/{id}")).await?;
@@ -76,11 +93,17 @@ pub fn ingest(a: IngestBenchArgs) -> CliResult {
             }
             let threads = a.threads.unwrap_or(cores);
             emit(
-                &BenchRow::new("ingest", "ingest_images_per_s", n_images as f64 / wall, "images/s", "cpu")
-                    .with("images", n_images)
-                    .with("seconds", wall)
-                    .with("threads", threads)
-                    .with("run", run),
+                &BenchRow::new(
+                    "ingest",
+                    "ingest_images_per_s",
+                    n_images as f64 / wall,
+                    "images/s",
+                    "cpu",
+                )
+                .with("images", n_images)
+                .with("seconds", wall)
+                .with("threads", threads)
+                .with("run", run),
             );
             client.delete(&format!("/v1/scenes/{scene}")).await?;
         }

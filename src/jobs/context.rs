@@ -61,8 +61,19 @@ impl JobContext {
     }
 
     /// Reports progress; only the latest report is kept until the next flush.
-    pub fn progress(&self, fraction: f64, stage: &str, message: impl Into<String>, metrics: serde_json::Value) {
-        let p = Progress { fraction, stage: stage.to_string(), message: message.into(), metrics };
+    pub fn progress(
+        &self,
+        fraction: f64,
+        stage: &str,
+        message: impl Into<String>,
+        metrics: serde_json::Value,
+    ) {
+        let p = Progress {
+            fraction,
+            stage: stage.to_string(),
+            message: message.into(),
+            metrics,
+        };
         *self.mailbox.lock().expect("progress mailbox") = Some(p);
         self.wake.notify_one();
     }

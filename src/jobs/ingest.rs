@@ -43,10 +43,16 @@ impl JobKind for IngestJob {
             match k.as_str() {
                 "threads" => {
                     if v.as_u64().is_none_or(|n| n == 0 || n > 256) {
-                        return Err(format!("params.threads: expected an integer in 1..=256, got {v}"));
+                        return Err(format!(
+                            "params.threads: expected an integer in 1..=256, got {v}"
+                        ));
                     }
                 }
-                other => return Err(format!("params.{other}: unknown parameter for ingest (known: threads)")),
+                other => {
+                    return Err(format!(
+                        "params.{other}: unknown parameter for ingest (known: threads)"
+                    ));
+                }
             }
         }
         Ok(())
@@ -55,14 +61,24 @@ impl JobKind for IngestJob {
     fn run(&self, ctx: &JobContext) -> Result<serde_json::Value, JobError> {
         let started = Instant::now();
         let scene_id = ctx.job.scene_id.clone();
-        let scene = ctx.block_on(ctx.store.get_scene(&scene_id)).map_err(|e| JobError::User(e.to_string()))?;
-        let views = ctx.block_on(ctx.store.scene_views(&scene_id)).map_err(|e| JobError::Transient(e.to_string()))?;
+        let scene = ctx
+            .block_on(ctx.store.get_scene(&scene_id))
+            .map_err(|e| JobError::User(e.to_string()))?;
+        let views = ctx
+            .block_on(ctx.store.scene_views(&scene_id))
+            .map_err(|e| JobError::Transient(e.to_string()))?;
         let scene_dir = ctx.scene_dir();
         let input = scene_dir.join("input");
         let points = if scene.n_points > 0 {
-            crate::scene::load_dataset(&input, &LoadOptions { strict: false, decode_images: false })
-                .map_err(|e| JobError::User(e.to_string()))?
-                .points
+            crate::scene::load_dataset(
+                &input,
+                &LoadOptions {
+                    strict: false,
+                    decode_images: false,
+                },
+            )
+            .map_err(|e| JobError::User(e.to_string()))?
+            .points
         } else {
             Vec::new()
         };
@@ -72,8 +88,17 @@ impl JobKind for IngestJob {
             .get("threads")
             .and_then(|v| v.as_u64())
             .map(|n| n as usize)
-            .unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1));
-        ctx.progress(0.0, "ingest", format!("{} images", views.len()), serde_json::json!({ "images_total": views.len() }));
+            .unwrap_or_else(|| {
+                std::thread::available_parallelism()
+                    .map(|n| n.get())
+                    .unwrap_or(1)
+            });
+        ctx.progress(
+            0.0,
+            "ingest",
+            format!("{} images", views.len()),
+            serde_json::json!({ "images_total": views.len() }),
+        );
 
         let next = AtomicUsize::new(0);
         let done = AtomicUsize::new(0);
@@ -121,11 +146,14 @@ impl JobKind for IngestJob {
         }
         ctx.check()?;
 
-        let bounds = compute_bounds(&views, &points)
-            .ok_or_else(|| JobError::User("scene has no views and no points: nothing to bound".into()))?;
-        let blobs = list_pyramid_blobs(&scene_dir, &views).map_err(|e| JobError::Transient(e.to_string()))?;
+        let bounds = compute_bounds(&views, &points).ok_or_else(|| {
+            JobError::User("scene has no views and no points: nothing to bound".into())
+        })?;
+        let blobs = list_pyramid_blobs(&scene_dir, &views)
+            .map_err(|e| JobError::Transient(e.to_string()))?;
         ctx.progress(0.98, "ingest", "recording results", serde_json::Value::Null);
-        ctx.block_on(ctx.store.finish_ingest(&scene_id, &bounds, &blobs)).map_err(|e| JobError::Transient(e.to_string()))?;
+        ctx.block_on(ctx.store.finish_ingest(&scene_id, &bounds, &blobs))
+            .map_err(|e| JobError::Transient(e.to_string()))?;
         let secs = started.elapsed().as_secs_f64();
         let n = views.len();
         Ok(serde_json::json!({
@@ -141,7 +169,9 @@ impl JobKind for IngestJob {
 
 /// Writes the pyramid of one view; `Ok(None)` when all levels already exist (resume).
 fn ingest_one(input: &Path, scene_dir: &Path, view: &View) -> Result<Option<usize>, JobError> {
-    let outs: Vec<PathBuf> = (0..PYRAMID_LEVELS).map(|l| scene_dir.join(pyramid_path(l, view))).collect();
+    let outs: Vec<PathBuf> = (0..PYRAMID_LEVELS)
+        .map(|l| scene_dir.join(pyramid_path(l, view)))
+        .collect();
     if outs.iter().all(|p| p.is_file()) {
         return Ok(None);
     }
@@ -165,8 +195,14 @@ fn ingest_one(input: &Path, scene_dir: &Path, view: &View) -> Result<Option<usiz
             image::codecs::png::CompressionType::Fast,
             image::codecs::png::FilterType::Sub,
         );
-        image::ImageEncoder::write_image(enc, level.as_raw(), level.width(), level.height(), image::ExtendedColorType::Rgb8)
-            .map_err(|e| JobError::Transient(format!("encoding {}: {e}", out.display())))?;
+        image::ImageEncoder::write_image(
+            enc,
+            level.as_raw(),
+            level.width(),
+            level.height(),
+            image::ExtendedColorType::Rgb8,
+        )
+        .map_err(|e| JobError::Transient(format!("encoding {}: {e}", out.display())))?;
         written += buf.len();
         Store::write_atomic(out, &buf).map_err(|e| JobError::Transient(e.to_string()))?;
     }
@@ -179,7 +215,11 @@ fn list_pyramid_blobs(scene_dir: &Path, views: &[View]) -> std::io::Result<Vec<B
         for l in 0..PYRAMID_LEVELS {
             let path = pyramid_path(l, v);
             let bytes = std::fs::metadata(scene_dir.join(&path))?.len();
-            out.push(BlobRow { kind: "pyramid".into(), path, bytes });
+            out.push(BlobRow {
+                kind: "pyramid".into(),
+                path,
+                bytes,
+            });
         }
     }
     Ok(out)
@@ -188,7 +228,10 @@ fn list_pyramid_blobs(scene_dir: &Path, views: &[View]) -> std::io::Result<Vec<B
 fn aabb_of(points: impl Iterator<Item = [f64; 3]>) -> Option<Aabb> {
     let mut it = points.peekable();
     let first = *it.peek()?;
-    let mut b = Aabb { min: first, max: first };
+    let mut b = Aabb {
+        min: first,
+        max: first,
+    };
     for p in it {
         for (k, v) in p.iter().enumerate() {
             b.min[k] = b.min[k].min(*v);
@@ -203,7 +246,10 @@ fn robust_aabb(points: &[Point3]) -> Option<Aabb> {
     if points.len() < 100 {
         return aabb_of(points.iter().map(|p| p.xyz));
     }
-    let mut b = Aabb { min: [0.0; 3], max: [0.0; 3] };
+    let mut b = Aabb {
+        min: [0.0; 3],
+        max: [0.0; 3],
+    };
     for k in 0..3 {
         let mut v: Vec<f64> = points.iter().map(|p| p.xyz[k]).collect();
         v.sort_by(f64::total_cmp);
@@ -232,7 +278,10 @@ pub fn compute_bounds(views: &[View], points: &[Point3]) -> Option<SceneBounds> 
         (None, None) => return None,
     };
     let extent = if centers.is_empty() {
-        let d: f64 = (0..3).map(|k| (scene.max[k] - scene.min[k]).powi(2)).sum::<f64>().sqrt();
+        let d: f64 = (0..3)
+            .map(|k| (scene.max[k] - scene.min[k]).powi(2))
+            .sum::<f64>()
+            .sqrt();
         0.5 * d
     } else {
         let n = centers.len() as f64;
@@ -243,7 +292,12 @@ pub fn compute_bounds(views: &[View], points: &[Point3]) -> Option<SceneBounds> 
             .fold(0.0, f64::max);
         1.1 * r
     };
-    Some(SceneBounds { cameras: cameras.unwrap_or(scene), points: pts, scene, extent })
+    Some(SceneBounds {
+        cameras: cameras.unwrap_or(scene),
+        points: pts,
+        scene,
+        extent,
+    })
 }
 
 #[cfg(test)]
@@ -256,22 +310,49 @@ mod tests {
         let center = glam::DVec3::from_array(c);
         View {
             name: "a.jpg".into(),
-            intrinsics: Intrinsics { width: 4, height: 4, fx: 2.0, fy: 2.0, cx: 2.0, cy: 2.0, distortion: Distortion::None },
-            pose: Pose { rotation, translation: -(rotation * center) },
+            intrinsics: Intrinsics {
+                width: 4,
+                height: 4,
+                fx: 2.0,
+                fy: 2.0,
+                cx: 2.0,
+                cy: 2.0,
+                distortion: Distortion::None,
+            },
+            pose: Pose {
+                rotation,
+                translation: -(rotation * center),
+            },
         }
     }
 
     #[test]
     fn pyramid_path_replaces_extension_and_stays_inside_the_scene() {
-        let named = |n: &str| View { name: n.into(), ..view_at([0.0; 3]) };
-        assert_eq!(pyramid_path(2, &named("frame_001.jpg")), "pyramid/L2/frame_001.png");
-        assert_eq!(pyramid_path(0, &named("sub.dir/img")), "pyramid/L0/sub.dir/img.png");
-        assert_eq!(pyramid_path(1, &named("../train/r_0.png")), "pyramid/L1/train/r_0.png");
+        let named = |n: &str| View {
+            name: n.into(),
+            ..view_at([0.0; 3])
+        };
+        assert_eq!(
+            pyramid_path(2, &named("frame_001.jpg")),
+            "pyramid/L2/frame_001.png"
+        );
+        assert_eq!(
+            pyramid_path(0, &named("sub.dir/img")),
+            "pyramid/L0/sub.dir/img.png"
+        );
+        assert_eq!(
+            pyramid_path(1, &named("../train/r_0.png")),
+            "pyramid/L1/train/r_0.png"
+        );
     }
 
     #[test]
     fn bounds_cover_camera_centres_and_extent_follows_3dgs() {
-        let views = vec![view_at([1.0, 0.0, 0.0]), view_at([-1.0, 0.0, 0.0]), view_at([0.0, 2.0, 0.0])];
+        let views = vec![
+            view_at([1.0, 0.0, 0.0]),
+            view_at([-1.0, 0.0, 0.0]),
+            view_at([0.0, 2.0, 0.0]),
+        ];
         let b = compute_bounds(&views, &[]).unwrap();
         for (got, want) in b.cameras.min.iter().zip([-1.0, 0.0, 0.0]) {
             assert!((got - want).abs() < 1e-9);
@@ -285,8 +366,16 @@ mod tests {
 
     #[test]
     fn robust_point_bounds_ignore_outliers() {
-        let mut pts: Vec<Point3> = (0..1000).map(|i| Point3 { xyz: [i as f64 / 1000.0, 0.0, 0.0], rgb: [0; 3] }).collect();
-        pts.push(Point3 { xyz: [1e6, 0.0, 0.0], rgb: [0; 3] });
+        let mut pts: Vec<Point3> = (0..1000)
+            .map(|i| Point3 {
+                xyz: [i as f64 / 1000.0, 0.0, 0.0],
+                rgb: [0; 3],
+            })
+            .collect();
+        pts.push(Point3 {
+            xyz: [1e6, 0.0, 0.0],
+            rgb: [0; 3],
+        });
         let b = robust_aabb(&pts).unwrap();
         assert!(b.max[0] < 1.0, "outlier leaked into bounds: {}", b.max[0]);
         assert!(b.min[0] < 0.02);
@@ -296,9 +385,20 @@ mod tests {
     fn params_are_validated() {
         let j = IngestJob;
         assert!(j.validate_params(&serde_json::json!({})).is_ok());
-        assert!(j.validate_params(&serde_json::json!({"threads": 2})).is_ok());
-        assert!(j.validate_params(&serde_json::json!({"threads": 0})).unwrap_err().contains("params.threads"));
-        assert!(j.validate_params(&serde_json::json!({"bogus": 1})).unwrap_err().contains("params.bogus"));
+        assert!(
+            j.validate_params(&serde_json::json!({"threads": 2}))
+                .is_ok()
+        );
+        assert!(
+            j.validate_params(&serde_json::json!({"threads": 0}))
+                .unwrap_err()
+                .contains("params.threads")
+        );
+        assert!(
+            j.validate_params(&serde_json::json!({"bogus": 1}))
+                .unwrap_err()
+                .contains("params.bogus")
+        );
         assert!(j.validate_params(&serde_json::json!([1])).is_err());
     }
 }

@@ -50,7 +50,9 @@ impl Registry {
     }
 
     pub fn new(kinds: Vec<std::sync::Arc<dyn JobKind>>) -> Registry {
-        Registry { kinds: std::sync::Arc::new(kinds) }
+        Registry {
+            kinds: std::sync::Arc::new(kinds),
+        }
     }
 
     pub fn get(&self, name: &str) -> Option<std::sync::Arc<dyn JobKind>> {

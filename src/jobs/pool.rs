@@ -15,7 +15,8 @@ use crate::store::{Heartbeat, JobRecord, Outcome, Store};
 
 /// Number of GPU adapters wgpu finds on this machine (0 when none).
 pub fn adapter_count() -> usize {
-    let instance = wgpu::Instance::new(wgpu::InstanceDescriptor::new_without_display_handle_from_env());
+    let instance =
+        wgpu::Instance::new(wgpu::InstanceDescriptor::new_without_display_handle_from_env());
     pollster::block_on(instance.enumerate_adapters(wgpu::Backends::all())).len()
 }
 
@@ -87,7 +88,13 @@ impl WorkerPool {
             tasks.push(tokio::spawn(w.run()));
             names.push(name);
         }
-        WorkerPool { shutdown, submitted, tasks, threads, names }
+        WorkerPool {
+            shutdown,
+            submitted,
+            tasks,
+            threads,
+            names,
+        }
     }
 
     /// Wakes idle workers after a submission.
@@ -141,7 +148,11 @@ impl Worker {
             let notified = self.submitted.notified();
             tokio::pin!(notified);
             notified.as_mut().enable();
-            match self.store.lease_job(&self.name, self.lease_ms(), &kinds).await {
+            match self
+                .store
+                .lease_job(&self.name, self.lease_ms(), &kinds)
+                .await
+            {
                 Ok(Some(job)) => {
                     let span = tracing::info_span!("job", id = %job.id, kind = %job.kind, scene = %job.scene_id, attempt = job.attempts);
                     self.run_one(job).instrument(span).await;
@@ -163,7 +174,13 @@ impl Worker {
         let Some(kind) = self.registry.get(&job.kind) else {
             let _ = self
                 .store
-                .finish_job(&job.id, &self.name, &Outcome::Failed { error: format!("unknown job kind {}", job.kind) })
+                .finish_job(
+                    &job.id,
+                    &self.name,
+                    &Outcome::Failed {
+                        error: format!("unknown job kind {}", job.kind),
+                    },
+                )
                 .await;
             return;
         };
@@ -182,8 +199,20 @@ impl Worker {
             rt: tokio::runtime::Handle::current(),
         };
         let (reply_tx, mut reply_rx) = oneshot::channel();
-        if self.thread.send(Assignment { kind, ctx, reply: reply_tx }).await.is_err() {
-            let _ = self.store.finish_job(&job.id, &self.name, &Outcome::Released).await;
+        if self
+            .thread
+            .send(Assignment {
+                kind,
+                ctx,
+                reply: reply_tx,
+            })
+            .await
+            .is_err()
+        {
+            let _ = self
+                .store
+                .finish_job(&job.id, &self.name, &Outcome::Released)
+                .await;
             return;
         }
         let lease_ms = self.lease_ms();
@@ -223,14 +252,18 @@ impl Worker {
         // Flush the last progress report so the final state follows it.
         let last = mailbox.lock().expect("progress mailbox").take();
         if let Some(p) = last {
-            let _ = self.store.heartbeat(&job.id, &self.name, lease_ms, Some(&p)).await;
+            let _ = self
+                .store
+                .heartbeat(&job.id, &self.name, lease_ms, Some(&p))
+                .await;
         }
         let outcome = match result {
             Ok(metrics) => Outcome::Succeeded { metrics },
             Err(JobError::User(error)) => Outcome::Failed { error },
-            Err(JobError::Transient(error)) => {
-                Outcome::Retry { error, backoff_ms: backoff_ms(self.settings.queue.retry_base_ms, job.attempts) }
-            }
+            Err(JobError::Transient(error)) => Outcome::Retry {
+                error,
+                backoff_ms: backoff_ms(self.settings.queue.retry_base_ms, job.attempts),
+            },
             Err(JobError::Cancelled) => Outcome::Cancelled,
             Err(JobError::Shutdown) => Outcome::Released,
             Err(JobError::LeaseLost) => {

@@ -13,15 +13,20 @@ use super::{JobEvent, JobRecord, JobState, Outcome, Progress, Result, Store, Sto
 fn job_from_row(r: &SqliteRow) -> Result<JobRecord> {
     let state: String = r.try_get("state")?;
     let parse = |col: &str, s: String| {
-        serde_json::from_str(&s).map_err(|e| StoreError::Corrupt { table: "jobs", message: format!("{col}: {e}") })
+        serde_json::from_str(&s).map_err(|e| StoreError::Corrupt {
+            table: "jobs",
+            message: format!("{col}: {e}"),
+        })
     };
     Ok(JobRecord {
         id: r.try_get("id")?,
         kind: r.try_get("kind")?,
         scene_id: r.try_get("scene_id")?,
         params: parse("params", r.try_get("params")?)?,
-        state: JobState::parse(&state)
-            .ok_or_else(|| StoreError::Corrupt { table: "jobs", message: format!("state {state}") })?,
+        state: JobState::parse(&state).ok_or_else(|| StoreError::Corrupt {
+            table: "jobs",
+            message: format!("state {state}"),
+        })?,
         attempts: r.try_get::<i64, _>("attempts")? as u32,
         max_attempts: r.try_get::<i64, _>("max_attempts")? as u32,
         lease_owner: r.try_get("lease_owner")?,
@@ -45,13 +50,17 @@ fn event_from_row(r: &SqliteRow) -> Result<JobEvent> {
     Ok(JobEvent {
         job_id: r.try_get("job_id")?,
         seq: r.try_get("seq")?,
-        state: JobState::parse(&state)
-            .ok_or_else(|| StoreError::Corrupt { table: "job_events", message: format!("state {state}") })?,
+        state: JobState::parse(&state).ok_or_else(|| StoreError::Corrupt {
+            table: "job_events",
+            message: format!("state {state}"),
+        })?,
         progress: r.try_get("progress")?,
         stage: r.try_get("stage")?,
         message: r.try_get("message")?,
-        metrics: serde_json::from_str(&metrics)
-            .map_err(|e| StoreError::Corrupt { table: "job_events", message: format!("metrics: {e}") })?,
+        metrics: serde_json::from_str(&metrics).map_err(|e| StoreError::Corrupt {
+            table: "job_events",
+            message: format!("metrics: {e}"),
+        })?,
         at_ms: r.try_get("at")?,
     })
 }
@@ -104,50 +113,82 @@ impl Store {
         .execute(self.pool())
         .await?;
         if res.rows_affected() == 0 {
-            let exists: Option<i64> =
-                sqlx::query_scalar("SELECT 1 FROM scenes WHERE id = ?").bind(scene_id).fetch_optional(self.pool()).await?;
+            let exists: Option<i64> = sqlx::query_scalar("SELECT 1 FROM scenes WHERE id = ?")
+                .bind(scene_id)
+                .fetch_optional(self.pool())
+                .await?;
             if exists.is_none() {
                 return Ok(Err(SubmitRefusal::UnknownScene));
             }
-            return Ok(Err(SubmitRefusal::QueueFull { depth: self.queue_depth().await? }));
+            return Ok(Err(SubmitRefusal::QueueFull {
+                depth: self.queue_depth().await?,
+            }));
         }
-        self.append_event(&id, JobState::Queued, &Progress { stage: "queued".into(), ..Default::default() })
-            .await?;
+        self.append_event(
+            &id,
+            JobState::Queued,
+            &Progress {
+                stage: "queued".into(),
+                ..Default::default()
+            },
+        )
+        .await?;
         self.get_job(&id).await.map(Ok)
     }
 
     /// Queued + running jobs.
     pub async fn queue_depth(&self) -> Result<usize> {
-        let n: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM jobs WHERE state IN ('queued', 'running')")
-            .fetch_one(self.pool())
-            .await?;
+        let n: i64 =
+            sqlx::query_scalar("SELECT COUNT(*) FROM jobs WHERE state IN ('queued', 'running')")
+                .fetch_one(self.pool())
+                .await?;
         Ok(n as usize)
     }
 
     pub async fn get_job(&self, id: &str) -> Result<JobRecord> {
-        let row = sqlx::query("SELECT * FROM jobs WHERE id = ?").bind(id).fetch_optional(self.pool()).await?;
+        let row = sqlx::query("SELECT * FROM jobs WHERE id = ?")
+            .bind(id)
+            .fetch_optional(self.pool())
+            .await?;
         match row {
             Some(r) => job_from_row(&r),
-            None => Err(StoreError::NotFound { what: "job", id: id.into() }),
+            None => Err(StoreError::NotFound {
+                what: "job",
+                id: id.into(),
+            }),
         }
     }
 
     pub async fn list_jobs(&self, scene_id: Option<&str>) -> Result<Vec<JobRecord>> {
         let rows = match scene_id {
-            Some(s) => sqlx::query("SELECT * FROM jobs WHERE scene_id = ? ORDER BY created_at").bind(s).fetch_all(self.pool()).await?,
-            None => sqlx::query("SELECT * FROM jobs ORDER BY created_at").fetch_all(self.pool()).await?,
+            Some(s) => {
+                sqlx::query("SELECT * FROM jobs WHERE scene_id = ? ORDER BY created_at")
+                    .bind(s)
+                    .fetch_all(self.pool())
+                    .await?
+            }
+            None => {
+                sqlx::query("SELECT * FROM jobs ORDER BY created_at")
+                    .fetch_all(self.pool())
+                    .await?
+            }
         };
         rows.iter().map(job_from_row).collect()
     }
 
     /// Jobs per (state, kind), for metrics.
     pub async fn job_counts(&self) -> Result<Vec<(JobState, String, u64)>> {
-        let rows = sqlx::query("SELECT state, kind, COUNT(*) AS n FROM jobs GROUP BY state, kind").fetch_all(self.pool()).await?;
+        let rows = sqlx::query("SELECT state, kind, COUNT(*) AS n FROM jobs GROUP BY state, kind")
+            .fetch_all(self.pool())
+            .await?;
         rows.iter()
             .map(|r| {
                 let state: String = r.try_get("state")?;
                 Ok((
-                    JobState::parse(&state).ok_or_else(|| StoreError::Corrupt { table: "jobs", message: state })?,
+                    JobState::parse(&state).ok_or_else(|| StoreError::Corrupt {
+                        table: "jobs",
+                        message: state,
+                    })?,
                     r.try_get("kind")?,
                     r.try_get::<i64, _>("n")? as u64,
                 ))
@@ -175,14 +216,29 @@ impl Store {
         .await?;
         for id in &ids {
             let job = self.get_job(id).await?;
-            self.append_event(id, job.state, &Progress { fraction: job.progress, stage: job.state.as_str().into(), message: job.error.clone().unwrap_or_default(), metrics: job.metrics.clone() }).await?;
+            self.append_event(
+                id,
+                job.state,
+                &Progress {
+                    fraction: job.progress,
+                    stage: job.state.as_str().into(),
+                    message: job.error.clone().unwrap_or_default(),
+                    metrics: job.metrics.clone(),
+                },
+            )
+            .await?;
         }
         Ok(ids)
     }
 
     /// Leases the oldest runnable job of one of `kinds` for `owner` until `now + lease_ms`:
     /// a queued job past its backoff, or a running job whose lease expired (its worker died).
-    pub async fn lease_job(&self, owner: &str, lease_ms: i64, kinds: &[&str]) -> Result<Option<JobRecord>> {
+    pub async fn lease_job(
+        &self,
+        owner: &str,
+        lease_ms: i64,
+        kinds: &[&str],
+    ) -> Result<Option<JobRecord>> {
         let now = now_ms();
         self.sweep_expired(now).await?;
         let kinds_json = serde_json::to_string(kinds).expect("kinds serialise");
@@ -209,13 +265,33 @@ impl Store {
         .await?;
         let Some(row) = row else { return Ok(None) };
         let job = job_from_row(&row)?;
-        let msg = if job.attempts > 1 { format!("attempt {} (resumed)", job.attempts) } else { "started".to_string() };
-        self.append_event(&job.id, JobState::Running, &Progress { fraction: job.progress, stage: "running".into(), message: msg, metrics: job.metrics.clone() }).await?;
+        let msg = if job.attempts > 1 {
+            format!("attempt {} (resumed)", job.attempts)
+        } else {
+            "started".to_string()
+        };
+        self.append_event(
+            &job.id,
+            JobState::Running,
+            &Progress {
+                fraction: job.progress,
+                stage: "running".into(),
+                message: msg,
+                metrics: job.metrics.clone(),
+            },
+        )
+        .await?;
         Ok(Some(job))
     }
 
     /// Extends the lease and optionally records progress (with an event).
-    pub async fn heartbeat(&self, id: &str, owner: &str, lease_ms: i64, progress: Option<&Progress>) -> Result<Heartbeat> {
+    pub async fn heartbeat(
+        &self,
+        id: &str,
+        owner: &str,
+        lease_ms: i64,
+        progress: Option<&Progress>,
+    ) -> Result<Heartbeat> {
         let now = now_ms();
         let row = match progress {
             None => {
@@ -247,11 +323,15 @@ impl Store {
                 .await?
             }
         };
-        let Some(row) = row else { return Ok(Heartbeat::Lost) };
+        let Some(row) = row else {
+            return Ok(Heartbeat::Lost);
+        };
         if let Some(p) = progress {
             self.append_event(id, JobState::Running, p).await?;
         }
-        Ok(Heartbeat::Held { cancel: row.try_get::<i64, _>("cancel_requested")? != 0 })
+        Ok(Heartbeat::Held {
+            cancel: row.try_get::<i64, _>("cancel_requested")? != 0,
+        })
     }
 
     /// Ends a leased job. Returns `false` (and changes nothing) when `owner` no longer holds the
@@ -313,11 +393,23 @@ impl Store {
             Outcome::Retry { error, backoff_ms } if job.state == JobState::Queued => {
                 format!("transient error, retrying in {backoff_ms} ms: {error}")
             }
-            Outcome::Retry { error, .. } => format!("gave up after {} attempts: {error}", job.attempts),
+            Outcome::Retry { error, .. } => {
+                format!("gave up after {} attempts: {error}", job.attempts)
+            }
             Outcome::Cancelled => "cancelled".to_string(),
             Outcome::Released => "released at shutdown; will resume".to_string(),
         };
-        self.append_event(id, job.state, &Progress { fraction: job.progress, stage: job.stage.clone(), message, metrics: job.metrics.clone() }).await?;
+        self.append_event(
+            id,
+            job.state,
+            &Progress {
+                fraction: job.progress,
+                stage: job.stage.clone(),
+                message,
+                metrics: job.metrics.clone(),
+            },
+        )
+        .await?;
         Ok(true)
     }
 
@@ -335,7 +427,16 @@ impl Store {
         .execute(self.pool())
         .await?;
         if queued.rows_affected() == 1 {
-            self.append_event(id, JobState::Cancelled, &Progress { stage: "cancelled".into(), message: "cancelled before it ran".into(), ..Default::default() }).await?;
+            self.append_event(
+                id,
+                JobState::Cancelled,
+                &Progress {
+                    stage: "cancelled".into(),
+                    message: "cancelled before it ran".into(),
+                    ..Default::default()
+                },
+            )
+            .await?;
             return self.get_job(id).await;
         }
         let running = sqlx::query("UPDATE jobs SET cancel_requested = 1, updated_at = ? WHERE id = ? AND state = 'running'")
@@ -345,15 +446,27 @@ impl Store {
             .await?;
         let job = self.get_job(id).await?;
         if running.rows_affected() == 0 {
-            return Err(StoreError::Conflict(format!("job {id} already {}", job.state.as_str())));
+            return Err(StoreError::Conflict(format!(
+                "job {id} already {}",
+                job.state.as_str()
+            )));
         }
         Ok(job)
     }
 
     /// Records an event and returns it with its sequence number.
-    pub async fn append_event(&self, job_id: &str, state: JobState, p: &Progress) -> Result<JobEvent> {
+    pub async fn append_event(
+        &self,
+        job_id: &str,
+        state: JobState,
+        p: &Progress,
+    ) -> Result<JobEvent> {
         let at = now_ms();
-        let metrics = if p.metrics.is_null() { serde_json::json!({}) } else { p.metrics.clone() };
+        let metrics = if p.metrics.is_null() {
+            serde_json::json!({})
+        } else {
+            p.metrics.clone()
+        };
         let seq: i64 = sqlx::query_scalar(
             "INSERT INTO job_events (job_id, at, state, progress, stage, message, metrics) VALUES (?, ?, ?, ?, ?, ?, ?)
              RETURNING seq",
@@ -382,11 +495,12 @@ impl Store {
 
     /// Events of a job after `after_seq`, in order.
     pub async fn job_events(&self, job_id: &str, after_seq: i64) -> Result<Vec<JobEvent>> {
-        let rows = sqlx::query("SELECT * FROM job_events WHERE job_id = ? AND seq > ? ORDER BY seq")
-            .bind(job_id)
-            .bind(after_seq)
-            .fetch_all(self.pool())
-            .await?;
+        let rows =
+            sqlx::query("SELECT * FROM job_events WHERE job_id = ? AND seq > ? ORDER BY seq")
+                .bind(job_id)
+                .bind(after_seq)
+                .fetch_all(self.pool())
+                .await?;
         rows.iter().map(event_from_row).collect()
     }
 }

@@ -21,8 +21,8 @@ use std::path::{Path, PathBuf};
 use std::str::FromStr;
 use std::time::Duration;
 
-use sqlx::sqlite::{SqliteConnectOptions, SqliteJournalMode, SqlitePoolOptions, SqliteSynchronous};
 use sqlx::SqlitePool;
+use sqlx::sqlite::{SqliteConnectOptions, SqliteJournalMode, SqlitePoolOptions, SqliteSynchronous};
 
 /// Errors of the store. Database details are logged by callers, not shown to users.
 #[derive(Debug, thiserror::Error)]
@@ -36,15 +36,25 @@ pub enum StoreError {
     #[error("migration error: {0}")]
     Migrate(#[from] sqlx::migrate::MigrateError),
     #[error("i/o error on {path}: {source}")]
-    Io { path: String, #[source] source: std::io::Error },
+    Io {
+        path: String,
+        #[source]
+        source: std::io::Error,
+    },
     #[error("corrupt row in {table}: {message}")]
-    Corrupt { table: &'static str, message: String },
+    Corrupt {
+        table: &'static str,
+        message: String,
+    },
 }
 
 pub type Result<T, E = StoreError> = std::result::Result<T, E>;
 
 pub(crate) fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> StoreError + '_ {
-    move |source| StoreError::Io { path: path.display().to_string(), source }
+    move |source| StoreError::Io {
+        path: path.display().to_string(),
+        source,
+    }
 }
 
 /// Milliseconds since the Unix epoch.
@@ -81,11 +91,20 @@ impl Store {
             .synchronous(SqliteSynchronous::Normal)
             .foreign_keys(true)
             .busy_timeout(Duration::from_secs(10));
-        let pool = SqlitePoolOptions::new().max_connections(8).connect_with(opts).await?;
+        let pool = SqlitePoolOptions::new()
+            .max_connections(8)
+            .connect_with(opts)
+            .await?;
         sqlx::migrate!("./migrations").run(&pool).await?;
-        let last: i64 = sqlx::query_scalar("SELECT COALESCE(MAX(seq), 0) FROM job_events").fetch_one(&pool).await?;
+        let last: i64 = sqlx::query_scalar("SELECT COALESCE(MAX(seq), 0) FROM job_events")
+            .fetch_one(&pool)
+            .await?;
         let (events, _) = tokio::sync::watch::channel(last);
-        let store = Store { pool, data_dir: data_dir.to_path_buf(), events: std::sync::Arc::new(events) };
+        let store = Store {
+            pool,
+            data_dir: data_dir.to_path_buf(),
+            events: std::sync::Arc::new(events),
+        };
         store.remove_orphan_scene_dirs().await?;
         Ok(store)
     }
@@ -114,7 +133,10 @@ impl Store {
 
     /// A fresh folder under `tmp/` for staging writes; rename its content into place.
     pub fn staging_dir(&self) -> Result<PathBuf> {
-        let dir = self.data_dir.join("tmp").join(uuid::Uuid::new_v4().to_string());
+        let dir = self
+            .data_dir
+            .join("tmp")
+            .join(uuid::Uuid::new_v4().to_string());
         std::fs::create_dir_all(&dir).map_err(io_err(&dir))?;
         Ok(dir)
     }
@@ -125,7 +147,9 @@ impl Store {
         std::fs::create_dir_all(parent).map_err(io_err(parent))?;
         let tmp = parent.join(format!(
             ".{}.tmp-{}",
-            dest.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default(),
+            dest.file_name()
+                .map(|n| n.to_string_lossy().into_owned())
+                .unwrap_or_default(),
             uuid::Uuid::new_v4().simple()
         ));
         std::fs::write(&tmp, bytes).map_err(io_err(&tmp))?;
@@ -135,7 +159,11 @@ impl Store {
     async fn remove_orphan_scene_dirs(&self) -> Result<()> {
         let root = self.data_dir.join("scenes");
         let known: std::collections::HashSet<String> =
-            sqlx::query_scalar::<_, String>("SELECT id FROM scenes").fetch_all(&self.pool).await?.into_iter().collect();
+            sqlx::query_scalar::<_, String>("SELECT id FROM scenes")
+                .fetch_all(&self.pool)
+                .await?
+                .into_iter()
+                .collect();
         for entry in std::fs::read_dir(&root).map_err(io_err(&root))? {
             let entry = entry.map_err(io_err(&root))?;
             let name = entry.file_name().to_string_lossy().into_owned();

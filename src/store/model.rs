@@ -90,8 +90,13 @@ pub enum JobState {
 }
 
 impl JobState {
-    pub const ALL: [JobState; 5] =
-        [JobState::Queued, JobState::Running, JobState::Succeeded, JobState::Failed, JobState::Cancelled];
+    pub const ALL: [JobState; 5] = [
+        JobState::Queued,
+        JobState::Running,
+        JobState::Succeeded,
+        JobState::Failed,
+        JobState::Cancelled,
+    ];
     pub fn as_str(&self) -> &'static str {
         match self {
             JobState::Queued => "queued",
@@ -105,7 +110,10 @@ impl JobState {
         JobState::ALL.into_iter().find(|st| st.as_str() == s)
     }
     pub fn is_terminal(&self) -> bool {
-        matches!(self, JobState::Succeeded | JobState::Failed | JobState::Cancelled)
+        matches!(
+            self,
+            JobState::Succeeded | JobState::Failed | JobState::Cancelled
+        )
     }
 }
 
@@ -163,11 +171,18 @@ pub struct Progress {
 /// How a job ended, from the worker's side.
 #[derive(Debug, Clone, PartialEq)]
 pub enum Outcome {
-    Succeeded { metrics: serde_json::Value },
+    Succeeded {
+        metrics: serde_json::Value,
+    },
     /// A user error (bad params, bad data): no retry.
-    Failed { error: String },
+    Failed {
+        error: String,
+    },
     /// A transient error: retried with backoff while attempts are left.
-    Retry { error: String, backoff_ms: u64 },
+    Retry {
+        error: String,
+        backoff_ms: u64,
+    },
     Cancelled,
     /// The daemon is shutting down: give the job back to the queue without using an attempt.
     Released,

@@ -15,7 +15,10 @@ pub struct BlobRow {
 }
 
 fn json<T: serde::de::DeserializeOwned>(table: &'static str, col: &str, s: &str) -> Result<T> {
-    serde_json::from_str(s).map_err(|e| StoreError::Corrupt { table, message: format!("{col}: {e}") })
+    serde_json::from_str(s).map_err(|e| StoreError::Corrupt {
+        table,
+        message: format!("{col}: {e}"),
+    })
 }
 
 fn scene_from_row(r: &SqliteRow) -> Result<SceneRecord> {
@@ -24,13 +27,17 @@ fn scene_from_row(r: &SqliteRow) -> Result<SceneRecord> {
     Ok(SceneRecord {
         id: r.try_get("id")?,
         name: r.try_get("name")?,
-        state: SceneState::parse(&state)
-            .ok_or_else(|| StoreError::Corrupt { table: "scenes", message: format!("state {state}") })?,
+        state: SceneState::parse(&state).ok_or_else(|| StoreError::Corrupt {
+            table: "scenes",
+            message: format!("state {state}"),
+        })?,
         format: r.try_get("format")?,
         n_views: r.try_get::<i64, _>("n_views")? as u32,
         n_points: r.try_get::<i64, _>("n_points")? as u64,
         n_gaussians: r.try_get::<i64, _>("n_gaussians")? as u64,
-        bounds: bounds.map(|b| json::<SceneBounds>("scenes", "bounds", &b)).transpose()?,
+        bounds: bounds
+            .map(|b| json::<SceneBounds>("scenes", "bounds", &b))
+            .transpose()?,
         cameras: json("scenes", "cameras", &r.try_get::<String, _>("cameras")?)?,
         warnings: json("scenes", "warnings", &r.try_get::<String, _>("warnings")?)?,
         input_bytes: r.try_get::<i64, _>("input_bytes")? as u64,
@@ -58,7 +65,12 @@ impl Store {
         res
     }
 
-    async fn insert_scene_rows(&self, scene: &SceneRecord, views: &[View], blobs: &[BlobRow]) -> Result<()> {
+    async fn insert_scene_rows(
+        &self,
+        scene: &SceneRecord,
+        views: &[View],
+        blobs: &[BlobRow],
+    ) -> Result<()> {
         let mut tx = self.pool().begin().await?;
         sqlx::query(
             "INSERT INTO scenes (id, name, state, format, n_views, n_points, n_gaussians, bounds, cameras,
@@ -81,14 +93,16 @@ impl Store {
         .execute(&mut *tx)
         .await?;
         for (i, v) in views.iter().enumerate() {
-            sqlx::query("INSERT INTO views (scene_id, idx, name, intrinsics, pose) VALUES (?, ?, ?, ?, ?)")
-                .bind(&scene.id)
-                .bind(i as i64)
-                .bind(&v.name)
-                .bind(serde_json::to_string(&v.intrinsics).expect("intrinsics serialise"))
-                .bind(serde_json::to_string(&v.pose).expect("pose serialise"))
-                .execute(&mut *tx)
-                .await?;
+            sqlx::query(
+                "INSERT INTO views (scene_id, idx, name, intrinsics, pose) VALUES (?, ?, ?, ?, ?)",
+            )
+            .bind(&scene.id)
+            .bind(i as i64)
+            .bind(&v.name)
+            .bind(serde_json::to_string(&v.intrinsics).expect("intrinsics serialise"))
+            .bind(serde_json::to_string(&v.pose).expect("pose serialise"))
+            .execute(&mut *tx)
+            .await?;
         }
         insert_blobs(&mut tx, &scene.id, blobs).await?;
         tx.commit().await?;
@@ -96,28 +110,41 @@ impl Store {
     }
 
     pub async fn list_scenes(&self) -> Result<Vec<SceneRecord>> {
-        let rows = sqlx::query("SELECT * FROM scenes ORDER BY created_at, id").fetch_all(self.pool()).await?;
+        let rows = sqlx::query("SELECT * FROM scenes ORDER BY created_at, id")
+            .fetch_all(self.pool())
+            .await?;
         rows.iter().map(scene_from_row).collect()
     }
 
     pub async fn get_scene(&self, id: &str) -> Result<SceneRecord> {
-        let row = sqlx::query("SELECT * FROM scenes WHERE id = ?").bind(id).fetch_optional(self.pool()).await?;
+        let row = sqlx::query("SELECT * FROM scenes WHERE id = ?")
+            .bind(id)
+            .fetch_optional(self.pool())
+            .await?;
         match row {
             Some(r) => scene_from_row(&r),
-            None => Err(StoreError::NotFound { what: "scene", id: id.into() }),
+            None => Err(StoreError::NotFound {
+                what: "scene",
+                id: id.into(),
+            }),
         }
     }
 
     pub async fn scene_views(&self, id: &str) -> Result<Vec<View>> {
-        let rows = sqlx::query("SELECT name, intrinsics, pose FROM views WHERE scene_id = ? ORDER BY idx")
-            .bind(id)
-            .fetch_all(self.pool())
-            .await?;
+        let rows =
+            sqlx::query("SELECT name, intrinsics, pose FROM views WHERE scene_id = ? ORDER BY idx")
+                .bind(id)
+                .fetch_all(self.pool())
+                .await?;
         rows.iter()
             .map(|r| {
                 Ok(View {
                     name: r.try_get("name")?,
-                    intrinsics: json("views", "intrinsics", &r.try_get::<String, _>("intrinsics")?)?,
+                    intrinsics: json(
+                        "views",
+                        "intrinsics",
+                        &r.try_get::<String, _>("intrinsics")?,
+                    )?,
                     pose: json("views", "pose", &r.try_get::<String, _>("pose")?)?,
                 })
             })
@@ -125,10 +152,11 @@ impl Store {
     }
 
     pub async fn scene_blobs(&self, id: &str) -> Result<Vec<BlobRow>> {
-        let rows = sqlx::query("SELECT kind, path, bytes FROM blobs WHERE scene_id = ? ORDER BY path")
-            .bind(id)
-            .fetch_all(self.pool())
-            .await?;
+        let rows =
+            sqlx::query("SELECT kind, path, bytes FROM blobs WHERE scene_id = ? ORDER BY path")
+                .bind(id)
+                .fetch_all(self.pool())
+                .await?;
         rows.iter()
             .map(|r| {
                 Ok(BlobRow {
@@ -144,9 +172,15 @@ impl Store {
     /// transaction, then its folder. A crash between the two leaves an orphan folder that the
     /// next start-up removes.
     pub async fn delete_scene(&self, id: &str) -> Result<()> {
-        let res = sqlx::query("DELETE FROM scenes WHERE id = ?").bind(id).execute(self.pool()).await?;
+        let res = sqlx::query("DELETE FROM scenes WHERE id = ?")
+            .bind(id)
+            .execute(self.pool())
+            .await?;
         if res.rows_affected() == 0 {
-            return Err(StoreError::NotFound { what: "scene", id: id.into() });
+            return Err(StoreError::NotFound {
+                what: "scene",
+                id: id.into(),
+            });
         }
         let dir = self.scene_dir(id);
         if dir.exists() {
@@ -159,25 +193,44 @@ impl Store {
     }
 
     /// Marks a scene ingested with its bounds and records the blobs the ingest wrote.
-    pub async fn finish_ingest(&self, id: &str, bounds: &SceneBounds, blobs: &[BlobRow]) -> Result<()> {
+    pub async fn finish_ingest(
+        &self,
+        id: &str,
+        bounds: &SceneBounds,
+        blobs: &[BlobRow],
+    ) -> Result<()> {
         let mut tx = self.pool().begin().await?;
-        let res = sqlx::query("UPDATE scenes SET state = 'ingested', bounds = ?, updated_at = ? WHERE id = ?")
-            .bind(serde_json::to_string(bounds).expect("bounds serialise"))
-            .bind(now_ms())
+        let res = sqlx::query(
+            "UPDATE scenes SET state = 'ingested', bounds = ?, updated_at = ? WHERE id = ?",
+        )
+        .bind(serde_json::to_string(bounds).expect("bounds serialise"))
+        .bind(now_ms())
+        .bind(id)
+        .execute(&mut *tx)
+        .await?;
+        if res.rows_affected() == 0 {
+            return Err(StoreError::NotFound {
+                what: "scene",
+                id: id.into(),
+            });
+        }
+        sqlx::query("DELETE FROM blobs WHERE scene_id = ? AND kind = 'pyramid'")
             .bind(id)
             .execute(&mut *tx)
             .await?;
-        if res.rows_affected() == 0 {
-            return Err(StoreError::NotFound { what: "scene", id: id.into() });
-        }
-        sqlx::query("DELETE FROM blobs WHERE scene_id = ? AND kind = 'pyramid'").bind(id).execute(&mut *tx).await?;
         insert_blobs(&mut tx, id, blobs).await?;
         tx.commit().await?;
         Ok(())
     }
 
     /// Records a scene's Gaussians file (already renamed into place) and its count.
-    pub async fn set_gaussians(&self, id: &str, n_gaussians: u64, blob: &BlobRow, bounds: Option<&SceneBounds>) -> Result<()> {
+    pub async fn set_gaussians(
+        &self,
+        id: &str,
+        n_gaussians: u64,
+        blob: &BlobRow,
+        bounds: Option<&SceneBounds>,
+    ) -> Result<()> {
         let mut tx = self.pool().begin().await?;
         let res = sqlx::query(
             "UPDATE scenes SET n_gaussians = ?, bounds = COALESCE(bounds, ?), updated_at = ? WHERE id = ?",
@@ -189,26 +242,39 @@ impl Store {
         .execute(&mut *tx)
         .await?;
         if res.rows_affected() == 0 {
-            return Err(StoreError::NotFound { what: "scene", id: id.into() });
+            return Err(StoreError::NotFound {
+                what: "scene",
+                id: id.into(),
+            });
         }
-        sqlx::query("DELETE FROM blobs WHERE scene_id = ? AND path = ?").bind(id).bind(&blob.path).execute(&mut *tx).await?;
+        sqlx::query("DELETE FROM blobs WHERE scene_id = ? AND path = ?")
+            .bind(id)
+            .bind(&blob.path)
+            .execute(&mut *tx)
+            .await?;
         insert_blobs(&mut tx, id, std::slice::from_ref(blob)).await?;
         tx.commit().await?;
         Ok(())
     }
 }
 
-async fn insert_blobs(tx: &mut sqlx::Transaction<'_, sqlx::Sqlite>, scene_id: &str, blobs: &[BlobRow]) -> Result<()> {
+async fn insert_blobs(
+    tx: &mut sqlx::Transaction<'_, sqlx::Sqlite>,
+    scene_id: &str,
+    blobs: &[BlobRow],
+) -> Result<()> {
     let now = now_ms();
     for b in blobs {
-        sqlx::query("INSERT INTO blobs (scene_id, kind, path, bytes, created_at) VALUES (?, ?, ?, ?, ?)")
-            .bind(scene_id)
-            .bind(&b.kind)
-            .bind(&b.path)
-            .bind(b.bytes as i64)
-            .bind(now)
-            .execute(&mut **tx)
-            .await?;
+        sqlx::query(
+            "INSERT INTO blobs (scene_id, kind, path, bytes, created_at) VALUES (?, ?, ?, ?, ?)",
+        )
+        .bind(scene_id)
+        .bind(&b.kind)
+        .bind(&b.path)
+        .bind(b.bytes as i64)
+        .bind(now)
+        .execute(&mut **tx)
+        .await?;
     }
     Ok(())
 }

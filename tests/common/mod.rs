@@ -50,10 +50,18 @@ impl TestDaemon {
         let dir = tempfile::tempdir().unwrap();
         let mut s = test_settings(dir.path());
         mutate(&mut s);
-        let daemon = Daemon::start_with(s, registry).await.expect("daemon starts");
+        let daemon = Daemon::start_with(s, registry)
+            .await
+            .expect("daemon starts");
         let base = format!("http://{}", daemon.http_addr);
         let grpc = format!("http://{}", daemon.grpc_addr);
-        TestDaemon { daemon: Some(daemon), dir, base, grpc, http: reqwest::Client::new() }
+        TestDaemon {
+            daemon: Some(daemon),
+            dir,
+            base,
+            grpc,
+            http: reqwest::Client::new(),
+        }
     }
 
     pub fn url(&self, path: &str) -> String {
@@ -74,7 +82,10 @@ impl TestDaemon {
     pub async fn events(&self, id: &str) -> Vec<serde_json::Value> {
         let client = gaussiangraph::api::cli::Client::new(&self.base, None);
         let mut out = Vec::new();
-        client.watch(id, |e| out.push(e.clone())).await.expect("watch");
+        client
+            .watch(id, |e| out.push(e.clone()))
+            .await
+            .expect("watch");
         out
     }
 
@@ -102,7 +113,9 @@ pub fn fox_tar(format: &str) -> Vec<u8> {
     b.append_dir_all("images", fox.join("images")).unwrap();
     match format {
         "colmap" => b.append_dir_all("sparse", fox.join("sparse")).unwrap(),
-        "transforms" => b.append_path_with_name(fox.join("transforms.json"), "transforms.json").unwrap(),
+        "transforms" => b
+            .append_path_with_name(fox.join("transforms.json"), "transforms.json")
+            .unwrap(),
         other => panic!("unknown format {other}"),
     }
     b.into_inner().unwrap()
