@@ -254,3 +254,17 @@ mod tests {
         }
     }
 }
+
+/// A context for GPU tests, or `None` (with a loud message) when this machine has no adapter.
+/// (Mesa may warn that `XDG_RUNTIME_DIR` is unset; run tests with it pointing at a 0700 dir
+/// to silence that — setting it from inside the process would need `unsafe`.)
+#[doc(hidden)]
+pub fn test_context() -> Option<GpuContext> {
+    match GpuContext::new(None) {
+        Ok(c) => Some(c),
+        Err(e) => {
+            eprintln!("\n!!!!!!!! SKIPPING GPU TEST: no wgpu adapter ({e}) !!!!!!!!\n");
+            None
+        }
+    }
+}

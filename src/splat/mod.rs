@@ -32,7 +32,7 @@ pub mod reference;
 // pub mod scene;
 pub mod sh;
 pub mod shaders;
-// pub mod sort;
+pub mod sort;
 // pub mod train;
 
 pub use camera::Camera;
