@@ -1,0 +1,711 @@
+//! The GPU renderer: projection, depth sort, tile binning, tile sort, rasterisation, and the
+//! backward of all of it.
+//!
+//! Forward, per frame: (1) `splat_project` per chunk gives every visible Gaussian a splat slot
+//! and counts splats and tile intersections; the host reads the two counters back (one sync
+//! per frame) and grows buffers if needed; (2) splats are radix-sorted by depth, their tile
+//! counts scanned into offsets, one (tile, slot) pair emitted per touched 16×16 tile in depth
+//! order, and the pairs stably radix-sorted by tile id only (so each tile stays front to
+//! back); (3) per-tile ranges are found and `splat_rasterize` composites each tile.
+//!
+//! Backward: `splat_rasterize_backward` gives splat-space gradients (2D mean, conic, opacity,
+//! colour/features), then `splat_project_backward` per chunk writes the gradient of every
+//! parameter and accumulates the densification statistics.
+//!
+//! Invariants: per-frame buffers never exceed the binding limit (an error says which one
+//! would); the forward keeps only the final transmittance and last contributor per pixel
+//! for the backward; results of a frame stay valid until the next `forward`.
+
+use super::GpuContext;
+use super::SplatError;
+use super::camera::{Camera, DILATION, NEAR_PLANE};
+use super::device::{GpuBuffer, grid};
+use super::reference::RenderSettings;
+use super::scene::GpuScene;
+use super::shaders;
+use super::sort::{PrefixSum, RadixSort, SortKernels, SortedIn};
+
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, bytemuck::Pod, bytemuck::Zeroable)]
+pub(crate) struct CameraUniform {
+    view: [[f32; 4]; 3],
+    campos: [f32; 4],
+    intr: [f32; 4],
+    clip: [f32; 4],
+    bg: [f32; 4],
+    dims: [u32; 4],
+    cfg: [u32; 4],
+    cfg2: [u32; 4],
+    cfg3: [u32; 4],
+}
+const _: () = assert!(std::mem::size_of::<CameraUniform>() == 176);
+
+#[repr(C)]
+#[derive(Clone, Copy, Debug, bytemuck::Pod, bytemuck::Zeroable)]
+struct CountUniform {
+    n: u32,
+    pad: [u32; 3],
+}
+
+/// What to draw besides the camera.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct RenderOptions {
+    pub settings: RenderSettings,
+    /// Draw only Gaussians whose selection id (see [`GpuScene::write_select`]) equals this.
+    pub select: Option<u32>,
+    /// Accumulate densification statistics in the backward pass.
+    pub accumulate_stats: bool,
+}
+
+/// Counts of one frame.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct FrameStats {
+    pub visible: u32,
+    pub intersections: u32,
+}
+
+struct Kernels {
+    project: wgpu::ComputePipeline,
+    project_bwd: wgpu::ComputePipeline,
+    raster: wgpu::ComputePipeline,
+    raster_bwd: wgpu::ComputePipeline,
+    gather: wgpu::ComputePipeline,
+    emit: wgpu::ComputePipeline,
+    ranges: wgpu::ComputePipeline,
+}
+
+#[derive(Default)]
+struct SlotBuffers {
+    cap: u64,
+    geo_a: Option<GpuBuffer>,
+    geo_b: Option<GpuBuffer>,
+    colors: Option<GpuBuffer>,
+    meta: Option<GpuBuffer>,
+    depth_keys: Option<GpuBuffer>,
+    depth_vals: Option<GpuBuffer>,
+    counts: Option<GpuBuffer>,
+    grad_a: Option<GpuBuffer>,
+    grad_b: Option<GpuBuffer>,
+    grad_c: Option<GpuBuffer>,
+}
+
+#[derive(Default)]
+struct PixelBuffers {
+    w: u32,
+    h: u32,
+    out: Option<GpuBuffer>,
+    final_t: Option<GpuBuffer>,
+    last: Option<GpuBuffer>,
+    dl: Option<GpuBuffer>,
+    ranges: Option<GpuBuffer>,
+}
+
+/// A reusable renderer for one channel count (3 colours + features).
+pub struct Renderer {
+    channels: u32,
+    batch: u32,
+    k: Kernels,
+    sk: SortKernels,
+    cam_u: GpuBuffer,
+    v_u: GpuBuffer,
+    i_u: GpuBuffer,
+    counters: GpuBuffer,
+    slots: SlotBuffers,
+    isect_cap: u64,
+    isect_keys: Option<GpuBuffer>,
+    isect_vals: Option<GpuBuffer>,
+    pix: PixelBuffers,
+    depth_sort: RadixSort,
+    tile_sort: RadixSort,
+    scan: PrefixSum,
+    frame: Option<Frame>,
+}
+
+struct Frame {
+    cam: CameraUniform,
+    stats: FrameStats,
+    depth_sorted: SortedIn,
+    tile_sorted: SortedIn,
+    n_tiles: u32,
+    width: u32,
+    height: u32,
+    settings: RenderSettings,
+}
+
+fn camera_uniform(cam: &Camera, opts: &RenderOptions, stride: usize, slot_cap: u64, channels: u32) -> CameraUniform {
+    let r = cam.rotation.to_cols_array_2d();
+    let t = cam.translation;
+    let c = cam.center();
+    let (lx, ly) = cam.clamp_limits();
+    let (tx, ty) = cam.tiles();
+    let st = &opts.settings;
+    CameraUniform {
+        view: [
+            [r[0][0] as f32, r[1][0] as f32, r[2][0] as f32, t.x as f32],
+            [r[0][1] as f32, r[1][1] as f32, r[2][1] as f32, t.y as f32],
+            [r[0][2] as f32, r[1][2] as f32, r[2][2] as f32, t.z as f32],
+        ],
+        campos: [c.x as f32, c.y as f32, c.z as f32, 0.0],
+        intr: [cam.fx as f32, cam.fy as f32, cam.cx as f32, cam.cy as f32],
+        clip: [lx as f32, ly as f32, NEAR_PLANE as f32, DILATION as f32],
+        bg: [st.background[0], st.background[1], st.background[2], 0.0],
+        dims: [cam.width, cam.height, tx, ty],
+        cfg: [stride as u32, st.feature_dim as u32, st.sh_degree.min(3), st.antialias as u32],
+        cfg2: [
+            opts.select.is_some() as u32,
+            opts.select.unwrap_or(0),
+            slot_cap.min(u32::MAX as u64) as u32,
+            channels,
+        ],
+        cfg3: [opts.accumulate_stats as u32, 0, 0, 0],
+    }
+}
+
+fn need<'a>(b: &'a Option<GpuBuffer>) -> &'a wgpu::Buffer {
+    &b.as_ref().expect("allocated before use").buffer
+}
+
+impl Renderer {
+    /// A renderer for `feature_dim` feature channels (0..=16).
+    pub fn new(ctx: &GpuContext, feature_dim: usize) -> Result<Renderer, SplatError> {
+        if feature_dim > super::layout::MAX_FEATURES {
+            return Err(SplatError::invalid("feature_dim", format!("{feature_dim} exceeds 16")));
+        }
+        let channels = 3 + feature_dim as u32;
+        let batch = shaders::raster_batch(channels, ctx.limits.max_compute_workgroup_storage_size);
+        let p = |name: &str| shaders::pipeline(ctx, name, channels, batch);
+        let k = Kernels {
+            project: p("splat_project"),
+            project_bwd: p("splat_project_backward"),
+            raster: p("splat_rasterize"),
+            raster_bwd: p("splat_rasterize_backward"),
+            gather: p("splat_gather_counts"),
+            emit: p("splat_emit"),
+            ranges: p("splat_tile_ranges"),
+        };
+        Ok(Renderer {
+            channels,
+            batch,
+            k,
+            sk: SortKernels::new(ctx),
+            cam_u: ctx.uniform("camera", 176),
+            v_u: ctx.uniform("visible count", 16),
+            i_u: ctx.uniform("intersection count", 16),
+            counters: ctx.storage("counters", 8),
+            slots: SlotBuffers::default(),
+            isect_cap: 0,
+            isect_keys: None,
+            isect_vals: None,
+            pix: PixelBuffers::default(),
+            depth_sort: RadixSort::default(),
+            tile_sort: RadixSort::default(),
+            scan: PrefixSum::default(),
+            frame: None,
+        })
+    }
+
+    /// Colour plus feature channels this renderer produces.
+    pub fn channels(&self) -> usize {
+        self.channels as usize
+    }
+
+    /// Splats per shared-memory batch in the raster kernels (adapter dependent).
+    pub fn batch(&self) -> u32 {
+        self.batch
+    }
+
+    fn check_binding(ctx: &GpuContext, what: &str, bytes: u64) -> Result<(), SplatError> {
+        if bytes > ctx.max_binding() {
+            return Err(SplatError::TooLarge {
+                what: what.into(),
+                needed: bytes,
+                limit: ctx.max_binding(),
+            });
+        }
+        Ok(())
+    }
+
+    fn ensure_slots(&mut self, ctx: &GpuContext, n: u64) -> Result<(), SplatError> {
+        if self.slots.cap >= n && self.slots.geo_a.is_some() {
+            return Ok(());
+        }
+        let c = self.channels as u64;
+        let cap = (n + n / 4).max(1024);
+        // The widest per-slot buffer bounds how many splats one frame may hold.
+        let max_cap = ctx.max_binding() / (16u64.max(4 * c));
+        if n > max_cap {
+            return Err(SplatError::TooLarge {
+                what: "visible splats of one frame".into(),
+                needed: n * 16.max(4 * c),
+                limit: ctx.max_binding(),
+            });
+        }
+        let cap = cap.min(max_cap);
+        let s = &mut self.slots;
+        s.cap = cap;
+        s.geo_a = Some(ctx.storage("geo_a", cap * 16));
+        s.geo_b = Some(ctx.storage("geo_b", cap * 16));
+        s.colors = Some(ctx.storage("colors", cap * 4 * c));
+        s.meta = Some(ctx.storage("slot_meta", cap * 8));
+        s.depth_keys = Some(ctx.storage("depth keys", cap * 4));
+        s.depth_vals = Some(ctx.storage("depth vals", cap * 4));
+        s.counts = Some(ctx.storage("tile counts", cap * 4));
+        s.grad_a = Some(ctx.storage("grad_a", cap * 16));
+        s.grad_b = Some(ctx.storage("grad_b", cap * 8));
+        s.grad_c = Some(ctx.storage("grad_c", cap * 4 * c));
+        Ok(())
+    }
+
+    fn ensure_pixels(&mut self, ctx: &GpuContext, cam: &Camera) -> Result<(), SplatError> {
+        if self.pix.w == cam.width && self.pix.h == cam.height && self.pix.out.is_some() {
+            return Ok(());
+        }
+        let hw = cam.width as u64 * cam.height as u64;
+        let c = self.channels as u64;
+        Self::check_binding(ctx, "output image", hw * 4 * (c + 2))?;
+        let (tx, ty) = cam.tiles();
+        self.pix = PixelBuffers {
+            w: cam.width,
+            h: cam.height,
+            out: Some(ctx.storage("image", hw * 4 * (c + 2))),
+            final_t: Some(ctx.storage("final T", hw * 4)),
+            last: Some(ctx.storage("last index", hw * 4)),
+            dl: Some(ctx.storage("dL/dimage", hw * 4 * c)),
+            ranges: Some(ctx.storage("tile ranges", tx as u64 * ty as u64 * 8)),
+        };
+        Ok(())
+    }
+
+    fn project(&mut self, ctx: &GpuContext, scene: &GpuScene, cu: &CameraUniform) -> Result<FrameStats, SplatError> {
+        ctx.queue.write_buffer(&self.cam_u, 0, bytemuck::bytes_of(cu));
+        let mut enc = ctx.device.create_command_encoder(&Default::default());
+        enc.clear_buffer(&self.counters, 0, None);
+        let s = &self.slots;
+        for c in &scene.chunks {
+            if c.count == 0 {
+                continue;
+            }
+            let bg = shaders::bind(
+                ctx,
+                &self.k.project,
+                &[
+                    &self.cam_u,
+                    &c.uniform,
+                    &c.params,
+                    &c.select,
+                    &c.slot_of,
+                    &self.counters,
+                    need(&s.geo_a),
+                    need(&s.geo_b),
+                    need(&s.colors),
+                    need(&s.meta),
+                    need(&s.depth_keys),
+                    need(&s.depth_vals),
+                ],
+            );
+            shaders::dispatch(&mut enc, &self.k.project, &bg, grid(c.count as u64, 256));
+        }
+        ctx.queue.submit([enc.finish()]);
+        let counts: Vec<u32> = ctx.read(&self.counters, 0, 2)?;
+        Ok(FrameStats {
+            visible: counts[0],
+            intersections: counts[1],
+        })
+    }
+
+    /// Render `scene` from `cam`. Results stay on the GPU until [`Renderer::read_image`].
+    pub fn forward(&mut self, ctx: &GpuContext, scene: &GpuScene, cam: &Camera, opts: &RenderOptions) -> Result<FrameStats, SplatError> {
+        if scene.feature_dim != opts.settings.feature_dim || self.channels as usize != opts.settings.channels() {
+            return Err(SplatError::invalid(
+                "feature_dim",
+                format!(
+                    "scene has {}, settings {}, renderer {}",
+                    scene.feature_dim,
+                    opts.settings.feature_dim,
+                    self.channels - 3
+                ),
+            ));
+        }
+        self.frame = None;
+        self.ensure_pixels(ctx, cam)?;
+        self.ensure_slots(ctx, (scene.len() as u64 / 4).max(1024).min(scene.len().max(1) as u64))?;
+        let mut cu = camera_uniform(cam, opts, scene.stride, self.slots.cap, self.channels);
+        let mut stats = self.project(ctx, scene, &cu)?;
+        if stats.visible as u64 > self.slots.cap {
+            self.ensure_slots(ctx, stats.visible as u64)?;
+            cu = camera_uniform(cam, opts, scene.stride, self.slots.cap, self.channels);
+            stats = self.project(ctx, scene, &cu)?;
+        }
+        let n_isect = stats.intersections as u64;
+        Self::check_binding(ctx, "tile intersections of one frame", n_isect * 4)?;
+        if self.isect_cap < n_isect || self.isect_keys.is_none() {
+            let cap = (n_isect + n_isect / 4).max(4096).min(ctx.max_binding() / 4);
+            self.isect_keys = Some(ctx.storage("isect keys", cap * 4));
+            self.isect_vals = Some(ctx.storage("isect vals", cap * 4));
+            self.isect_cap = cap;
+        }
+        let v = stats.visible;
+        let (tx, ty) = cam.tiles();
+        let n_tiles = tx * ty;
+        ctx.queue.write_buffer(&self.v_u, 0, bytemuck::bytes_of(&CountUniform { n: v, pad: [0; 3] }));
+        ctx.queue.write_buffer(
+            &self.i_u,
+            0,
+            bytemuck::bytes_of(&CountUniform {
+                n: stats.intersections,
+                pad: [0; 3],
+            }),
+        );
+        let mut enc = ctx.device.create_command_encoder(&Default::default());
+        let s = &self.slots;
+        let (dk, dv) = (need(&s.depth_keys).clone(), need(&s.depth_vals).clone());
+        let depth_sorted = self.depth_sort.encode(ctx, &self.sk, &mut enc, &dk, &dv, v, 32);
+        let sorted_slots = match depth_sorted {
+            SortedIn::Input => dv.clone(),
+            SortedIn::Scratch => self.depth_sort.scratch().1.clone(),
+        };
+        let counts = need(&s.counts).clone();
+        let bg = shaders::bind(ctx, &self.k.gather, &[&self.v_u, &sorted_slots, need(&s.meta), &counts]);
+        shaders::dispatch(&mut enc, &self.k.gather, &bg, grid(v as u64, 256));
+        self.scan.encode(ctx, &self.sk, &mut enc, &counts, v);
+        let (ik, iv) = (need(&self.isect_keys).clone(), need(&self.isect_vals).clone());
+        let bg = shaders::bind(
+            ctx,
+            &self.k.emit,
+            &[&self.cam_u, &self.v_u, &sorted_slots, &counts, need(&s.geo_a), need(&s.geo_b), &ik, &iv],
+        );
+        shaders::dispatch(&mut enc, &self.k.emit, &bg, grid(v as u64, 256));
+        let tile_bits = 32 - n_tiles.saturating_sub(1).leading_zeros();
+        let tile_sorted = self.tile_sort.encode(ctx, &self.sk, &mut enc, &ik, &iv, stats.intersections, tile_bits);
+        let (sk_, sv_) = match tile_sorted {
+            SortedIn::Input => (ik.clone(), iv.clone()),
+            SortedIn::Scratch => {
+                let (a, b) = self.tile_sort.scratch();
+                (a.clone(), b.clone())
+            }
+        };
+        let ranges = need(&self.pix.ranges).clone();
+        enc.clear_buffer(&ranges, 0, None);
+        let bg = shaders::bind(ctx, &self.k.ranges, &[&self.i_u, &sk_, &ranges]);
+        shaders::dispatch(&mut enc, &self.k.ranges, &bg, grid(stats.intersections as u64, 256));
+        let bg = shaders::bind(
+            ctx,
+            &self.k.raster,
+            &[
+                &self.cam_u,
+                need(&s.geo_a),
+                need(&s.geo_b),
+                need(&s.colors),
+                &sv_,
+                &ranges,
+                need(&self.pix.out),
+                need(&self.pix.final_t),
+                need(&self.pix.last),
+            ],
+        );
+        shaders::dispatch(&mut enc, &self.k.raster, &bg, grid(n_tiles as u64, 1));
+        ctx.queue.submit([enc.finish()]);
+        self.frame = Some(Frame {
+            cam: cu,
+            stats,
+            depth_sorted,
+            tile_sorted,
+            n_tiles,
+            width: cam.width,
+            height: cam.height,
+            settings: opts.settings.clone(),
+        });
+        Ok(stats)
+    }
+
+    /// The last frame's image: `channels` planes, then expected depth, then alpha.
+    pub fn read_image(&self, ctx: &GpuContext) -> Result<Vec<f32>, SplatError> {
+        let f = self.frame.as_ref().ok_or_else(|| SplatError::invalid("frame", "no forward pass yet"))?;
+        let hw = (f.width * f.height) as usize;
+        ctx.read(need(&self.pix.out), 0, hw * (self.channels as usize + 2))
+    }
+
+    /// The output buffer of the last frame (planar, as [`Renderer::read_image`]).
+    pub fn image_buffer(&self) -> Option<&wgpu::Buffer> {
+        self.pix.out.as_ref().map(|b| &b.buffer)
+    }
+
+    /// Backward of the last frame: `dl_dimage` holds `channels` planes of dL/d(output).
+    /// Writes parameter gradients into the scene's gradient buffers (zero for Gaussians that
+    /// were not drawn) and, if asked, accumulates densification statistics.
+    pub fn backward(&mut self, ctx: &GpuContext, scene: &GpuScene, dl_dimage: &[f32], accumulate_stats: bool) -> Result<(), SplatError> {
+        let f = self.frame.as_ref().ok_or_else(|| SplatError::invalid("frame", "backward before forward"))?;
+        let hw = (f.width * f.height) as usize;
+        if dl_dimage.len() != hw * self.channels as usize {
+            return Err(SplatError::invalid(
+                "dl_dimage",
+                format!("expected {} values, got {}", hw * self.channels as usize, dl_dimage.len()),
+            ));
+        }
+        let mut cu = f.cam;
+        cu.cfg3[0] = accumulate_stats as u32;
+        ctx.queue.write_buffer(&self.cam_u, 0, bytemuck::bytes_of(&cu));
+        ctx.queue.write_buffer(need(&self.pix.dl), 0, bytemuck::cast_slice(dl_dimage));
+        let _ = (f.stats, f.depth_sorted, &f.settings);
+        let s = &self.slots;
+        let mut enc = ctx.device.create_command_encoder(&Default::default());
+        enc.clear_buffer(need(&s.grad_a), 0, None);
+        enc.clear_buffer(need(&s.grad_b), 0, None);
+        enc.clear_buffer(need(&s.grad_c), 0, None);
+        let sv_ = match f.tile_sorted {
+            SortedIn::Input => need(&self.isect_vals).clone(),
+            SortedIn::Scratch => self.tile_sort.scratch().1.clone(),
+        };
+        let bg = shaders::bind(
+            ctx,
+            &self.k.raster_bwd,
+            &[
+                &self.cam_u,
+                need(&s.geo_a),
+                need(&s.geo_b),
+                need(&s.colors),
+                &sv_,
+                need(&self.pix.ranges),
+                need(&self.pix.final_t),
+                need(&self.pix.last),
+                need(&self.pix.dl),
+                need(&s.grad_a),
+                need(&s.grad_b),
+                need(&s.grad_c),
+            ],
+        );
+        shaders::dispatch(&mut enc, &self.k.raster_bwd, &bg, grid(f.n_tiles as u64, 1));
+        for c in &scene.chunks {
+            if c.count == 0 {
+                continue;
+            }
+            let bg = shaders::bind(
+                ctx,
+                &self.k.project_bwd,
+                &[
+                    &self.cam_u,
+                    &c.uniform,
+                    &c.params,
+                    &c.slot_of,
+                    need(&s.geo_b),
+                    need(&s.grad_a),
+                    need(&s.grad_b),
+                    need(&s.grad_c),
+                    &c.grads,
+                    &c.stats,
+                ],
+            );
+            shaders::dispatch(&mut enc, &self.k.project_bwd, &bg, grid(c.count as u64, 256));
+        }
+        ctx.queue.submit([enc.finish()]);
+        Ok(())
+    }
+
+    /// Splat-space gradients of the last backward, per slot (for tests): (mean+conic.xy,
+    /// conic.z+opacity, colour) and the slot → Gaussian map.
+    #[doc(hidden)]
+    pub fn read_slot_meta(&self, ctx: &GpuContext) -> Result<Vec<u32>, SplatError> {
+        let f = self.frame.as_ref().ok_or_else(|| SplatError::invalid("frame", "no forward pass yet"))?;
+        ctx.read(need(&self.slots.meta), 0, 2 * f.stats.visible as usize)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::splat::layout::{self, OPACITY};
+    use crate::splat::reference;
+    use glam::DVec3;
+    use rand::{Rng, SeedableRng};
+
+    pub(crate) fn random_rows(n: usize, feature_dim: usize, seed: u64, spread: f64) -> Vec<f64> {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        let p = layout::stride(feature_dim);
+        let mut rows = vec![0.0; n * p];
+        for i in 0..n {
+            let r = &mut rows[i * p..(i + 1) * p];
+            for k in 0..3 {
+                r[k] = rng.random_range(-spread..spread);
+                r[3 + k] = rng.random_range(-3.2..-1.8);
+            }
+            for k in 0..4 {
+                r[6 + k] = rng.random_range(-1.0..1.0);
+            }
+            r[6] += 1.2;
+            r[OPACITY] = rng.random_range(-2.0..2.0);
+            for k in 0..48 {
+                r[11 + k] = rng.random_range(-0.5..0.5) * if k < 3 { 2.0 } else { 0.4 };
+            }
+            for f in 0..feature_dim {
+                r[59 + f] = rng.random_range(-1.0..1.0);
+            }
+        }
+        rows
+    }
+
+    fn cameras() -> Vec<Camera> {
+        vec![
+            Camera::look_at(DVec3::new(0.3, -0.2, -3.0), DVec3::ZERO, DVec3::new(0.0, -1.0, 0.0), 45.0, 61, 47).unwrap(),
+            Camera::look_at(DVec3::new(2.5, 1.0, 1.5), DVec3::new(0.1, 0.0, 0.0), DVec3::Y, 60.0, 80, 64).unwrap(),
+            Camera::look_at(DVec3::new(-0.5, 2.8, 0.2), DVec3::ZERO, DVec3::Z, 50.0, 33, 70).unwrap(),
+        ]
+    }
+
+    fn to_f32(v: &[f64]) -> Vec<f32> {
+        v.iter().map(|&x| x as f32).collect()
+    }
+
+    #[test]
+    fn gpu_forward_matches_cpu_reference_on_random_scenes() {
+        let Some(ctx) = crate::splat::device::test_context() else { return };
+        for (seed, (fd, aa, deg)) in [(0usize, false, 3u32), (2, true, 1), (0, false, 0)].into_iter().enumerate() {
+            let st = RenderSettings {
+                sh_degree: deg,
+                antialias: aa,
+                background: [0.1, 0.2, 0.3],
+                feature_dim: fd,
+            };
+            let rows = random_rows(300, fd, seed as u64, 1.0);
+            let rows32 = to_f32(&rows);
+            // Round the reference input to f32 so both see identical parameters.
+            let rows_ref: Vec<f64> = rows32.iter().map(|&x| x as f64).collect();
+            let scene = GpuScene::new(&ctx, &rows32, fd, Some(97)).unwrap();
+            assert!(scene.chunks.len() > 1, "test must exercise several chunks");
+            let mut r = Renderer::new(&ctx, fd).unwrap();
+            for cam in cameras() {
+                let opts = RenderOptions {
+                    settings: st.clone(),
+                    ..Default::default()
+                };
+                let stats = r.forward(&ctx, &scene, &cam, &opts).unwrap();
+                assert!(stats.visible > 50, "visible {}", stats.visible);
+                let gpu = r.read_image(&ctx).unwrap();
+                let cpu = reference::render(&rows_ref, &cam, &st);
+                let hw = (cam.width * cam.height) as usize;
+                let ch = st.channels();
+                let mut max_err: f64 = 0.0;
+                let mut sum_err = 0.0;
+                for i in 0..(ch + 2) * hw {
+                    // Depth plane is in scene units (~3); compare relative to that scale.
+                    let scale = if i / hw == ch { 4.0 } else { 1.0 };
+                    let e = (gpu[i] as f64 - cpu.data[i]).abs() / scale;
+                    max_err = max_err.max(e);
+                    sum_err += e;
+                }
+                let mean_err = sum_err / ((ch + 2) * hw) as f64;
+                // Bounds: f32 vs f64 arithmetic gives ~1e-5; a pixel whose alpha sits exactly at
+                // a threshold (1/255, T < 1e-4) may flip, bounded by one such contribution.
+                eprintln!("forward: max abs error {max_err:.2e}, mean {mean_err:.2e}, visible {}", stats.visible);
+                assert!(max_err < 5e-3, "max abs error {max_err}");
+                assert!(mean_err < 1e-5, "mean abs error {mean_err}");
+            }
+        }
+    }
+
+    #[test]
+    fn gpu_backward_matches_cpu_reference_on_random_scenes() {
+        let Some(ctx) = crate::splat::device::test_context() else { return };
+        for (seed, (fd, aa)) in [(0usize, false), (2, true)].into_iter().enumerate() {
+            let st = RenderSettings {
+                sh_degree: 3,
+                antialias: aa,
+                background: [0.3, 0.1, 0.2],
+                feature_dim: fd,
+            };
+            let rows = random_rows(60, fd, 10 + seed as u64, 0.8);
+            let rows32 = to_f32(&rows);
+            let rows_ref: Vec<f64> = rows32.iter().map(|&x| x as f64).collect();
+            let scene = GpuScene::new(&ctx, &rows32, fd, Some(25)).unwrap();
+            let mut r = Renderer::new(&ctx, fd).unwrap();
+            let p = layout::stride(fd);
+            for cam in cameras().into_iter().take(2) {
+                let hw = (cam.width * cam.height) as usize;
+                let ch = st.channels();
+                let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(99);
+                let dl: Vec<f64> = (0..ch * hw).map(|_| rng.random_range(-1.0..1.0)).collect();
+                let opts = RenderOptions {
+                    settings: st.clone(),
+                    ..Default::default()
+                };
+                r.forward(&ctx, &scene, &cam, &opts).unwrap();
+                r.backward(&ctx, &scene, &to_f32(&dl), false).unwrap();
+                let gpu = scene.read_grads(&ctx).unwrap();
+                let cpu = reference::backward(&rows_ref, &cam, &st, &dl);
+                // Compare per column, relative to the largest magnitude in that column.
+                let mut worst: f64 = 0.0;
+                for col in 0..p {
+                    let scale = (0..rows.len() / p).map(|i| cpu.params[i * p + col].abs()).fold(0.0, f64::max);
+                    assert!(scale > 0.0 || col >= 11 + 3 * 16, "column {col} has no gradient at all");
+                    for i in 0..rows.len() / p {
+                        worst = worst.max((gpu[i * p + col] as f64 - cpu.params[i * p + col]).abs() / (scale + 1e-12));
+                    }
+                }
+                eprintln!("backward: worst column-relative error {worst:.2e}");
+                for col in 0..p {
+                    let scale = (0..rows.len() / p).map(|i| cpu.params[i * p + col].abs()).fold(0.0, f64::max);
+                    for i in 0..rows.len() / p {
+                        let (g, c) = (gpu[i * p + col] as f64, cpu.params[i * p + col]);
+                        assert!(
+                            (g - c).abs() <= 5e-4 * scale + 1e-6,
+                            "gaussian {i} col {col}: gpu {g} cpu {c} (column scale {scale})"
+                        );
+                    }
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn gpu_subset_render_equals_render_of_the_subset() {
+        let Some(ctx) = crate::splat::device::test_context() else { return };
+        let st = RenderSettings {
+            sh_degree: 1,
+            ..Default::default()
+        };
+        let rows = to_f32(&random_rows(200, 0, 5, 1.0));
+        let p = layout::stride(0);
+        let ids: Vec<u32> = (0..200).map(|i| (i % 3) as u32).collect();
+        let scene = GpuScene::new(&ctx, &rows, 0, None).unwrap();
+        scene.write_select(&ctx, &ids).unwrap();
+        let sub: Vec<f32> = (0..200).filter(|i| i % 3 == 1).flat_map(|i| rows[i * p..(i + 1) * p].to_vec()).collect();
+        let sub_scene = GpuScene::new(&ctx, &sub, 0, None).unwrap();
+        let mut r = Renderer::new(&ctx, 0).unwrap();
+        let cam = cameras()[0];
+        let opts = RenderOptions {
+            settings: st.clone(),
+            select: Some(1),
+            ..Default::default()
+        };
+        let a = r.forward(&ctx, &scene, &cam, &opts).unwrap();
+        let img_a = r.read_image(&ctx).unwrap();
+        let b = r
+            .forward(&ctx, &sub_scene, &cam, &RenderOptions { settings: st, ..Default::default() })
+            .unwrap();
+        let img_b = r.read_image(&ctx).unwrap();
+        assert_eq!(a.visible, b.visible);
+        let max = img_a.iter().zip(&img_b).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max);
+        assert!(max < 1e-5, "subset render differs by {max}");
+        assert!(img_a.iter().any(|&v| v > 0.05));
+    }
+
+    #[test]
+    fn gpu_render_of_empty_scene_is_background() {
+        let Some(ctx) = crate::splat::device::test_context() else { return };
+        let scene = GpuScene::new(&ctx, &[], 0, None).unwrap();
+        let mut r = Renderer::new(&ctx, 0).unwrap();
+        let cam = cameras()[1];
+        let st = RenderSettings {
+            background: [0.25, 0.5, 0.75],
+            ..Default::default()
+        };
+        let s = r
+            .forward(&ctx, &scene, &cam, &RenderOptions { settings: st, ..Default::default() })
+            .unwrap();
+        assert_eq!(s, FrameStats::default());
+        let img = r.read_image(&ctx).unwrap();
+        let hw = (cam.width * cam.height) as usize;
+        assert!(img[..hw].iter().all(|&v| v == 0.25));
+        assert!(img[2 * hw..3 * hw].iter().all(|&v| v == 0.75));
+        assert!(img[4 * hw..5 * hw].iter().all(|&v| v == 0.0));
+    }
+}
