@@ -17,7 +17,7 @@
 //! limit, so the scene size is bounded by GPU memory, not by one binding; every GPU kernel has
 //! a CPU counterpart in tests.
 
-// pub mod adam;
+pub mod adam;
 pub mod camera;
 // pub mod checkpoint;
 pub mod cli;
@@ -25,7 +25,7 @@ pub mod cli;
 pub mod device;
 // pub mod images;
 pub mod layout;
-// pub mod loss;
+pub mod loss;
 pub mod raster;
 pub mod reference;
 // pub mod render;

@@ -1,0 +1,224 @@
+//! The 3DGS photometric loss `(1 - λ) L1 + λ (1 - SSIM)` (λ = 0.2) with its gradient, and the
+//! PSNR / SSIM metrics, on planar RGB images in [0, 1].
+//!
+//! SSIM uses an 11×11 Gaussian window (σ = 1.5), C1 = 0.01², C2 = 0.03², zero padding ("same"
+//! size), averaged over pixels and channels — the definition of the 3DGS reference code. The
+//! gradient is exact for that definition: the window is symmetric, so the adjoint of each
+//! filtering is the same filtering. Runs on the CPU (threads per channel).
+
+const WIN: usize = 11;
+const SIGMA: f64 = 1.5;
+const C1: f64 = 0.01 * 0.01;
+const C2: f64 = 0.03 * 0.03;
+
+fn window() -> [f64; WIN] {
+    let mut w = [0.0; WIN];
+    let c = (WIN / 2) as f64;
+    for (i, wi) in w.iter_mut().enumerate() {
+        *wi = (-((i as f64 - c).powi(2)) / (2.0 * SIGMA * SIGMA)).exp();
+    }
+    let s: f64 = w.iter().sum();
+    w.map(|v| v / s)
+}
+
+/// Separable "same" Gaussian filter with zero padding, on one plane.
+fn blur(src: &[f32], w: usize, h: usize, win: &[f64; WIN], tmp: &mut [f32], dst: &mut [f32]) {
+    let r = (WIN / 2) as isize;
+    for y in 0..h {
+        let row = &src[y * w..(y + 1) * w];
+        for x in 0..w {
+            let mut acc = 0.0f32;
+            for (k, &wk) in win.iter().enumerate() {
+                let xx = x as isize + k as isize - r;
+                if xx >= 0 && (xx as usize) < w {
+                    acc += wk as f32 * row[xx as usize];
+                }
+            }
+            tmp[y * w + x] = acc;
+        }
+    }
+    for y in 0..h {
+        for x in 0..w {
+            let mut acc = 0.0f32;
+            for (k, &wk) in win.iter().enumerate() {
+                let yy = y as isize + k as isize - r;
+                if yy >= 0 && (yy as usize) < h {
+                    acc += wk as f32 * tmp[yy as usize * w + x];
+                }
+            }
+            dst[y * w + x] = acc;
+        }
+    }
+}
+
+/// Result of [`loss_and_grad`].
+#[derive(Debug, Clone)]
+pub struct LossOutput {
+    pub loss: f64,
+    pub l1: f64,
+    pub ssim: f64,
+    /// dLoss / d rendered image, planar, same layout as the input.
+    pub grad: Vec<f32>,
+}
+
+/// Per-channel SSIM map pieces and, when `want_grad`, the gradient of `mean SSIM` w.r.t. `x`.
+fn ssim_channel(x: &[f32], y: &[f32], w: usize, h: usize, want_grad: bool, scale: f64) -> (f64, Vec<f32>) {
+    let win = window();
+    let n = w * h;
+    let mut tmp = vec![0.0f32; n];
+    let mut mu_x = vec![0.0f32; n];
+    let mut mu_y = vec![0.0f32; n];
+    let mut e_xx = vec![0.0f32; n];
+    let mut e_yy = vec![0.0f32; n];
+    let mut e_xy = vec![0.0f32; n];
+    blur(x, w, h, &win, &mut tmp, &mut mu_x);
+    blur(y, w, h, &win, &mut tmp, &mut mu_y);
+    let xx: Vec<f32> = x.iter().map(|v| v * v).collect();
+    let yy: Vec<f32> = y.iter().map(|v| v * v).collect();
+    let xy: Vec<f32> = x.iter().zip(y).map(|(a, b)| a * b).collect();
+    blur(&xx, w, h, &win, &mut tmp, &mut e_xx);
+    blur(&yy, w, h, &win, &mut tmp, &mut e_yy);
+    blur(&xy, w, h, &win, &mut tmp, &mut e_xy);
+    let mut sum = 0.0;
+    let (mut g_mu, mut g_xx, mut g_xy) = if want_grad {
+        (vec![0.0f32; n], vec![0.0f32; n], vec![0.0f32; n])
+    } else {
+        (Vec::new(), Vec::new(), Vec::new())
+    };
+    for i in 0..n {
+        let (mx, my) = (mu_x[i] as f64, mu_y[i] as f64);
+        let sxx = e_xx[i] as f64 - mx * mx;
+        let syy = e_yy[i] as f64 - my * my;
+        let sxy = e_xy[i] as f64 - mx * my;
+        let a1 = 2.0 * mx * my + C1;
+        let a2 = 2.0 * sxy + C2;
+        let b1 = mx * mx + my * my + C1;
+        let b2 = sxx + syy + C2;
+        let s = a1 * a2 / (b1 * b2);
+        sum += s;
+        if want_grad {
+            let d_a1 = a2 / (b1 * b2);
+            let d_a2 = a1 / (b1 * b2);
+            let d_b1 = -s / b1;
+            let d_b2 = -s / b2;
+            g_mu[i] = (scale * (d_a1 * 2.0 * my + d_a2 * (-2.0 * my) + d_b1 * 2.0 * mx + d_b2 * (-2.0 * mx))) as f32;
+            g_xx[i] = (scale * d_b2) as f32;
+            g_xy[i] = (scale * 2.0 * d_a2) as f32;
+        }
+    }
+    if !want_grad {
+        return (sum, Vec::new());
+    }
+    let mut b_mu = vec![0.0f32; n];
+    let mut b_xx = vec![0.0f32; n];
+    let mut b_xy = vec![0.0f32; n];
+    blur(&g_mu, w, h, &win, &mut tmp, &mut b_mu);
+    blur(&g_xx, w, h, &win, &mut tmp, &mut b_xx);
+    blur(&g_xy, w, h, &win, &mut tmp, &mut b_xy);
+    g_mu.iter_mut().enumerate().for_each(|(i, g)| *g = b_mu[i] + 2.0 * x[i] * b_xx[i] + y[i] * b_xy[i]);
+    (sum, g_mu)
+}
+
+/// Mean SSIM of two planar images with `channels` planes of `w × h`.
+pub fn ssim(x: &[f32], y: &[f32], w: usize, h: usize, channels: usize) -> f64 {
+    let n = w * h;
+    let total: f64 = std::thread::scope(|s| {
+        let hs: Vec<_> = (0..channels)
+            .map(|c| s.spawn(move || ssim_channel(&x[c * n..(c + 1) * n], &y[c * n..(c + 1) * n], w, h, false, 0.0).0))
+            .collect();
+        hs.into_iter().map(|h| h.join().expect("ssim thread")).sum()
+    });
+    total / (n * channels) as f64
+}
+
+/// PSNR in dB of `x` against `y` (values in [0, 1]); infinite for identical images.
+pub fn psnr(x: &[f32], y: &[f32]) -> f64 {
+    let mse: f64 = x.iter().zip(y).map(|(a, b)| ((a - b) as f64).powi(2)).sum::<f64>() / x.len().max(1) as f64;
+    if mse == 0.0 { f64::INFINITY } else { -10.0 * mse.log10() }
+}
+
+/// `(1 - lambda) * L1 + lambda * (1 - SSIM)` of `render` against `target` (planar RGB) and its
+/// gradient with respect to `render`.
+pub fn loss_and_grad(render: &[f32], target: &[f32], w: usize, h: usize, lambda: f64) -> LossOutput {
+    let n = w * h;
+    let channels = render.len() / n;
+    let count = (n * channels) as f64;
+    let mut l1 = 0.0;
+    let mut grad = vec![0.0f32; render.len()];
+    let l1_scale = (1.0 - lambda) / count;
+    for i in 0..render.len() {
+        let d = (render[i] - target[i]) as f64;
+        l1 += d.abs();
+        let sign = if d > 0.0 {
+            1.0
+        } else if d < 0.0 {
+            -1.0
+        } else {
+            0.0
+        };
+        grad[i] = (l1_scale * sign) as f32;
+    }
+    let scale = -lambda / count;
+    let parts: Vec<(f64, Vec<f32>)> = std::thread::scope(|s| {
+        let hs: Vec<_> = (0..channels)
+            .map(|c| {
+                let (x, y) = (&render[c * n..(c + 1) * n], &target[c * n..(c + 1) * n]);
+                s.spawn(move || ssim_channel(x, y, w, h, lambda != 0.0, scale))
+            })
+            .collect();
+        hs.into_iter().map(|h| h.join().expect("ssim thread")).collect()
+    });
+    let mut ssim_sum = 0.0;
+    for (c, (s, g)) in parts.into_iter().enumerate() {
+        ssim_sum += s;
+        if lambda != 0.0 {
+            for i in 0..n {
+                grad[c * n + i] += g[i];
+            }
+        }
+    }
+    let ssim = ssim_sum / count;
+    let l1 = l1 / count;
+    LossOutput {
+        loss: (1.0 - lambda) * l1 + lambda * (1.0 - ssim),
+        l1,
+        ssim,
+        grad,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::{Rng, SeedableRng};
+
+    #[test]
+    fn loss_grad_matches_finite_differences() {
+        let (w, h) = (17, 13);
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(4);
+        let x: Vec<f32> = (0..3 * w * h).map(|_| rng.random_range(0.1..0.9)).collect();
+        let y: Vec<f32> = (0..3 * w * h).map(|_| rng.random_range(0.0..1.0)).collect();
+        let out = loss_and_grad(&x, &y, w, h, 0.2);
+        let eps = 1e-3f32;
+        for &i in &[0usize, 5, 77, 200, 3 * w * h - 1, w * h + 40] {
+            let mut p = x.clone();
+            p[i] += eps;
+            let mut m = x.clone();
+            m[i] -= eps;
+            let fd = (loss_and_grad(&p, &y, w, h, 0.2).loss - loss_and_grad(&m, &y, w, h, 0.2).loss) / (2.0 * eps as f64);
+            let an = out.grad[i] as f64;
+            assert!((fd - an).abs() < 2e-3 * an.abs().max(1e-3), "i={i}: fd {fd} analytic {an}");
+        }
+    }
+
+    #[test]
+    fn ssim_of_identical_images_is_one_and_psnr_infinite() {
+        let (w, h) = (20, 20);
+        let x: Vec<f32> = (0..3 * w * h).map(|i| (i % 17) as f32 / 17.0).collect();
+        assert!((ssim(&x, &x, w, h, 3) - 1.0).abs() < 1e-6);
+        assert!(psnr(&x, &x).is_infinite());
+        let y: Vec<f32> = x.iter().map(|v| v + 0.1).collect();
+        assert!((psnr(&x, &y) - 20.0).abs() < 1e-3);
+        assert!(ssim(&x, &y, w, h, 3) < 1.0);
+    }
+}
