@@ -19,11 +19,11 @@
 
 pub mod adam;
 pub mod camera;
-// pub mod checkpoint;
+pub mod checkpoint;
 pub mod cli;
-// pub mod densify;
+pub mod densify;
 pub mod device;
-// pub mod images;
+pub mod images;
 pub mod layout;
 pub mod loss;
 pub mod raster;
