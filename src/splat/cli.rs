@@ -1,19 +1,88 @@
 //! Command-line entry points of the splat engine: `train`, `render`, `bench splat`.
+//!
+//! `train` and the service's `reconstruct` job both call [`super::train::reconstruct`].
+//! `bench splat` prints one JSON row per measurement (see `crate::bench`).
 
+use std::path::PathBuf;
+use std::time::Instant;
+
+use glam::DVec3;
+use rand::{Rng, SeedableRng};
+
+use super::camera::Camera;
+use super::raster::{RenderOptions, Renderer};
+use super::reference::RenderSettings;
+use super::scene::GpuScene;
+use super::train::{TrainConfig, TrainProgress};
+use super::{GpuContext, layout};
+use crate::bench::{BenchRow, emit};
 use crate::cli::CliResult;
 
 /// `gaussiangraph train DATASET`
 #[derive(Debug, clap::Args)]
 pub struct TrainArgs {
     /// Dataset folder (images/ + COLMAP model or transforms.json).
-    pub dataset: std::path::PathBuf,
+    pub dataset: PathBuf,
+    /// Where to write the trained Gaussians (Inria .ply).
+    #[arg(long, default_value = "point_cloud.ply")]
+    pub out: PathBuf,
+    /// Training options as JSON (a `TrainConfig`; missing fields take the paper defaults).
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    #[arg(long)]
+    pub iterations: Option<u32>,
+    /// Scale images by 1/N (fox at 1/4: 4).
+    #[arg(long)]
+    pub downscale: Option<u32>,
+    /// Checkpoint directory; a rerun with the same directory resumes.
+    #[arg(long)]
+    pub checkpoint_dir: Option<PathBuf>,
+    #[arg(long)]
+    pub checkpoint_interval: Option<u32>,
+    /// Evaluate held-out views every N iterations.
+    #[arg(long)]
+    pub eval_interval: Option<u32>,
+    /// Adapter index (see `--list-adapters`).
+    #[arg(long)]
+    pub adapter: Option<usize>,
 }
 
 /// `gaussiangraph render`
 #[derive(Debug, clap::Args)]
 pub struct RenderArgs {
     /// Inria .ply file to render.
-    pub ply: std::path::PathBuf,
+    pub ply: PathBuf,
+    /// Output PNG.
+    #[arg(long, default_value = "render.png")]
+    pub out: PathBuf,
+    /// Render camera `--view I` of this dataset.
+    #[arg(long)]
+    pub dataset: Option<PathBuf>,
+    #[arg(long)]
+    pub view: Option<usize>,
+    /// Image downscale for `--view`.
+    #[arg(long, default_value_t = 1)]
+    pub downscale: u32,
+    /// Look-at camera: `x,y,z`.
+    #[arg(long, value_parser = parse_vec3)]
+    pub eye: Option<DVec3>,
+    #[arg(long, value_parser = parse_vec3)]
+    pub target: Option<DVec3>,
+    #[arg(long, value_parser = parse_vec3, default_value = "0,1,0")]
+    pub up: DVec3,
+    #[arg(long, default_value_t = 60.0)]
+    pub fov_deg: f64,
+    #[arg(long, default_value_t = 800)]
+    pub width: u32,
+    #[arg(long, default_value_t = 800)]
+    pub height: u32,
+    /// Render only the Gaussians of this cluster id.
+    #[arg(long)]
+    pub cluster: Option<u32>,
+    #[arg(long)]
+    pub antialias: bool,
+    #[arg(long)]
+    pub adapter: Option<usize>,
 }
 
 /// `gaussiangraph bench splat`
@@ -22,16 +91,267 @@ pub struct BenchArgs {
     /// A run under a minute.
     #[arg(long)]
     pub quick: bool,
+    /// Adapter index.
+    #[arg(long)]
+    pub adapter: Option<usize>,
+    /// Training iterations for the fox measurement.
+    #[arg(long)]
+    pub fox_iterations: Option<u32>,
+    /// Skip the fox training measurement.
+    #[arg(long)]
+    pub no_fox: bool,
+    /// List adapters and exit.
+    #[arg(long)]
+    pub list_adapters: bool,
 }
 
-pub fn train(_args: TrainArgs) -> CliResult {
-    Err("train: the 3DGS engine is not built yet".into())
+/// Parse `x,y,z`.
+pub fn parse_vec3(s: &str) -> Result<DVec3, String> {
+    let v: Vec<f64> = s
+        .split(',')
+        .map(|p| p.trim().parse::<f64>().map_err(|e| format!("`{p}`: {e}")))
+        .collect::<Result<_, _>>()?;
+    if v.len() != 3 || v.iter().any(|x| !x.is_finite()) {
+        return Err(format!("expected three finite numbers x,y,z, got `{s}`"));
+    }
+    Ok(DVec3::new(v[0], v[1], v[2]))
 }
 
-pub fn render(_args: RenderArgs) -> CliResult {
-    Err("render: the 3DGS engine is not built yet".into())
+fn train_config(args: &TrainArgs) -> Result<TrainConfig, Box<dyn std::error::Error + Send + Sync>> {
+    let mut cfg: TrainConfig = match &args.config {
+        Some(p) => {
+            let text = std::fs::read_to_string(p).map_err(|e| format!("{}: {e}", p.display()))?;
+            serde_json::from_str(&text).map_err(|e| format!("{}: line {}: {e}", p.display(), e.line()))?
+        }
+        None => TrainConfig::default(),
+    };
+    if let Some(v) = args.iterations {
+        cfg.iterations = v;
+        cfg.position_lr_max_steps = v;
+    }
+    if let Some(v) = args.downscale {
+        cfg.downscale = v;
+    }
+    if let Some(v) = &args.checkpoint_dir {
+        cfg.checkpoint_dir = Some(v.clone());
+    }
+    if let Some(v) = args.checkpoint_interval {
+        cfg.checkpoint_interval = v;
+    }
+    if let Some(v) = args.eval_interval {
+        cfg.eval_interval = v;
+    }
+    Ok(cfg)
 }
 
-pub fn bench(_args: BenchArgs) -> CliResult {
-    Err("bench splat: the 3DGS engine is not built yet".into())
+fn progress_printer(every: u32) -> impl FnMut(&TrainProgress) -> bool {
+    move |p: &TrainProgress| {
+        if p.iteration % every == 0 || p.test_psnr.is_some() {
+            tracing::info!(
+                iteration = p.iteration,
+                loss = p.loss,
+                psnr = p.psnr,
+                gaussians = p.n_gaussians,
+                bytes_per_gaussian = p.bytes_per_gaussian,
+                test_psnr = p.test_psnr,
+                test_ssim = p.test_ssim,
+                "train"
+            );
+            eprintln!(
+                "it {:>6}/{} loss {:.4} psnr {:.2} gaussians {} ({:.0} B/G){}",
+                p.iteration,
+                p.total,
+                p.loss,
+                p.psnr,
+                p.n_gaussians,
+                p.bytes_per_gaussian,
+                p.test_psnr
+                    .map(|t| format!(" test psnr {t:.2} ssim {:.4}", p.test_ssim.unwrap_or(0.0)))
+                    .unwrap_or_default()
+            );
+        }
+        true
+    }
+}
+
+pub fn train(args: TrainArgs) -> CliResult {
+    let cfg = train_config(&args)?;
+    let ds = crate::splat::dataset::load(&args.dataset)?;
+    let ctx = GpuContext::new(args.adapter)?;
+    eprintln!("adapter: {}; {} views, {} points", ctx.adapter_name(), ds.views.len(), ds.points.len());
+    let out = super::train::reconstruct(&ctx, &ds, &cfg, &mut progress_printer(100))?;
+    crate::splat::dataset::write_ply(&args.out, &out.cloud)?;
+    eprintln!(
+        "done: {} iterations in {:.1}s ({:.2} it/s), {} Gaussians, held-out PSNR {} SSIM {} over {} views; wrote {}",
+        out.iterations,
+        out.elapsed_s,
+        out.iterations_per_s,
+        out.n_gaussians,
+        out.test_psnr.map(|v| format!("{v:.2}")).unwrap_or("-".into()),
+        out.test_ssim.map(|v| format!("{v:.4}")).unwrap_or("-".into()),
+        out.test_views,
+        args.out.display()
+    );
+    Ok(())
+}
+
+pub fn render(args: RenderArgs) -> CliResult {
+    let cloud = crate::splat::dataset::read_ply(&args.ply)?;
+    let cam = match (&args.dataset, args.view, args.eye, args.target) {
+        (Some(d), Some(i), _, _) => {
+            let ds = crate::splat::dataset::load(d)?;
+            let v = ds
+                .views
+                .get(i)
+                .ok_or_else(|| format!("--view {i}: the dataset has {} views", ds.views.len()))?;
+            Camera::from_view(v, args.downscale)
+        }
+        (_, _, Some(eye), Some(target)) => Camera::look_at(eye, target, args.up, args.fov_deg, args.width, args.height)?,
+        _ => return Err("give --dataset D --view I, or --eye x,y,z --target x,y,z".into()),
+    };
+    let ctx = GpuContext::new(args.adapter)?;
+    let opts = super::render::CloudRenderOptions {
+        subset: args.cluster.map(super::render::Subset::Cluster).unwrap_or_default(),
+        antialias: args.antialias,
+        ..Default::default()
+    };
+    let img = super::render::render_cloud(&ctx, &cloud, &cam, &opts)?;
+    std::fs::write(&args.out, img.png()?).map_err(|e| format!("{}: {e}", args.out.display()))?;
+    eprintln!("wrote {} ({}×{})", args.out.display(), cam.width, cam.height);
+    Ok(())
+}
+
+/// Random Gaussians filling a box 2.5–4.5 units in front of a camera at the origin.
+fn bench_scene(n: usize, seed: u64) -> Vec<f32> {
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    let p = layout::stride(0);
+    let mut rows = vec![0.0f32; n * p];
+    // Keep the total splat area roughly constant: size shrinks with the cube root of n.
+    let s = 0.02 * (100_000.0 / n as f32).cbrt();
+    for i in 0..n {
+        let r = &mut rows[i * p..(i + 1) * p];
+        r[0] = rng.random_range(-1.5..1.5);
+        r[1] = rng.random_range(-1.5..1.5);
+        r[2] = rng.random_range(2.5..4.5);
+        for k in 0..3 {
+            r[3 + k] = (s * rng.random_range(0.5f32..2.0)).ln();
+        }
+        r[6] = 1.0;
+        r[7] = rng.random_range(-0.5..0.5);
+        r[10] = rng.random_range(-1.0..2.0);
+        for k in 0..48 {
+            r[11 + k] = rng.random_range(-0.3..0.3);
+        }
+    }
+    rows
+}
+
+fn bench_render(ctx: &GpuContext, n: usize, reps: usize) -> Result<(), Box<dyn std::error::Error + Send + Sync>> {
+    let adapter = ctx.adapter_name();
+    let rows = bench_scene(n, n as u64);
+    let scene = GpuScene::new(ctx, &rows, 0, None)?;
+    let mut r = Renderer::new(ctx, 0)?;
+    let cam = Camera::look_at(DVec3::ZERO, DVec3::new(0.0, 0.0, 1.0), DVec3::new(0.0, -1.0, 0.0), 50.0, 800, 800)?;
+    let opts = RenderOptions {
+        settings: RenderSettings {
+            sh_degree: 3,
+            ..Default::default()
+        },
+        ..Default::default()
+    };
+    let dl = vec![1e-6f32; 3 * 800 * 800];
+    // Warm-up (allocations, pipeline compilation).
+    r.forward(ctx, &scene, &cam, &opts)?;
+    r.backward(ctx, &scene, &dl, true)?;
+    ctx.wait()?;
+    let (mut f_ms, mut b_ms) = (Vec::new(), Vec::new());
+    let mut stats = Default::default();
+    for _ in 0..reps {
+        let t = Instant::now();
+        stats = r.forward(ctx, &scene, &cam, &opts)?;
+        ctx.wait()?;
+        f_ms.push(t.elapsed().as_secs_f64() * 1e3);
+        let t = Instant::now();
+        r.backward(ctx, &scene, &dl, true)?;
+        ctx.wait()?;
+        b_ms.push(t.elapsed().as_secs_f64() * 1e3);
+    }
+    let med = |v: &mut Vec<f64>| {
+        v.sort_by(|a, b| a.partial_cmp(b).unwrap());
+        v[v.len() / 2]
+    };
+    for (metric, val) in [("forward_ms", med(&mut f_ms)), ("backward_ms", med(&mut b_ms))] {
+        emit(
+            &BenchRow::new("splat", metric, val, "ms", &adapter)
+                .with("n_gaussians", n)
+                .with("width", 800)
+                .with("height", 800)
+                .with("visible", stats.visible)
+                .with("intersections", stats.intersections)
+                .with("reps", reps),
+        );
+    }
+    emit(
+        &BenchRow::new("splat", "gpu_bytes_per_gaussian", ctx.live_bytes() as f64 / n as f64, "B", &adapter)
+            .with("n_gaussians", n),
+    );
+    Ok(())
+}
+
+pub fn bench(args: BenchArgs) -> CliResult {
+    if args.list_adapters {
+        for (i, a) in GpuContext::list_adapters().iter().enumerate() {
+            println!("{i}: {a}");
+        }
+        return Ok(());
+    }
+    let ctx = GpuContext::new(args.adapter)?;
+    let adapter = ctx.adapter_name();
+    eprintln!("adapter: {adapter}");
+    let sizes: &[usize] = if args.quick { &[100_000] } else { &[100_000, 1_000_000] };
+    for &n in sizes {
+        bench_render(&ctx, n, if args.quick { 2 } else { 5 })?;
+    }
+    if !args.no_fox {
+        let root = std::env::var_os("GG_DATA_DIR")
+            .map(PathBuf::from)
+            .unwrap_or_else(|| PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../shared/data")))
+            .join("fox");
+        let iterations = args.fox_iterations.unwrap_or(if args.quick { 100 } else { 3000 });
+        let ds = crate::splat::dataset::load(&root)?;
+        let cfg = TrainConfig {
+            iterations,
+            downscale: 4,
+            position_lr_max_steps: iterations.max(1),
+            densify_until: iterations * 3 / 4,
+            ..Default::default()
+        };
+        let out = super::train::reconstruct(&ctx, &ds, &cfg, &mut progress_printer(500))?;
+        let row = |m: &str, v: f64, u: &str| {
+            BenchRow::new("splat", m, v, u, &adapter)
+                .with("dataset", "fox")
+                .with("downscale", 4)
+                .with("iterations", iterations)
+                .with("n_gaussians", out.n_gaussians)
+        };
+        emit(&row("train_iterations_per_s", out.iterations_per_s, "it/s"));
+        emit(&row("fox_test_psnr", out.test_psnr.unwrap_or(f64::NAN), "dB").with("test_views", out.test_views));
+        emit(&row("fox_test_ssim", out.test_ssim.unwrap_or(f64::NAN), "1"));
+        emit(&row("train_bytes_per_gaussian", out.bytes_per_gaussian, "B"));
+    }
+    emit(&BenchRow::new("splat", "peak_gpu_bytes", ctx.peak_bytes() as f64, "B", &adapter));
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn parse_vec3_accepts_triples_and_rejects_the_rest() {
+        assert_eq!(parse_vec3("1, 2.5,-3").unwrap(), DVec3::new(1.0, 2.5, -3.0));
+        assert!(parse_vec3("1,2").is_err());
+        assert!(parse_vec3("1,2,x").unwrap_err().contains("`x`"));
+        assert!(parse_vec3("1,2,inf").is_err());
+    }
 }

@@ -86,9 +86,11 @@ impl GpuContext {
         };
         let info = adapter.get_info();
         let limits = adapter.limits();
+        // Subgroup reductions make the backward rasteriser several times faster where offered.
+        let features = adapter.features() & wgpu::Features::SUBGROUP;
         let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
             label: Some("gaussiangraph-splat"),
-            required_features: wgpu::Features::empty(),
+            required_features: features,
             required_limits: limits.clone(),
             ..Default::default()
         }))
@@ -116,6 +118,11 @@ impl GpuContext {
     /// The adapter's name, backend and type.
     pub fn adapter_name(&self) -> String {
         describe(&self.info)
+    }
+
+    /// Whether subgroup operations are available (selects the subgroup backward kernel).
+    pub fn has_subgroups(&self) -> bool {
+        self.device.features().contains(wgpu::Features::SUBGROUP)
     }
 
     /// The largest storage buffer this device can bind at once, in bytes.

@@ -33,7 +33,7 @@ pub mod scene;
 pub mod sh;
 pub mod shaders;
 pub mod sort;
-// pub mod train;
+pub mod train;
 
 pub use camera::Camera;
 pub use device::GpuContext;

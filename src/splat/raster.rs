@@ -178,7 +178,11 @@ impl Renderer {
             project: p("splat_project"),
             project_bwd: p("splat_project_backward"),
             raster: p("splat_rasterize"),
-            raster_bwd: p("splat_rasterize_backward"),
+            raster_bwd: if ctx.has_subgroups() {
+                p("splat_rasterize_backward_subgroup")
+            } else {
+                p("splat_rasterize_backward")
+            },
             gather: p("splat_gather_counts"),
             emit: p("splat_emit"),
             ranges: p("splat_tile_ranges"),

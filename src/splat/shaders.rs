@@ -14,6 +14,11 @@ pub const ALL: &[(&str, &str, bool)] = &[
     ("splat_project_backward", include_str!("../../shaders/splat_project_backward.wgsl"), true),
     ("splat_rasterize", include_str!("../../shaders/splat_rasterize.wgsl"), true),
     ("splat_rasterize_backward", include_str!("../../shaders/splat_rasterize_backward.wgsl"), true),
+    (
+        "splat_rasterize_backward_subgroup",
+        include_str!("../../shaders/splat_rasterize_backward_subgroup.wgsl"),
+        true,
+    ),
     ("splat_gather_counts", include_str!("../../shaders/splat_gather_counts.wgsl"), false),
     ("splat_emit", include_str!("../../shaders/splat_emit.wgsl"), true),
     ("splat_tile_ranges", include_str!("../../shaders/splat_tile_ranges.wgsl"), false),
@@ -55,7 +60,14 @@ pub fn raster_batch(channels: u32, limit: u32) -> u32 {
 /// Parse and validate a WGSL source with naga; the error text names the shader.
 pub fn validate(name: &str, src: &str) -> Result<naga::Module, String> {
     let module = naga::front::wgsl::parse_str(src).map_err(|e| format!("{name}: {}", e.emit_to_string(src)))?;
-    naga::valid::Validator::new(naga::valid::ValidationFlags::all(), naga::valid::Capabilities::default())
+    // Kernels named `*_subgroup` need the SUBGROUP capability (the renderer only uses them on
+    // adapters with wgpu's SUBGROUP feature); everything else must validate without it.
+    let caps = if name.ends_with("_subgroup") {
+        naga::valid::Capabilities::default() | naga::valid::Capabilities::SUBGROUP
+    } else {
+        naga::valid::Capabilities::default()
+    };
+    naga::valid::Validator::new(naga::valid::ValidationFlags::all(), caps)
         .validate(&module)
         .map_err(|e| format!("{name}: {}", e.emit_to_string(src)))?;
     Ok(module)

@@ -1,0 +1,93 @@
+//! Training on a synthetic scene: a known set of Gaussians rendered from 24 cameras is
+//! re-learned from random initialisation; held-out views (every 8th) must reach ≥ 30 dB.
+//! Also: resuming from a checkpoint continues where a cancelled run stopped.
+
+#[path = "common/splat.rs"]
+mod splat_common;
+
+use gaussiangraph::splat::SplatError;
+use gaussiangraph::splat::train::{Init, TrainConfig, TrainProgress, train};
+
+fn test_config(iterations: u32) -> TrainConfig {
+    TrainConfig {
+        iterations,
+        sh_degree: 0,
+        densify_from: 100,
+        densify_until: iterations * 3 / 4,
+        densify_interval: 100,
+        opacity_reset_interval: 1000,
+        position_lr_max_steps: iterations,
+        eval_interval: 0,
+        seed: 1,
+        ..Default::default()
+    }
+}
+
+#[test]
+fn train_synthetic_scene_reaches_30db_on_held_out_views() {
+    let Some(ctx) = splat_common::gpu() else { return };
+    let (ds, images, _gt) = splat_common::synthetic(&ctx, 40, 24, 64, 11);
+    let cfg = TrainConfig {
+        eval_interval: 250,
+        ..test_config(2500)
+    };
+    let init = Init::Random {
+        count: 400,
+        lo: [-0.8; 3],
+        hi: [0.8; 3],
+    };
+    let mut seen = 0;
+    let mut first_loss = None;
+    let mut last_loss = 0.0;
+    let out = train(&ctx, &ds, &images, &cfg, init, &mut |p: &TrainProgress| {
+        seen += 1;
+        if let Some(tp) = p.test_psnr {
+            eprintln!("iteration {}: held-out PSNR {tp:.2} dB, {} Gaussians", p.iteration, p.n_gaussians);
+        }
+        first_loss.get_or_insert(p.loss);
+        last_loss = p.loss;
+        true
+    })
+    .unwrap();
+    let psnr = out.test_psnr.expect("held-out views evaluated");
+    eprintln!(
+        "synthetic: held-out PSNR {psnr:.2} dB, SSIM {:.4}, {} Gaussians, {:.1} it/s, {} test views",
+        out.test_ssim.unwrap(),
+        out.n_gaussians,
+        out.iterations_per_s,
+        out.test_views
+    );
+    assert_eq!(seen, 2500);
+    assert_eq!(out.test_views, 3);
+    assert!(last_loss < first_loss.unwrap() * 0.5);
+    assert!(psnr >= 30.0, "held-out PSNR {psnr:.2} dB < 30 dB");
+}
+
+#[test]
+fn train_resumes_from_checkpoint_after_cancel() {
+    let Some(ctx) = splat_common::gpu() else { return };
+    let (ds, images, _gt) = splat_common::synthetic(&ctx, 10, 9, 32, 5);
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = TrainConfig {
+        checkpoint_dir: Some(dir.path().to_path_buf()),
+        checkpoint_interval: 50,
+        ..test_config(120)
+    };
+    let init = || Init::Random {
+        count: 100,
+        lo: [-0.7; 3],
+        hi: [0.7; 3],
+    };
+    let err = train(&ctx, &ds, &images, &cfg, init(), &mut |p: &TrainProgress| p.iteration < 70).unwrap_err();
+    assert!(matches!(err, SplatError::Cancelled { iteration: 70 }), "{err}");
+    let mut first = None;
+    let out = train(&ctx, &ds, &images, &cfg, init(), &mut |p: &TrainProgress| {
+        first.get_or_insert(p.iteration);
+        true
+    })
+    .unwrap();
+    assert_eq!(out.resumed_from, 70);
+    assert_eq!(first, Some(71));
+    assert_eq!(out.iterations, 120);
+    assert!(out.test_psnr.unwrap() > 10.0);
+}
