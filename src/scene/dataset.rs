@@ -58,6 +58,22 @@ impl Dataset {
         let rel = transforms::normalize_rel(&joined).unwrap_or(joined);
         self.root.join(rel)
     }
+
+    /// Camera centres in world coordinates, in view order.
+    pub fn camera_centers(&self) -> Vec<glam::DVec3> {
+        self.views.iter().map(|v| v.pose.center()).collect()
+    }
+
+    /// Axis-aligned bounds (min, max) of the camera centres and the sparse points; `None` only
+    /// for a dataset without views or points (which `load_dataset` never returns).
+    pub fn bounds(&self) -> Option<(glam::DVec3, glam::DVec3)> {
+        let mut it = self
+            .camera_centers()
+            .into_iter()
+            .chain(self.points.iter().map(|p| glam::DVec3::from_array(p.xyz)));
+        let first = it.next()?;
+        Some(it.fold((first, first), |(lo, hi), p| (lo.min(p), hi.max(p))))
+    }
 }
 
 /// Load and validate the dataset in `root`. See the module docs for what is checked.
@@ -225,7 +241,7 @@ mod tests {
     use super::*;
 
     #[test]
-    fn name_from_rel_is_relative_to_images() {
+    fn image_path_and_bounds_follow_views_and_points() {
         assert_eq!(name_from_rel("images/a/b.jpg"), "a/b.jpg");
         assert_eq!(name_from_rel("train/r_0.png"), "../train/r_0.png");
         let ds = Dataset {
@@ -260,5 +276,26 @@ mod tests {
             pose,
         };
         assert_eq!(ds.image_path(&v), PathBuf::from("/d/images/x/y.jpg"));
+        assert_eq!(ds.bounds(), None);
+        let mut ds = ds;
+        let moved = Pose {
+            rotation: glam::DQuat::IDENTITY,
+            translation: glam::DVec3::new(-1.0, 2.0, -3.0),
+        };
+        ds.views = vec![
+            View {
+                pose: moved,
+                ..v.clone()
+            },
+            v,
+        ];
+        ds.points = vec![super::super::types::Point3 {
+            xyz: [5.0, -7.0, 0.5],
+            rgb: [0; 3],
+        }];
+        let (lo, hi) = ds.bounds().unwrap();
+        // Centres are -R^T t: (1, -2, 3) and the origin.
+        assert_eq!(lo, glam::DVec3::new(0.0, -7.0, 0.0));
+        assert_eq!(hi, glam::DVec3::new(5.0, 0.0, 3.0));
     }
 }
