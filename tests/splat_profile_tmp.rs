@@ -12,16 +12,26 @@ fn profile() {
     let rows = layout::rows_from_cloud(&gt);
     let scene = GpuScene::new(&ctx, &rows, 0, None).unwrap();
     let mut r = Renderer::new(&ctx, 0).unwrap();
-    let size: u32 = std::env::var("SZ").map(|v| v.parse().unwrap()).unwrap_or(64);
+    let size: u32 = std::env::var("SZ")
+        .map(|v| v.parse().unwrap())
+        .unwrap_or(64);
     let cam = splat_common::orbit_camera(3, 24, 3.0, size);
-    let opts = RenderOptions { settings: RenderSettings { sh_degree: 0, ..Default::default() }, ..Default::default() };
+    let opts = RenderOptions {
+        settings: RenderSettings {
+            sh_degree: 0,
+            ..Default::default()
+        },
+        ..Default::default()
+    };
     let dl = vec![0.001f32; 3 * (size * size) as usize];
     for _ in 0..3 {
         let t = Instant::now();
         r.forward(&ctx, &scene, &cam, &opts).unwrap();
         ctx.wait().unwrap();
         let t1 = t.elapsed();
-        let _img = ctx.read::<f32>(r.image_buffer().unwrap(), 0, 3 * (size * size) as usize).unwrap();
+        let _img = ctx
+            .read::<f32>(r.image_buffer().unwrap(), 0, 3 * (size * size) as usize)
+            .unwrap();
         let t2 = t.elapsed();
         r.backward(&ctx, &scene, &dl, true).unwrap();
         ctx.wait().unwrap();

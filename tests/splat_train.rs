@@ -8,14 +8,17 @@ mod splat_common;
 use gaussiangraph::splat::SplatError;
 use gaussiangraph::splat::train::{Init, TrainConfig, TrainProgress, train};
 
+/// The 3DGS schedule compressed to a short run: densify during the first half, one opacity
+/// reset, the second half refines. The growth cap keeps the CI run small.
 fn test_config(iterations: u32) -> TrainConfig {
     TrainConfig {
         iterations,
         sh_degree: 0,
         densify_from: 100,
-        densify_until: iterations * 3 / 4,
+        densify_until: iterations / 2,
         densify_interval: 100,
-        opacity_reset_interval: 1000,
+        opacity_reset_interval: iterations / 4,
+        max_gaussians: 1500,
         position_lr_max_steps: iterations,
         eval_interval: 0,
         seed: 1,
@@ -25,11 +28,13 @@ fn test_config(iterations: u32) -> TrainConfig {
 
 #[test]
 fn train_synthetic_scene_reaches_30db_on_held_out_views() {
-    let Some(ctx) = splat_common::gpu() else { return };
+    let Some(ctx) = splat_common::gpu() else {
+        return;
+    };
     let (ds, images, _gt) = splat_common::synthetic(&ctx, 40, 24, 64, 11);
     let cfg = TrainConfig {
         eval_interval: 250,
-        ..test_config(2500)
+        ..test_config(2000)
     };
     let init = Init::Random {
         count: 400,
@@ -42,7 +47,10 @@ fn train_synthetic_scene_reaches_30db_on_held_out_views() {
     let out = train(&ctx, &ds, &images, &cfg, init, &mut |p: &TrainProgress| {
         seen += 1;
         if let Some(tp) = p.test_psnr {
-            eprintln!("iteration {}: held-out PSNR {tp:.2} dB, {} Gaussians", p.iteration, p.n_gaussians);
+            eprintln!(
+                "iteration {}: held-out PSNR {tp:.2} dB, {} Gaussians",
+                p.iteration, p.n_gaussians
+            );
         }
         first_loss.get_or_insert(p.loss);
         last_loss = p.loss;
@@ -57,7 +65,7 @@ fn train_synthetic_scene_reaches_30db_on_held_out_views() {
         out.iterations_per_s,
         out.test_views
     );
-    assert_eq!(seen, 2500);
+    assert_eq!(seen, 2000);
     assert_eq!(out.test_views, 3);
     assert!(last_loss < first_loss.unwrap() * 0.5);
     assert!(psnr >= 30.0, "held-out PSNR {psnr:.2} dB < 30 dB");
@@ -65,7 +73,9 @@ fn train_synthetic_scene_reaches_30db_on_held_out_views() {
 
 #[test]
 fn train_resumes_from_checkpoint_after_cancel() {
-    let Some(ctx) = splat_common::gpu() else { return };
+    let Some(ctx) = splat_common::gpu() else {
+        return;
+    };
     let (ds, images, _gt) = splat_common::synthetic(&ctx, 10, 9, 32, 5);
     let dir = tempfile::tempdir().unwrap();
     let cfg = TrainConfig {
@@ -78,13 +88,31 @@ fn train_resumes_from_checkpoint_after_cancel() {
         lo: [-0.7; 3],
         hi: [0.7; 3],
     };
-    let err = train(&ctx, &ds, &images, &cfg, init(), &mut |p: &TrainProgress| p.iteration < 70).unwrap_err();
-    assert!(matches!(err, SplatError::Cancelled { iteration: 70 }), "{err}");
+    let err = train(
+        &ctx,
+        &ds,
+        &images,
+        &cfg,
+        init(),
+        &mut |p: &TrainProgress| p.iteration < 70,
+    )
+    .unwrap_err();
+    assert!(
+        matches!(err, SplatError::Cancelled { iteration: 70 }),
+        "{err}"
+    );
     let mut first = None;
-    let out = train(&ctx, &ds, &images, &cfg, init(), &mut |p: &TrainProgress| {
-        first.get_or_insert(p.iteration);
-        true
-    })
+    let out = train(
+        &ctx,
+        &ds,
+        &images,
+        &cfg,
+        init(),
+        &mut |p: &TrainProgress| {
+            first.get_or_insert(p.iteration);
+            true
+        },
+    )
     .unwrap();
     assert_eq!(out.resumed_from, 70);
     assert_eq!(first, Some(71));

@@ -60,9 +60,18 @@ impl Adam {
     }
 
     /// Apply step `step` (1-based) with per-column learning rates `lr` (length = stride).
-    pub fn step(&self, ctx: &GpuContext, scene: &GpuScene, lr: &[f32], step: u32) -> Result<(), SplatError> {
+    pub fn step(
+        &self,
+        ctx: &GpuContext,
+        scene: &GpuScene,
+        lr: &[f32],
+        step: u32,
+    ) -> Result<(), SplatError> {
         if lr.len() != scene.stride || lr.len() > 96 {
-            return Err(SplatError::invalid("lr", format!("need {} learning rates, got {}", scene.stride, lr.len())));
+            return Err(SplatError::invalid(
+                "lr",
+                format!("need {} learning rates, got {}", scene.stride, lr.len()),
+            ));
         }
         if step == 0 {
             return Err(SplatError::invalid("step", "Adam steps count from 1"));
@@ -80,14 +89,31 @@ impl Adam {
         for (i, &l) in lr.iter().enumerate() {
             u.lr[i / 4][i % 4] = l;
         }
-        ctx.queue.write_buffer(&self.uniform, 0, bytemuck::bytes_of(&u));
+        ctx.queue
+            .write_buffer(&self.uniform, 0, bytemuck::bytes_of(&u));
         let mut enc = ctx.device.create_command_encoder(&Default::default());
         for c in &scene.chunks {
             if c.count == 0 {
                 continue;
             }
-            let bg = shaders::bind(ctx, &self.pipeline, &[&self.uniform, &c.uniform, &c.params, &c.grads, &c.adam_m, &c.adam_v]);
-            shaders::dispatch(&mut enc, &self.pipeline, &bg, grid(c.count as u64 * scene.stride as u64, 256));
+            let bg = shaders::bind(
+                ctx,
+                &self.pipeline,
+                &[
+                    &self.uniform,
+                    &c.uniform,
+                    &c.params,
+                    &c.grads,
+                    &c.adam_m,
+                    &c.adam_v,
+                ],
+            );
+            shaders::dispatch(
+                &mut enc,
+                &self.pipeline,
+                &bg,
+                grid(c.count as u64 * scene.stride as u64, 256),
+            );
         }
         ctx.queue.submit([enc.finish()]);
         Ok(())
@@ -95,7 +121,15 @@ impl Adam {
 }
 
 /// CPU reference of one Adam step (f64), on flat rows of `lr.len()` columns.
-pub fn adam_step_cpu(cfg: &AdamConfig, params: &mut [f64], grads: &[f64], m: &mut [f64], v: &mut [f64], lr: &[f64], step: u32) {
+pub fn adam_step_cpu(
+    cfg: &AdamConfig,
+    params: &mut [f64],
+    grads: &[f64],
+    m: &mut [f64],
+    v: &mut [f64],
+    lr: &[f64],
+    step: u32,
+) {
     let (b1, b2) = (cfg.beta1 as f64, cfg.beta2 as f64);
     let bc1 = 1.0 - b1.powi(step as i32);
     let bc2 = 1.0 - b2.powi(step as i32);
@@ -114,7 +148,9 @@ mod tests {
 
     #[test]
     fn gpu_adam_matches_cpu_reference_over_several_steps() {
-        let Some(ctx) = crate::splat::device::test_context() else { return };
+        let Some(ctx) = crate::splat::device::test_context() else {
+            return;
+        };
         let fd = 3;
         let p = crate::splat::layout::stride(fd);
         let n = 301;
@@ -135,14 +171,19 @@ mod tests {
             let g: Vec<f32> = (0..n * p).map(|_| rng.random_range(-2.0..2.0)).collect();
             for c in &scene.chunks {
                 let (a, b) = (c.offset as usize * p, (c.offset + c.count) as usize * p);
-                ctx.queue.write_buffer(&c.grads, 0, bytemuck::cast_slice(&g[a..b]));
+                ctx.queue
+                    .write_buffer(&c.grads, 0, bytemuck::cast_slice(&g[a..b]));
             }
             adam.step(&ctx, &scene, &lr, step).unwrap();
             let g64: Vec<f64> = g.iter().map(|&x| x as f64).collect();
             adam_step_cpu(&cfg, &mut cp, &g64, &mut cm, &mut cv, &lr64, step);
         }
         let gp = scene.read_params(&ctx).unwrap();
-        let max = gp.iter().zip(&cp).map(|(a, b)| (*a as f64 - b).abs()).fold(0.0, f64::max);
+        let max = gp
+            .iter()
+            .zip(&cp)
+            .map(|(a, b)| (*a as f64 - b).abs())
+            .fold(0.0, f64::max);
         assert!(max < 1e-5, "max abs difference {max}");
         let moved = gp.iter().zip(&rows).filter(|(a, b)| a != b).count();
         assert!(moved > n * p * 9 / 10);
@@ -150,7 +191,9 @@ mod tests {
 
     #[test]
     fn adam_step_rejects_wrong_lr_length_and_step_zero() {
-        let Some(ctx) = crate::splat::device::test_context() else { return };
+        let Some(ctx) = crate::splat::device::test_context() else {
+            return;
+        };
         let scene = GpuScene::new(&ctx, &[0.0; 59], 0, None).unwrap();
         let adam = Adam::new(&ctx, AdamConfig::default());
         assert!(adam.step(&ctx, &scene, &[0.1; 3], 1).is_err());

@@ -66,28 +66,42 @@ pub fn parse(bytes: &[u8], file: &str) -> Result<Checkpoint, SplatError> {
         message: m,
     };
     if bytes.len() < HEADER {
-        return Err(bad(format!("{} bytes is shorter than the {HEADER}-byte header", bytes.len())));
+        return Err(bad(format!(
+            "{} bytes is shorter than the {HEADER}-byte header",
+            bytes.len()
+        )));
     }
     if &bytes[..8] != MAGIC {
-        return Err(bad("bad magic at byte 0 (not a gaussiangraph splat checkpoint)".into()));
+        return Err(bad(
+            "bad magic at byte 0 (not a gaussiangraph splat checkpoint)".into(),
+        ));
     }
     let u32_at = |o: usize| u32::from_le_bytes(bytes[o..o + 4].try_into().expect("4 bytes"));
     let version = u32_at(8);
     if version != VERSION {
-        return Err(bad(format!("byte 8: version {version}, expected {VERSION}")));
+        return Err(bad(format!(
+            "byte 8: version {version}, expected {VERSION}"
+        )));
     }
     let iteration = u32_at(12);
     let feature_dim = u32_at(16) as usize;
     if feature_dim > super::layout::MAX_FEATURES {
-        return Err(bad(format!("byte 16: feature_dim {feature_dim} exceeds 16")));
+        return Err(bad(format!(
+            "byte 16: feature_dim {feature_dim} exceeds 16"
+        )));
     }
     let n = u64::from_le_bytes(bytes[24..32].try_into().expect("8 bytes"));
     let per = stride(feature_dim) as u64;
-    let expected = (HEADER as u64).checked_add(n.checked_mul(per * 12).ok_or_else(|| bad(format!("byte 24: count {n} overflows")))?);
+    let expected = (HEADER as u64).checked_add(
+        n.checked_mul(per * 12)
+            .ok_or_else(|| bad(format!("byte 24: count {n} overflows")))?,
+    );
     if expected != Some(bytes.len() as u64) {
         return Err(bad(format!(
             "byte 24: {n} Gaussians need {} bytes, file has {}",
-            expected.map(|e| e.to_string()).unwrap_or_else(|| "too many".into()),
+            expected
+                .map(|e| e.to_string())
+                .unwrap_or_else(|| "too many".into()),
             bytes.len()
         )));
     }
@@ -155,31 +169,46 @@ mod tests {
         let good = std::fs::read(path_in(dir.path())).unwrap();
         let cases: Vec<(Vec<u8>, &str)> = vec![
             (good[..10].to_vec(), "header"),
-            ({
-                let mut b = good.clone();
-                b[0] = b'X';
-                b
-            }, "magic"),
-            ({
-                let mut b = good.clone();
-                b[8] = 9;
-                b
-            }, "version"),
-            ({
-                let mut b = good.clone();
-                b[16] = 40;
-                b
-            }, "feature_dim"),
+            (
+                {
+                    let mut b = good.clone();
+                    b[0] = b'X';
+                    b
+                },
+                "magic",
+            ),
+            (
+                {
+                    let mut b = good.clone();
+                    b[8] = 9;
+                    b
+                },
+                "version",
+            ),
+            (
+                {
+                    let mut b = good.clone();
+                    b[16] = 40;
+                    b
+                },
+                "feature_dim",
+            ),
             (good[..good.len() - 4].to_vec(), "byte 24"),
-            ({
-                let mut b = good.clone();
-                b[24..32].copy_from_slice(&u64::MAX.to_le_bytes());
-                b
-            }, "byte 24"),
+            (
+                {
+                    let mut b = good.clone();
+                    b[24..32].copy_from_slice(&u64::MAX.to_le_bytes());
+                    b
+                },
+                "byte 24",
+            ),
         ];
         for (bytes, want) in cases {
             let err = parse(&bytes, "ck.bin").unwrap_err().to_string();
-            assert!(err.contains(want) && err.contains("ck.bin"), "{err} should mention {want}");
+            assert!(
+                err.contains(want) && err.contains("ck.bin"),
+                "{err} should mention {want}"
+            );
         }
     }
 }

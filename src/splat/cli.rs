@@ -105,6 +105,33 @@ pub struct BenchArgs {
     pub list_adapters: bool,
 }
 
+type BoxError = Box<dyn std::error::Error + Send + Sync>;
+
+fn load_dataset(root: &std::path::Path) -> Result<crate::scene::Dataset, BoxError> {
+    let ds = crate::scene::load_dataset(root, &crate::scene::LoadOptions::default())?;
+    for w in &ds.warnings {
+        eprintln!("warning: {w}");
+    }
+    Ok(ds)
+}
+
+fn read_ply_file(path: &std::path::Path) -> Result<crate::scene::GaussianCloud, BoxError> {
+    let bytes = std::fs::read(path).map_err(|e| format!("{}: {e}", path.display()))?;
+    Ok(crate::scene::read_ply(&bytes, &path.display().to_string())?)
+}
+
+/// Write a PLY via a temporary name and rename, so a crash leaves no half-written file.
+fn write_ply_file(
+    path: &std::path::Path,
+    cloud: &crate::scene::GaussianCloud,
+) -> Result<(), BoxError> {
+    let bytes = crate::scene::try_write_ply(cloud)?;
+    let tmp = path.with_extension("ply.tmp");
+    std::fs::write(&tmp, bytes).map_err(|e| format!("{}: {e}", tmp.display()))?;
+    std::fs::rename(&tmp, path).map_err(|e| format!("{}: {e}", path.display()))?;
+    Ok(())
+}
+
 /// Parse `x,y,z`.
 pub fn parse_vec3(s: &str) -> Result<DVec3, String> {
     let v: Vec<f64> = s
@@ -117,11 +144,12 @@ pub fn parse_vec3(s: &str) -> Result<DVec3, String> {
     Ok(DVec3::new(v[0], v[1], v[2]))
 }
 
-fn train_config(args: &TrainArgs) -> Result<TrainConfig, Box<dyn std::error::Error + Send + Sync>> {
+fn train_config(args: &TrainArgs) -> Result<TrainConfig, BoxError> {
     let mut cfg: TrainConfig = match &args.config {
         Some(p) => {
             let text = std::fs::read_to_string(p).map_err(|e| format!("{}: {e}", p.display()))?;
-            serde_json::from_str(&text).map_err(|e| format!("{}: line {}: {e}", p.display(), e.line()))?
+            serde_json::from_str(&text)
+                .map_err(|e| format!("{}: line {}: {e}", p.display(), e.line()))?
         }
         None => TrainConfig::default(),
     };
@@ -146,7 +174,7 @@ fn train_config(args: &TrainArgs) -> Result<TrainConfig, Box<dyn std::error::Err
 
 fn progress_printer(every: u32) -> impl FnMut(&TrainProgress) -> bool {
     move |p: &TrainProgress| {
-        if p.iteration % every == 0 || p.test_psnr.is_some() {
+        if p.iteration.is_multiple_of(every) || p.test_psnr.is_some() {
             tracing::info!(
                 iteration = p.iteration,
                 loss = p.loss,
@@ -176,19 +204,28 @@ fn progress_printer(every: u32) -> impl FnMut(&TrainProgress) -> bool {
 
 pub fn train(args: TrainArgs) -> CliResult {
     let cfg = train_config(&args)?;
-    let ds = crate::splat::dataset::load(&args.dataset)?;
+    let ds = load_dataset(&args.dataset)?;
     let ctx = GpuContext::new(args.adapter)?;
-    eprintln!("adapter: {}; {} views, {} points", ctx.adapter_name(), ds.views.len(), ds.points.len());
+    eprintln!(
+        "adapter: {}; {} views, {} points",
+        ctx.adapter_name(),
+        ds.views.len(),
+        ds.points.len()
+    );
     let out = super::train::reconstruct(&ctx, &ds, &cfg, &mut progress_printer(100))?;
-    crate::splat::dataset::write_ply(&args.out, &out.cloud)?;
+    write_ply_file(&args.out, &out.cloud)?;
     eprintln!(
         "done: {} iterations in {:.1}s ({:.2} it/s), {} Gaussians, held-out PSNR {} SSIM {} over {} views; wrote {}",
         out.iterations,
         out.elapsed_s,
         out.iterations_per_s,
         out.n_gaussians,
-        out.test_psnr.map(|v| format!("{v:.2}")).unwrap_or("-".into()),
-        out.test_ssim.map(|v| format!("{v:.4}")).unwrap_or("-".into()),
+        out.test_psnr
+            .map(|v| format!("{v:.2}"))
+            .unwrap_or("-".into()),
+        out.test_ssim
+            .map(|v| format!("{v:.4}"))
+            .unwrap_or("-".into()),
         out.test_views,
         args.out.display()
     );
@@ -196,28 +233,38 @@ pub fn train(args: TrainArgs) -> CliResult {
 }
 
 pub fn render(args: RenderArgs) -> CliResult {
-    let cloud = crate::splat::dataset::read_ply(&args.ply)?;
+    let cloud = read_ply_file(&args.ply)?;
     let cam = match (&args.dataset, args.view, args.eye, args.target) {
         (Some(d), Some(i), _, _) => {
-            let ds = crate::splat::dataset::load(d)?;
+            let ds = load_dataset(d)?;
             let v = ds
                 .views
                 .get(i)
                 .ok_or_else(|| format!("--view {i}: the dataset has {} views", ds.views.len()))?;
             Camera::from_view(v, args.downscale)
         }
-        (_, _, Some(eye), Some(target)) => Camera::look_at(eye, target, args.up, args.fov_deg, args.width, args.height)?,
+        (_, _, Some(eye), Some(target)) => {
+            Camera::look_at(eye, target, args.up, args.fov_deg, args.width, args.height)?
+        }
         _ => return Err("give --dataset D --view I, or --eye x,y,z --target x,y,z".into()),
     };
     let ctx = GpuContext::new(args.adapter)?;
     let opts = super::render::CloudRenderOptions {
-        subset: args.cluster.map(super::render::Subset::Cluster).unwrap_or_default(),
+        subset: args
+            .cluster
+            .map(super::render::Subset::Cluster)
+            .unwrap_or_default(),
         antialias: args.antialias,
         ..Default::default()
     };
     let img = super::render::render_cloud(&ctx, &cloud, &cam, &opts)?;
     std::fs::write(&args.out, img.png()?).map_err(|e| format!("{}: {e}", args.out.display()))?;
-    eprintln!("wrote {} ({}×{})", args.out.display(), cam.width, cam.height);
+    eprintln!(
+        "wrote {} ({}×{})",
+        args.out.display(),
+        cam.width,
+        cam.height
+    );
     Ok(())
 }
 
@@ -246,12 +293,19 @@ fn bench_scene(n: usize, seed: u64) -> Vec<f32> {
     rows
 }
 
-fn bench_render(ctx: &GpuContext, n: usize, reps: usize) -> Result<(), Box<dyn std::error::Error + Send + Sync>> {
+fn bench_render(ctx: &GpuContext, n: usize, reps: usize) -> Result<(), BoxError> {
     let adapter = ctx.adapter_name();
     let rows = bench_scene(n, n as u64);
     let scene = GpuScene::new(ctx, &rows, 0, None)?;
     let mut r = Renderer::new(ctx, 0)?;
-    let cam = Camera::look_at(DVec3::ZERO, DVec3::new(0.0, 0.0, 1.0), DVec3::new(0.0, -1.0, 0.0), 50.0, 800, 800)?;
+    let cam = Camera::look_at(
+        DVec3::ZERO,
+        DVec3::new(0.0, 0.0, 1.0),
+        DVec3::new(0.0, -1.0, 0.0),
+        50.0,
+        800,
+        800,
+    )?;
     let opts = RenderOptions {
         settings: RenderSettings {
             sh_degree: 3,
@@ -280,7 +334,10 @@ fn bench_render(ctx: &GpuContext, n: usize, reps: usize) -> Result<(), Box<dyn s
         v.sort_by(|a, b| a.partial_cmp(b).unwrap());
         v[v.len() / 2]
     };
-    for (metric, val) in [("forward_ms", med(&mut f_ms)), ("backward_ms", med(&mut b_ms))] {
+    for (metric, val) in [
+        ("forward_ms", med(&mut f_ms)),
+        ("backward_ms", med(&mut b_ms)),
+    ] {
         emit(
             &BenchRow::new("splat", metric, val, "ms", &adapter)
                 .with("n_gaussians", n)
@@ -292,8 +349,14 @@ fn bench_render(ctx: &GpuContext, n: usize, reps: usize) -> Result<(), Box<dyn s
         );
     }
     emit(
-        &BenchRow::new("splat", "gpu_bytes_per_gaussian", ctx.live_bytes() as f64 / n as f64, "B", &adapter)
-            .with("n_gaussians", n),
+        &BenchRow::new(
+            "splat",
+            "gpu_bytes_per_gaussian",
+            ctx.live_bytes() as f64 / n as f64,
+            "B",
+            &adapter,
+        )
+        .with("n_gaussians", n),
     );
     Ok(())
 }
@@ -308,17 +371,25 @@ pub fn bench(args: BenchArgs) -> CliResult {
     let ctx = GpuContext::new(args.adapter)?;
     let adapter = ctx.adapter_name();
     eprintln!("adapter: {adapter}");
-    let sizes: &[usize] = if args.quick { &[100_000] } else { &[100_000, 1_000_000] };
+    let sizes: &[usize] = if args.quick {
+        &[100_000]
+    } else {
+        &[100_000, 1_000_000]
+    };
     for &n in sizes {
         bench_render(&ctx, n, if args.quick { 2 } else { 5 })?;
     }
     if !args.no_fox {
         let root = std::env::var_os("GG_DATA_DIR")
             .map(PathBuf::from)
-            .unwrap_or_else(|| PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../shared/data")))
+            .unwrap_or_else(|| {
+                PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../shared/data"))
+            })
             .join("fox");
-        let iterations = args.fox_iterations.unwrap_or(if args.quick { 100 } else { 3000 });
-        let ds = crate::splat::dataset::load(&root)?;
+        let iterations = args
+            .fox_iterations
+            .unwrap_or(if args.quick { 100 } else { 3000 });
+        let ds = load_dataset(&root)?;
         let cfg = TrainConfig {
             iterations,
             downscale: 4,
@@ -335,11 +406,28 @@ pub fn bench(args: BenchArgs) -> CliResult {
                 .with("n_gaussians", out.n_gaussians)
         };
         emit(&row("train_iterations_per_s", out.iterations_per_s, "it/s"));
-        emit(&row("fox_test_psnr", out.test_psnr.unwrap_or(f64::NAN), "dB").with("test_views", out.test_views));
-        emit(&row("fox_test_ssim", out.test_ssim.unwrap_or(f64::NAN), "1"));
-        emit(&row("train_bytes_per_gaussian", out.bytes_per_gaussian, "B"));
+        emit(
+            &row("fox_test_psnr", out.test_psnr.unwrap_or(f64::NAN), "dB")
+                .with("test_views", out.test_views),
+        );
+        emit(&row(
+            "fox_test_ssim",
+            out.test_ssim.unwrap_or(f64::NAN),
+            "1",
+        ));
+        emit(&row(
+            "train_bytes_per_gaussian",
+            out.bytes_per_gaussian,
+            "B",
+        ));
     }
-    emit(&BenchRow::new("splat", "peak_gpu_bytes", ctx.peak_bytes() as f64, "B", &adapter));
+    emit(&BenchRow::new(
+        "splat",
+        "peak_gpu_bytes",
+        ctx.peak_bytes() as f64,
+        "B",
+        &adapter,
+    ));
     Ok(())
 }
 

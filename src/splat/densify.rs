@@ -66,7 +66,12 @@ fn inverse_sigmoid(y: f32) -> f32 {
 }
 
 /// Clone, split and prune, given statistics (4 per Gaussian: gradient sum, count, max radius).
-pub fn densify_and_prune(state: &HostState, stats: &[f32], p: &DensifyParams, rng: &mut impl Rng) -> (HostState, DensifyReport) {
+pub fn densify_and_prune(
+    state: &HostState,
+    stats: &[f32],
+    p: &DensifyParams,
+    rng: &mut impl Rng,
+) -> (HostState, DensifyReport) {
     let st = stride(state.feature_dim);
     let n = state.len();
     let mut out = HostState {
@@ -84,7 +89,10 @@ pub fn densify_and_prune(state: &HostState, stats: &[f32], p: &DensifyParams, rn
         let row = &state.rows[i * st..(i + 1) * st];
         let (sum, count, max_r) = (stats[4 * i], stats[4 * i + 1], stats[4 * i + 2]);
         let grad = if count > 0.0 { sum / count } else { 0.0 };
-        let max_scale = row[LOG_SCALE..LOG_SCALE + 3].iter().fold(f32::MIN, |a, &b| a.max(b)).exp();
+        let max_scale = row[LOG_SCALE..LOG_SCALE + 3]
+            .iter()
+            .fold(f32::MIN, |a, &b| a.max(b))
+            .exp();
         let big_world = max_scale > p.max_world_size * p.extent;
         let big_screen = p.max_screen_size.is_some_and(|s| max_r > s);
         let prune = |r: &[f32]| sigmoid(r[OPACITY]) < p.min_opacity;
@@ -110,7 +118,12 @@ pub fn densify_and_prune(state: &HostState, stats: &[f32], p: &DensifyParams, rn
             // Split into two samples of the Gaussian, each 1.6× smaller; the original goes.
             report.split += 1;
             grown += 1;
-            let q = [row[ROT] as f64, row[ROT + 1] as f64, row[ROT + 2] as f64, row[ROT + 3] as f64];
+            let q = [
+                row[ROT] as f64,
+                row[ROT + 1] as f64,
+                row[ROT + 2] as f64,
+                row[ROT + 3] as f64,
+            ];
             let ql = q.iter().map(|x| x * x).sum::<f64>().sqrt().max(1e-12);
             let r = quat_to_mat([q[0] / ql, q[1] / ql, q[2] / ql, q[3] / ql]);
             for _ in 0..2 {
@@ -177,7 +190,10 @@ pub fn knn_mean_sq_dist(points: &[[f32; 3]], k: usize) -> Vec<f32> {
     let ext: Vec<f32> = (0..3).map(|a| (hi[a] - lo[a]).max(1e-6)).collect();
     let vol: f32 = ext.iter().product();
     let cell = (vol / n as f32 * 4.0).cbrt().max(1e-6);
-    let dims: Vec<i64> = ext.iter().map(|e| ((e / cell).ceil() as i64).clamp(1, 1 << 20)).collect();
+    let dims: Vec<i64> = ext
+        .iter()
+        .map(|e| ((e / cell).ceil() as i64).clamp(1, 1 << 20))
+        .collect();
     let key = |c: [i64; 3]| (c[0] * dims[1] + c[1]) * dims[2] + c[2];
     let cell_of = |p: &[f32; 3]| -> [i64; 3] {
         let mut c = [0i64; 3];
@@ -239,7 +255,12 @@ pub fn knn_mean_sq_dist(points: &[[f32; 3]], k: usize) -> Vec<f32> {
 
 /// Initial rows from coloured points (3DGS initialisation); feature channels get small
 /// random values (as the instance features of the next stage expect).
-pub fn rows_from_points(xyz: &[[f32; 3]], rgb: &[[f32; 3]], feature_dim: usize, rng: &mut impl Rng) -> Vec<f32> {
+pub fn rows_from_points(
+    xyz: &[[f32; 3]],
+    rgb: &[[f32; 3]],
+    feature_dim: usize,
+    rng: &mut impl Rng,
+) -> Vec<f32> {
     let st = stride(feature_dim);
     let d2 = knn_mean_sq_dist(xyz, 3);
     let mut rows = vec![0.0f32; xyz.len() * st];
@@ -313,7 +334,14 @@ mod tests {
         ];
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
         let (out, rep) = densify_and_prune(&s, &stats, &params(), &mut rng);
-        assert_eq!(rep, DensifyReport { cloned: 1, split: 1, pruned: 1 });
+        assert_eq!(
+            rep,
+            DensifyReport {
+                cloned: 1,
+                split: 1,
+                pruned: 1
+            }
+        );
         // Kept: 0, 3; new: clone of 0, two children of 1.
         assert_eq!(out.len(), 5);
         assert_eq!(out.rows[0], 0.0);
@@ -356,7 +384,13 @@ mod tests {
     fn knn_matches_brute_force() {
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(2);
         let pts: Vec<[f32; 3]> = (0..500)
-            .map(|_| [rng.random_range(0.0..1.0), rng.random_range(0.0..3.0), rng.random_range(0.0..0.1)])
+            .map(|_| {
+                [
+                    rng.random_range(0.0..1.0),
+                    rng.random_range(0.0..3.0),
+                    rng.random_range(0.0..0.1),
+                ]
+            })
             .collect();
         let got = knn_mean_sq_dist(&pts, 3);
         for (i, p) in pts.iter().enumerate() {
@@ -368,7 +402,11 @@ mod tests {
                 .collect();
             d.sort_by(|a, b| a.partial_cmp(b).unwrap());
             let want = d[..3].iter().sum::<f32>() / 3.0;
-            assert!((got[i] - want).abs() <= 1e-6 * want.max(1e-6), "point {i}: {} vs {want}", got[i]);
+            assert!(
+                (got[i] - want).abs() <= 1e-6 * want.max(1e-6),
+                "point {i}: {} vs {want}",
+                got[i]
+            );
         }
     }
 }

@@ -51,7 +51,9 @@ pub struct GpuContext {
 
 impl std::fmt::Debug for GpuContext {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("GpuContext").field("adapter", &self.info.name).finish()
+        f.debug_struct("GpuContext")
+            .field("adapter", &self.info.name)
+            .finish()
     }
 }
 
@@ -74,9 +76,9 @@ impl GpuContext {
             Some(i) => {
                 let all = pollster::block_on(instance.enumerate_adapters(wgpu::Backends::all()));
                 let n = all.len();
-                all.into_iter()
-                    .nth(i)
-                    .ok_or_else(|| SplatError::NoAdapter(format!("adapter index {i} out of range ({n} adapters)")))?
+                all.into_iter().nth(i).ok_or_else(|| {
+                    SplatError::NoAdapter(format!("adapter index {i} out of range ({n} adapters)"))
+                })?
             }
             None => pollster::block_on(instance.request_adapter(&wgpu::RequestAdapterOptions {
                 power_preference: wgpu::PowerPreference::HighPerformance,
@@ -127,7 +129,9 @@ impl GpuContext {
 
     /// The largest storage buffer this device can bind at once, in bytes.
     pub fn max_binding(&self) -> u64 {
-        (self.limits.max_storage_buffer_binding_size as u64).min(self.limits.max_buffer_size)
+        self.limits
+            .max_storage_buffer_binding_size
+            .min(self.limits.max_buffer_size)
     }
 
     /// Bytes held by live engine buffers.
@@ -168,7 +172,9 @@ impl GpuContext {
         self.buffer(
             label,
             size,
-            wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_DST | wgpu::BufferUsages::COPY_SRC,
+            wgpu::BufferUsages::STORAGE
+                | wgpu::BufferUsages::COPY_DST
+                | wgpu::BufferUsages::COPY_SRC,
         )
     }
 
@@ -183,12 +189,21 @@ impl GpuContext {
 
     /// A uniform buffer of `size` bytes.
     pub fn uniform(&self, label: &str, size: u64) -> GpuBuffer {
-        self.buffer(label, size, wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST)
+        self.buffer(
+            label,
+            size,
+            wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST,
+        )
     }
 
     /// Copy `count` elements of `T` starting at element `offset` back to the host. Waits for
     /// all submitted work.
-    pub fn read<T: bytemuck::Pod>(&self, buf: &wgpu::Buffer, offset: u64, count: usize) -> Result<Vec<T>, SplatError> {
+    pub fn read<T: bytemuck::Pod>(
+        &self,
+        buf: &wgpu::Buffer,
+        offset: u64,
+        count: usize,
+    ) -> Result<Vec<T>, SplatError> {
         let elem = std::mem::size_of::<T>() as u64;
         let bytes = count as u64 * elem;
         if bytes == 0 {
@@ -248,20 +263,6 @@ pub fn grid(threads: u64, wg: u32) -> (u32, u32) {
     (x as u32, y as u32)
 }
 
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn grid_covers_all_threads_within_dimension_limits() {
-        for &n in &[0u64, 1, 255, 256, 257, 65535 * 256, 65535 * 256 + 1, 40_000_000] {
-            let (x, y) = grid(n, 256);
-            assert!(x <= 65535 && y <= 65535);
-            assert!(x as u64 * y as u64 * 256 >= n);
-        }
-    }
-}
-
 /// A context for GPU tests, or `None` (with a loud message) when this machine has no adapter.
 /// (Mesa may warn that `XDG_RUNTIME_DIR` is unset; run tests with it pointing at a 0700 dir
 /// to silence that — setting it from inside the process would need `unsafe`.)
@@ -272,6 +273,29 @@ pub fn test_context() -> Option<GpuContext> {
         Err(e) => {
             eprintln!("\n!!!!!!!! SKIPPING GPU TEST: no wgpu adapter ({e}) !!!!!!!!\n");
             None
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn grid_covers_all_threads_within_dimension_limits() {
+        for &n in &[
+            0u64,
+            1,
+            255,
+            256,
+            257,
+            65535 * 256,
+            65535 * 256 + 1,
+            40_000_000,
+        ] {
+            let (x, y) = grid(n, 256);
+            assert!(x <= 65535 && y <= 65535);
+            assert!(x as u64 * y as u64 * 256 >= n);
         }
     }
 }

@@ -26,11 +26,20 @@ impl Image {
                 data[c * n + i] = p[c] as f32 / 255.0;
             }
         }
-        Image { width: w, height: h, data }
+        Image {
+            width: w,
+            height: h,
+            data,
+        }
     }
 
     /// Planar floats (≥ 3 planes; extra planes ignored) to RGBA8 with the given alpha plane.
-    pub fn planar_to_rgba8(data: &[f32], width: u32, height: u32, alpha: Option<&[f32]>) -> image::RgbaImage {
+    pub fn planar_to_rgba8(
+        data: &[f32],
+        width: u32,
+        height: u32,
+        alpha: Option<&[f32]>,
+    ) -> image::RgbaImage {
         let n = (width * height) as usize;
         let q = |v: f32| (v.clamp(0.0, 1.0) * 255.0 + 0.5) as u8;
         image::RgbaImage::from_fn(width, height, |x, y| {
@@ -41,17 +50,15 @@ impl Image {
     }
 }
 
-/// Load the image of `view` from `root/images/`, resized to the size of
-/// `Camera::from_view(view, downscale)`.
-pub fn load_view_image(root: &std::path::Path, view: &View, downscale: u32) -> Result<Image, SplatError> {
-    let path = root.join("images").join(&view.name);
+/// Load the image of `view` (from `ds.image_path`), undistorted to the pinhole model when the
+/// camera has lens distortion, resized to the size of `Camera::from_view(view, downscale)`.
+pub fn load_view_image(ds: &Dataset, view: &View, downscale: u32) -> Result<Image, SplatError> {
+    let path = ds.image_path(view);
     let file = path.display().to_string();
-    let img = image::open(&path).map_err(|e| SplatError::Image {
+    let rgb = crate::scene::decode_image(&path, &view.name).map_err(|e| SplatError::Image {
         file: file.clone(),
         message: e.to_string(),
     })?;
-    let rgb = img.to_rgb8();
-    let cam = Camera::from_view(view, downscale);
     let (w, h) = rgb.dimensions();
     if (w, h) != (view.intrinsics.width, view.intrinsics.height) {
         return Err(SplatError::Image {
@@ -62,26 +69,47 @@ pub fn load_view_image(root: &std::path::Path, view: &View, downscale: u32) -> R
             ),
         });
     }
+    let rgb = if view.intrinsics.distortion.is_none() {
+        rgb
+    } else {
+        crate::scene::undistort(&rgb, &view.intrinsics).0
+    };
+    let cam = Camera::from_view(view, downscale);
     let rgb = if (w, h) == (cam.width, cam.height) {
         rgb
     } else {
-        image::imageops::resize(&rgb, cam.width, cam.height, image::imageops::FilterType::Triangle)
+        image::imageops::resize(
+            &rgb,
+            cam.width,
+            cam.height,
+            image::imageops::FilterType::Triangle,
+        )
     };
     Ok(Image::from_rgb8(&rgb))
 }
 
 /// Load every view's image (in parallel over a few threads).
 pub fn load_dataset_images(ds: &Dataset, downscale: u32) -> Result<Vec<Image>, SplatError> {
-    let threads = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(2).min(8);
+    let threads = std::thread::available_parallelism()
+        .map(|n| n.get())
+        .unwrap_or(2)
+        .min(8);
     let views = &ds.views;
-    let root = &ds.root;
     let chunk = views.len().div_ceil(threads).max(1);
     let parts: Vec<Result<Vec<Image>, SplatError>> = std::thread::scope(|s| {
         let hs: Vec<_> = views
             .chunks(chunk)
-            .map(|vs| s.spawn(move || vs.iter().map(|v| load_view_image(root, v, downscale)).collect()))
+            .map(|vs| {
+                s.spawn(move || {
+                    vs.iter()
+                        .map(|v| load_view_image(ds, v, downscale))
+                        .collect()
+                })
+            })
             .collect();
-        hs.into_iter().map(|h| h.join().expect("image loader thread")).collect()
+        hs.into_iter()
+            .map(|h| h.join().expect("image loader thread"))
+            .collect()
     });
     let mut out = Vec::with_capacity(views.len());
     for p in parts {
@@ -96,7 +124,8 @@ mod tests {
 
     #[test]
     fn planar_rgba_round_trip_keeps_pixels() {
-        let img = image::RgbImage::from_fn(5, 3, |x, y| image::Rgb([(x * 40) as u8, (y * 80) as u8, 7]));
+        let img =
+            image::RgbImage::from_fn(5, 3, |x, y| image::Rgb([(x * 40) as u8, (y * 80) as u8, 7]));
         let p = Image::from_rgb8(&img);
         assert_eq!(p.data.len(), 45);
         let back = Image::planar_to_rgba8(&p.data, 5, 3, None);
@@ -123,7 +152,14 @@ mod tests {
                 translation: glam::DVec3::ZERO,
             },
         };
-        let err = load_view_image(std::path::Path::new("/nonexistent"), &view, 1).unwrap_err();
+        let ds = Dataset {
+            root: "/nonexistent".into(),
+            format: crate::scene::PoseFormat::Transforms,
+            views: vec![view.clone()],
+            points: vec![],
+            warnings: vec![],
+        };
+        let err = load_view_image(&ds, &view, 1).unwrap_err();
         assert!(err.to_string().contains("nope.png"), "{err}");
     }
 }

@@ -73,7 +73,8 @@ pub fn rows_from_cloud(cloud: &GaussianCloud) -> Vec<f32> {
             r[SH + ch] = cloud.sh_dc[i][ch];
             for k in 0..rest_per_ch {
                 // File order is channel-major: all R rest coefficients, then G, then B.
-                r[SH + 3 * (k + 1) + ch] = cloud.sh_rest[i * 3 * rest_per_ch + ch * rest_per_ch + k];
+                r[SH + 3 * (k + 1) + ch] =
+                    cloud.sh_rest[i * 3 * rest_per_ch + ch * rest_per_ch + k];
             }
         }
         if f > 0 {

@@ -62,7 +62,14 @@ pub struct LossOutput {
 }
 
 /// Per-channel SSIM map pieces and, when `want_grad`, the gradient of `mean SSIM` w.r.t. `x`.
-fn ssim_channel(x: &[f32], y: &[f32], w: usize, h: usize, want_grad: bool, scale: f64) -> (f64, Vec<f32>) {
+fn ssim_channel(
+    x: &[f32],
+    y: &[f32],
+    w: usize,
+    h: usize,
+    want_grad: bool,
+    scale: f64,
+) -> (f64, Vec<f32>) {
     let win = window();
     let n = w * h;
     let mut tmp = vec![0.0f32; n];
@@ -101,7 +108,9 @@ fn ssim_channel(x: &[f32], y: &[f32], w: usize, h: usize, want_grad: bool, scale
             let d_a2 = a1 / (b1 * b2);
             let d_b1 = -s / b1;
             let d_b2 = -s / b2;
-            g_mu[i] = (scale * (d_a1 * 2.0 * my + d_a2 * (-2.0 * my) + d_b1 * 2.0 * mx + d_b2 * (-2.0 * mx))) as f32;
+            g_mu[i] = (scale
+                * (d_a1 * 2.0 * my + d_a2 * (-2.0 * my) + d_b1 * 2.0 * mx + d_b2 * (-2.0 * mx)))
+                as f32;
             g_xx[i] = (scale * d_b2) as f32;
             g_xy[i] = (scale * 2.0 * d_a2) as f32;
         }
@@ -115,7 +124,9 @@ fn ssim_channel(x: &[f32], y: &[f32], w: usize, h: usize, want_grad: bool, scale
     blur(&g_mu, w, h, &win, &mut tmp, &mut b_mu);
     blur(&g_xx, w, h, &win, &mut tmp, &mut b_xx);
     blur(&g_xy, w, h, &win, &mut tmp, &mut b_xy);
-    g_mu.iter_mut().enumerate().for_each(|(i, g)| *g = b_mu[i] + 2.0 * x[i] * b_xx[i] + y[i] * b_xy[i]);
+    g_mu.iter_mut()
+        .enumerate()
+        .for_each(|(i, g)| *g = b_mu[i] + 2.0 * x[i] * b_xx[i] + y[i] * b_xy[i]);
     (sum, g_mu)
 }
 
@@ -124,7 +135,19 @@ pub fn ssim(x: &[f32], y: &[f32], w: usize, h: usize, channels: usize) -> f64 {
     let n = w * h;
     let total: f64 = std::thread::scope(|s| {
         let hs: Vec<_> = (0..channels)
-            .map(|c| s.spawn(move || ssim_channel(&x[c * n..(c + 1) * n], &y[c * n..(c + 1) * n], w, h, false, 0.0).0))
+            .map(|c| {
+                s.spawn(move || {
+                    ssim_channel(
+                        &x[c * n..(c + 1) * n],
+                        &y[c * n..(c + 1) * n],
+                        w,
+                        h,
+                        false,
+                        0.0,
+                    )
+                    .0
+                })
+            })
             .collect();
         hs.into_iter().map(|h| h.join().expect("ssim thread")).sum()
     });
@@ -133,13 +156,28 @@ pub fn ssim(x: &[f32], y: &[f32], w: usize, h: usize, channels: usize) -> f64 {
 
 /// PSNR in dB of `x` against `y` (values in [0, 1]); infinite for identical images.
 pub fn psnr(x: &[f32], y: &[f32]) -> f64 {
-    let mse: f64 = x.iter().zip(y).map(|(a, b)| ((a - b) as f64).powi(2)).sum::<f64>() / x.len().max(1) as f64;
-    if mse == 0.0 { f64::INFINITY } else { -10.0 * mse.log10() }
+    let mse: f64 = x
+        .iter()
+        .zip(y)
+        .map(|(a, b)| ((a - b) as f64).powi(2))
+        .sum::<f64>()
+        / x.len().max(1) as f64;
+    if mse == 0.0 {
+        f64::INFINITY
+    } else {
+        -10.0 * mse.log10()
+    }
 }
 
 /// `(1 - lambda) * L1 + lambda * (1 - SSIM)` of `render` against `target` (planar RGB) and its
 /// gradient with respect to `render`.
-pub fn loss_and_grad(render: &[f32], target: &[f32], w: usize, h: usize, lambda: f64) -> LossOutput {
+pub fn loss_and_grad(
+    render: &[f32],
+    target: &[f32],
+    w: usize,
+    h: usize,
+    lambda: f64,
+) -> LossOutput {
     let n = w * h;
     let channels = render.len() / n;
     let count = (n * channels) as f64;
@@ -166,7 +204,9 @@ pub fn loss_and_grad(render: &[f32], target: &[f32], w: usize, h: usize, lambda:
                 s.spawn(move || ssim_channel(x, y, w, h, lambda != 0.0, scale))
             })
             .collect();
-        hs.into_iter().map(|h| h.join().expect("ssim thread")).collect()
+        hs.into_iter()
+            .map(|h| h.join().expect("ssim thread"))
+            .collect()
     });
     let mut ssim_sum = 0.0;
     for (c, (s, g)) in parts.into_iter().enumerate() {
@@ -205,9 +245,14 @@ mod tests {
             p[i] += eps;
             let mut m = x.clone();
             m[i] -= eps;
-            let fd = (loss_and_grad(&p, &y, w, h, 0.2).loss - loss_and_grad(&m, &y, w, h, 0.2).loss) / (2.0 * eps as f64);
+            let fd = (loss_and_grad(&p, &y, w, h, 0.2).loss
+                - loss_and_grad(&m, &y, w, h, 0.2).loss)
+                / (2.0 * eps as f64);
             let an = out.grad[i] as f64;
-            assert!((fd - an).abs() < 2e-3 * an.abs().max(1e-3), "i={i}: fd {fd} analytic {an}");
+            assert!(
+                (fd - an).abs() < 2e-3 * an.abs().max(1e-3),
+                "i={i}: fd {fd} analytic {an}"
+            );
         }
     }
 

@@ -28,7 +28,7 @@ pub mod layout;
 pub mod loss;
 pub mod raster;
 pub mod reference;
-// pub mod render;
+pub mod render;
 pub mod scene;
 pub mod sh;
 pub mod shaders;
@@ -55,7 +55,11 @@ pub enum SplatError {
     /// A per-frame buffer would exceed what the adapter can bind; render smaller images or fewer
     /// Gaussians per view.
     #[error("{what}: {needed} bytes exceed the adapter's binding limit of {limit} bytes")]
-    TooLarge { what: String, needed: u64, limit: u64 },
+    TooLarge {
+        what: String,
+        needed: u64,
+        limit: u64,
+    },
     /// A camera description is unusable (zero size, bad field of view, eye == target...).
     #[error("invalid camera: {0}")]
     InvalidCamera(String),

@@ -132,7 +132,13 @@ struct Frame {
     settings: RenderSettings,
 }
 
-fn camera_uniform(cam: &Camera, opts: &RenderOptions, stride: usize, slot_cap: u64, channels: u32) -> CameraUniform {
+fn camera_uniform(
+    cam: &Camera,
+    opts: &RenderOptions,
+    stride: usize,
+    slot_cap: u64,
+    channels: u32,
+) -> CameraUniform {
     let r = cam.rotation.to_cols_array_2d();
     let t = cam.translation;
     let c = cam.center();
@@ -150,7 +156,12 @@ fn camera_uniform(cam: &Camera, opts: &RenderOptions, stride: usize, slot_cap: u
         clip: [lx as f32, ly as f32, NEAR_PLANE as f32, DILATION as f32],
         bg: [st.background[0], st.background[1], st.background[2], 0.0],
         dims: [cam.width, cam.height, tx, ty],
-        cfg: [stride as u32, st.feature_dim as u32, st.sh_degree.min(3), st.antialias as u32],
+        cfg: [
+            stride as u32,
+            st.feature_dim as u32,
+            st.sh_degree.min(3),
+            st.antialias as u32,
+        ],
         cfg2: [
             opts.select.is_some() as u32,
             opts.select.unwrap_or(0),
@@ -161,7 +172,7 @@ fn camera_uniform(cam: &Camera, opts: &RenderOptions, stride: usize, slot_cap: u
     }
 }
 
-fn need<'a>(b: &'a Option<GpuBuffer>) -> &'a wgpu::Buffer {
+fn need(b: &Option<GpuBuffer>) -> &wgpu::Buffer {
     &b.as_ref().expect("allocated before use").buffer
 }
 
@@ -169,7 +180,10 @@ impl Renderer {
     /// A renderer for `feature_dim` feature channels (0..=16).
     pub fn new(ctx: &GpuContext, feature_dim: usize) -> Result<Renderer, SplatError> {
         if feature_dim > super::layout::MAX_FEATURES {
-            return Err(SplatError::invalid("feature_dim", format!("{feature_dim} exceeds 16")));
+            return Err(SplatError::invalid(
+                "feature_dim",
+                format!("{feature_dim} exceeds 16"),
+            ));
         }
         let channels = 3 + feature_dim as u32;
         let batch = shaders::raster_batch(channels, ctx.limits.max_compute_workgroup_storage_size);
@@ -280,8 +294,14 @@ impl Renderer {
         Ok(())
     }
 
-    fn project(&mut self, ctx: &GpuContext, scene: &GpuScene, cu: &CameraUniform) -> Result<FrameStats, SplatError> {
-        ctx.queue.write_buffer(&self.cam_u, 0, bytemuck::bytes_of(cu));
+    fn project(
+        &mut self,
+        ctx: &GpuContext,
+        scene: &GpuScene,
+        cu: &CameraUniform,
+    ) -> Result<FrameStats, SplatError> {
+        ctx.queue
+            .write_buffer(&self.cam_u, 0, bytemuck::bytes_of(cu));
         let mut enc = ctx.device.create_command_encoder(&Default::default());
         enc.clear_buffer(&self.counters, 0, None);
         let s = &self.slots;
@@ -318,8 +338,16 @@ impl Renderer {
     }
 
     /// Render `scene` from `cam`. Results stay on the GPU until [`Renderer::read_image`].
-    pub fn forward(&mut self, ctx: &GpuContext, scene: &GpuScene, cam: &Camera, opts: &RenderOptions) -> Result<FrameStats, SplatError> {
-        if scene.feature_dim != opts.settings.feature_dim || self.channels as usize != opts.settings.channels() {
+    pub fn forward(
+        &mut self,
+        ctx: &GpuContext,
+        scene: &GpuScene,
+        cam: &Camera,
+        opts: &RenderOptions,
+    ) -> Result<FrameStats, SplatError> {
+        if scene.feature_dim != opts.settings.feature_dim
+            || self.channels as usize != opts.settings.channels()
+        {
             return Err(SplatError::invalid(
                 "feature_dim",
                 format!(
@@ -332,7 +360,12 @@ impl Renderer {
         }
         self.frame = None;
         self.ensure_pixels(ctx, cam)?;
-        self.ensure_slots(ctx, (scene.len() as u64 / 4).max(1024).min(scene.len().max(1) as u64))?;
+        self.ensure_slots(
+            ctx,
+            (scene.len() as u64 / 4)
+                .max(1024)
+                .min(scene.len().max(1) as u64),
+        )?;
         let mut cu = camera_uniform(cam, opts, scene.stride, self.slots.cap, self.channels);
         let mut stats = self.project(ctx, scene, &cu)?;
         if stats.visible as u64 > self.slots.cap {
@@ -351,7 +384,11 @@ impl Renderer {
         let v = stats.visible;
         let (tx, ty) = cam.tiles();
         let n_tiles = tx * ty;
-        ctx.queue.write_buffer(&self.v_u, 0, bytemuck::bytes_of(&CountUniform { n: v, pad: [0; 3] }));
+        ctx.queue.write_buffer(
+            &self.v_u,
+            0,
+            bytemuck::bytes_of(&CountUniform { n: v, pad: [0; 3] }),
+        );
         ctx.queue.write_buffer(
             &self.i_u,
             0,
@@ -363,24 +400,50 @@ impl Renderer {
         let mut enc = ctx.device.create_command_encoder(&Default::default());
         let s = &self.slots;
         let (dk, dv) = (need(&s.depth_keys).clone(), need(&s.depth_vals).clone());
-        let depth_sorted = self.depth_sort.encode(ctx, &self.sk, &mut enc, &dk, &dv, v, 32);
+        let depth_sorted = self
+            .depth_sort
+            .encode(ctx, &self.sk, &mut enc, &dk, &dv, v, 32);
         let sorted_slots = match depth_sorted {
             SortedIn::Input => dv.clone(),
             SortedIn::Scratch => self.depth_sort.scratch().1.clone(),
         };
         let counts = need(&s.counts).clone();
-        let bg = shaders::bind(ctx, &self.k.gather, &[&self.v_u, &sorted_slots, need(&s.meta), &counts]);
+        let bg = shaders::bind(
+            ctx,
+            &self.k.gather,
+            &[&self.v_u, &sorted_slots, need(&s.meta), &counts],
+        );
         shaders::dispatch(&mut enc, &self.k.gather, &bg, grid(v as u64, 256));
         self.scan.encode(ctx, &self.sk, &mut enc, &counts, v);
-        let (ik, iv) = (need(&self.isect_keys).clone(), need(&self.isect_vals).clone());
+        let (ik, iv) = (
+            need(&self.isect_keys).clone(),
+            need(&self.isect_vals).clone(),
+        );
         let bg = shaders::bind(
             ctx,
             &self.k.emit,
-            &[&self.cam_u, &self.v_u, &sorted_slots, &counts, need(&s.geo_a), need(&s.geo_b), &ik, &iv],
+            &[
+                &self.cam_u,
+                &self.v_u,
+                &sorted_slots,
+                &counts,
+                need(&s.geo_a),
+                need(&s.geo_b),
+                &ik,
+                &iv,
+            ],
         );
         shaders::dispatch(&mut enc, &self.k.emit, &bg, grid(v as u64, 256));
         let tile_bits = 32 - n_tiles.saturating_sub(1).leading_zeros();
-        let tile_sorted = self.tile_sort.encode(ctx, &self.sk, &mut enc, &ik, &iv, stats.intersections, tile_bits);
+        let tile_sorted = self.tile_sort.encode(
+            ctx,
+            &self.sk,
+            &mut enc,
+            &ik,
+            &iv,
+            stats.intersections,
+            tile_bits,
+        );
         let (sk_, sv_) = match tile_sorted {
             SortedIn::Input => (ik.clone(), iv.clone()),
             SortedIn::Scratch => {
@@ -391,7 +454,12 @@ impl Renderer {
         let ranges = need(&self.pix.ranges).clone();
         enc.clear_buffer(&ranges, 0, None);
         let bg = shaders::bind(ctx, &self.k.ranges, &[&self.i_u, &sk_, &ranges]);
-        shaders::dispatch(&mut enc, &self.k.ranges, &bg, grid(stats.intersections as u64, 256));
+        shaders::dispatch(
+            &mut enc,
+            &self.k.ranges,
+            &bg,
+            grid(stats.intersections as u64, 256),
+        );
         let bg = shaders::bind(
             ctx,
             &self.k.raster,
@@ -424,7 +492,10 @@ impl Renderer {
 
     /// The last frame's image: `channels` planes, then expected depth, then alpha.
     pub fn read_image(&self, ctx: &GpuContext) -> Result<Vec<f32>, SplatError> {
-        let f = self.frame.as_ref().ok_or_else(|| SplatError::invalid("frame", "no forward pass yet"))?;
+        let f = self
+            .frame
+            .as_ref()
+            .ok_or_else(|| SplatError::invalid("frame", "no forward pass yet"))?;
         let hw = (f.width * f.height) as usize;
         ctx.read(need(&self.pix.out), 0, hw * (self.channels as usize + 2))
     }
@@ -437,19 +508,34 @@ impl Renderer {
     /// Backward of the last frame: `dl_dimage` holds `channels` planes of dL/d(output).
     /// Writes parameter gradients into the scene's gradient buffers (zero for Gaussians that
     /// were not drawn) and, if asked, accumulates densification statistics.
-    pub fn backward(&mut self, ctx: &GpuContext, scene: &GpuScene, dl_dimage: &[f32], accumulate_stats: bool) -> Result<(), SplatError> {
-        let f = self.frame.as_ref().ok_or_else(|| SplatError::invalid("frame", "backward before forward"))?;
+    pub fn backward(
+        &mut self,
+        ctx: &GpuContext,
+        scene: &GpuScene,
+        dl_dimage: &[f32],
+        accumulate_stats: bool,
+    ) -> Result<(), SplatError> {
+        let f = self
+            .frame
+            .as_ref()
+            .ok_or_else(|| SplatError::invalid("frame", "backward before forward"))?;
         let hw = (f.width * f.height) as usize;
         if dl_dimage.len() != hw * self.channels as usize {
             return Err(SplatError::invalid(
                 "dl_dimage",
-                format!("expected {} values, got {}", hw * self.channels as usize, dl_dimage.len()),
+                format!(
+                    "expected {} values, got {}",
+                    hw * self.channels as usize,
+                    dl_dimage.len()
+                ),
             ));
         }
         let mut cu = f.cam;
         cu.cfg3[0] = accumulate_stats as u32;
-        ctx.queue.write_buffer(&self.cam_u, 0, bytemuck::bytes_of(&cu));
-        ctx.queue.write_buffer(need(&self.pix.dl), 0, bytemuck::cast_slice(dl_dimage));
+        ctx.queue
+            .write_buffer(&self.cam_u, 0, bytemuck::bytes_of(&cu));
+        ctx.queue
+            .write_buffer(need(&self.pix.dl), 0, bytemuck::cast_slice(dl_dimage));
         let _ = (f.stats, f.depth_sorted, &f.settings);
         let s = &self.slots;
         let mut enc = ctx.device.create_command_encoder(&Default::default());
@@ -499,7 +585,12 @@ impl Renderer {
                     &c.stats,
                 ],
             );
-            shaders::dispatch(&mut enc, &self.k.project_bwd, &bg, grid(c.count as u64, 256));
+            shaders::dispatch(
+                &mut enc,
+                &self.k.project_bwd,
+                &bg,
+                grid(c.count as u64, 256),
+            );
         }
         ctx.queue.submit([enc.finish()]);
         Ok(())
@@ -509,12 +600,16 @@ impl Renderer {
     /// conic.z+opacity, colour) and the slot → Gaussian map.
     #[doc(hidden)]
     pub fn read_slot_meta(&self, ctx: &GpuContext) -> Result<Vec<u32>, SplatError> {
-        let f = self.frame.as_ref().ok_or_else(|| SplatError::invalid("frame", "no forward pass yet"))?;
+        let f = self
+            .frame
+            .as_ref()
+            .ok_or_else(|| SplatError::invalid("frame", "no forward pass yet"))?;
         ctx.read(need(&self.slots.meta), 0, 2 * f.stats.visible as usize)
     }
 }
 
 #[cfg(test)]
+#[allow(clippy::needless_range_loop)]
 mod tests {
     use super::*;
     use crate::splat::layout::{self, OPACITY};
@@ -549,9 +644,33 @@ mod tests {
 
     fn cameras() -> Vec<Camera> {
         vec![
-            Camera::look_at(DVec3::new(0.3, -0.2, -3.0), DVec3::ZERO, DVec3::new(0.0, -1.0, 0.0), 45.0, 61, 47).unwrap(),
-            Camera::look_at(DVec3::new(2.5, 1.0, 1.5), DVec3::new(0.1, 0.0, 0.0), DVec3::Y, 60.0, 80, 64).unwrap(),
-            Camera::look_at(DVec3::new(-0.5, 2.8, 0.2), DVec3::ZERO, DVec3::Z, 50.0, 33, 70).unwrap(),
+            Camera::look_at(
+                DVec3::new(0.3, -0.2, -3.0),
+                DVec3::ZERO,
+                DVec3::new(0.0, -1.0, 0.0),
+                45.0,
+                61,
+                47,
+            )
+            .unwrap(),
+            Camera::look_at(
+                DVec3::new(2.5, 1.0, 1.5),
+                DVec3::new(0.1, 0.0, 0.0),
+                DVec3::Y,
+                60.0,
+                80,
+                64,
+            )
+            .unwrap(),
+            Camera::look_at(
+                DVec3::new(-0.5, 2.8, 0.2),
+                DVec3::ZERO,
+                DVec3::Z,
+                50.0,
+                33,
+                70,
+            )
+            .unwrap(),
         ]
     }
 
@@ -561,8 +680,13 @@ mod tests {
 
     #[test]
     fn gpu_forward_matches_cpu_reference_on_random_scenes() {
-        let Some(ctx) = crate::splat::device::test_context() else { return };
-        for (seed, (fd, aa, deg)) in [(0usize, false, 3u32), (2, true, 1), (0, false, 0)].into_iter().enumerate() {
+        let Some(ctx) = crate::splat::device::test_context() else {
+            return;
+        };
+        for (seed, (fd, aa, deg)) in [(0usize, false, 3u32), (2, true, 1), (0, false, 0)]
+            .into_iter()
+            .enumerate()
+        {
             let st = RenderSettings {
                 sh_degree: deg,
                 antialias: aa,
@@ -599,7 +723,10 @@ mod tests {
                 let mean_err = sum_err / ((ch + 2) * hw) as f64;
                 // Bounds: f32 vs f64 arithmetic gives ~1e-5; a pixel whose alpha sits exactly at
                 // a threshold (1/255, T < 1e-4) may flip, bounded by one such contribution.
-                eprintln!("forward: max abs error {max_err:.2e}, mean {mean_err:.2e}, visible {}", stats.visible);
+                eprintln!(
+                    "forward: max abs error {max_err:.2e}, mean {mean_err:.2e}, visible {}",
+                    stats.visible
+                );
                 assert!(max_err < 5e-3, "max abs error {max_err}");
                 assert!(mean_err < 1e-5, "mean abs error {mean_err}");
             }
@@ -608,7 +735,9 @@ mod tests {
 
     #[test]
     fn gpu_backward_matches_cpu_reference_on_random_scenes() {
-        let Some(ctx) = crate::splat::device::test_context() else { return };
+        let Some(ctx) = crate::splat::device::test_context() else {
+            return;
+        };
         for (seed, (fd, aa)) in [(0usize, false), (2, true)].into_iter().enumerate() {
             let st = RenderSettings {
                 sh_degree: 3,
@@ -638,15 +767,25 @@ mod tests {
                 // Compare per column, relative to the largest magnitude in that column.
                 let mut worst: f64 = 0.0;
                 for col in 0..p {
-                    let scale = (0..rows.len() / p).map(|i| cpu.params[i * p + col].abs()).fold(0.0, f64::max);
-                    assert!(scale > 0.0 || col >= 11 + 3 * 16, "column {col} has no gradient at all");
+                    let scale = (0..rows.len() / p)
+                        .map(|i| cpu.params[i * p + col].abs())
+                        .fold(0.0, f64::max);
+                    assert!(
+                        scale > 0.0 || col >= 11 + 3 * 16,
+                        "column {col} has no gradient at all"
+                    );
                     for i in 0..rows.len() / p {
-                        worst = worst.max((gpu[i * p + col] as f64 - cpu.params[i * p + col]).abs() / (scale + 1e-12));
+                        worst = worst.max(
+                            (gpu[i * p + col] as f64 - cpu.params[i * p + col]).abs()
+                                / (scale + 1e-12),
+                        );
                     }
                 }
                 eprintln!("backward: worst column-relative error {worst:.2e}");
                 for col in 0..p {
-                    let scale = (0..rows.len() / p).map(|i| cpu.params[i * p + col].abs()).fold(0.0, f64::max);
+                    let scale = (0..rows.len() / p)
+                        .map(|i| cpu.params[i * p + col].abs())
+                        .fold(0.0, f64::max);
                     for i in 0..rows.len() / p {
                         let (g, c) = (gpu[i * p + col] as f64, cpu.params[i * p + col]);
                         assert!(
@@ -661,7 +800,9 @@ mod tests {
 
     #[test]
     fn gpu_subset_render_equals_render_of_the_subset() {
-        let Some(ctx) = crate::splat::device::test_context() else { return };
+        let Some(ctx) = crate::splat::device::test_context() else {
+            return;
+        };
         let st = RenderSettings {
             sh_degree: 1,
             ..Default::default()
@@ -671,7 +812,10 @@ mod tests {
         let ids: Vec<u32> = (0..200).map(|i| (i % 3) as u32).collect();
         let scene = GpuScene::new(&ctx, &rows, 0, None).unwrap();
         scene.write_select(&ctx, &ids).unwrap();
-        let sub: Vec<f32> = (0..200).filter(|i| i % 3 == 1).flat_map(|i| rows[i * p..(i + 1) * p].to_vec()).collect();
+        let sub: Vec<f32> = (0..200)
+            .filter(|i| i % 3 == 1)
+            .flat_map(|i| rows[i * p..(i + 1) * p].to_vec())
+            .collect();
         let sub_scene = GpuScene::new(&ctx, &sub, 0, None).unwrap();
         let mut r = Renderer::new(&ctx, 0).unwrap();
         let cam = cameras()[0];
@@ -683,18 +827,32 @@ mod tests {
         let a = r.forward(&ctx, &scene, &cam, &opts).unwrap();
         let img_a = r.read_image(&ctx).unwrap();
         let b = r
-            .forward(&ctx, &sub_scene, &cam, &RenderOptions { settings: st, ..Default::default() })
+            .forward(
+                &ctx,
+                &sub_scene,
+                &cam,
+                &RenderOptions {
+                    settings: st,
+                    ..Default::default()
+                },
+            )
             .unwrap();
         let img_b = r.read_image(&ctx).unwrap();
         assert_eq!(a.visible, b.visible);
-        let max = img_a.iter().zip(&img_b).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max);
+        let max = img_a
+            .iter()
+            .zip(&img_b)
+            .map(|(x, y)| (x - y).abs())
+            .fold(0.0f32, f32::max);
         assert!(max < 1e-5, "subset render differs by {max}");
         assert!(img_a.iter().any(|&v| v > 0.05));
     }
 
     #[test]
     fn gpu_render_of_empty_scene_is_background() {
-        let Some(ctx) = crate::splat::device::test_context() else { return };
+        let Some(ctx) = crate::splat::device::test_context() else {
+            return;
+        };
         let scene = GpuScene::new(&ctx, &[], 0, None).unwrap();
         let mut r = Renderer::new(&ctx, 0).unwrap();
         let cam = cameras()[1];
@@ -703,7 +861,15 @@ mod tests {
             ..Default::default()
         };
         let s = r
-            .forward(&ctx, &scene, &cam, &RenderOptions { settings: st, ..Default::default() })
+            .forward(
+                &ctx,
+                &scene,
+                &cam,
+                &RenderOptions {
+                    settings: st,
+                    ..Default::default()
+                },
+            )
             .unwrap();
         assert_eq!(s, FrameStats::default());
         let img = r.read_image(&ctx).unwrap();

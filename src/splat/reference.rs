@@ -9,6 +9,9 @@
 //! contributions under 1/255 skipped and termination once transmittance would drop under 1e-4.
 //! Outputs per pixel: `channels` colour/feature values, expected depth, alpha.
 
+// Index loops mirror the matrix formulas they implement; iterators would hide them.
+#![allow(clippy::needless_range_loop)]
+
 use super::camera::{Camera, DILATION, NEAR_PLANE, TILE};
 use super::layout::{FEAT, LOG_SCALE, OPACITY, POS, ROT, SH};
 use super::sh;
@@ -105,9 +108,21 @@ fn sigmoid(x: f64) -> f64 {
 pub fn quat_to_mat(q: [f64; 4]) -> M3 {
     let [w, x, y, z] = q;
     [
-        [1.0 - 2.0 * (y * y + z * z), 2.0 * (x * y - w * z), 2.0 * (x * z + w * y)],
-        [2.0 * (x * y + w * z), 1.0 - 2.0 * (x * x + z * z), 2.0 * (y * z - w * x)],
-        [2.0 * (x * z - w * y), 2.0 * (y * z + w * x), 1.0 - 2.0 * (x * x + y * y)],
+        [
+            1.0 - 2.0 * (y * y + z * z),
+            2.0 * (x * y - w * z),
+            2.0 * (x * z + w * y),
+        ],
+        [
+            2.0 * (x * y + w * z),
+            1.0 - 2.0 * (x * x + z * z),
+            2.0 * (y * z - w * x),
+        ],
+        [
+            2.0 * (x * z - w * y),
+            2.0 * (y * z + w * x),
+            1.0 - 2.0 * (x * x + y * y),
+        ],
     ]
 }
 
@@ -226,7 +241,9 @@ fn project_state(row: &[f64], cam: &Camera, st: &RenderSettings) -> Option<ProjS
     }
     let center = cam.center();
     let dv = [p[0] - center.x, p[1] - center.y, p[2] - center.z];
-    let dist = (dv[0] * dv[0] + dv[1] * dv[1] + dv[2] * dv[2]).sqrt().max(1e-12);
+    let dist = (dv[0] * dv[0] + dv[1] * dv[1] + dv[2] * dv[2])
+        .sqrt()
+        .max(1e-12);
     let dir = [dv[0] / dist, dv[1] / dist, dv[2] / dist];
     let basis = sh::basis(dir);
     let n_coeff = sh::coeff_count(st.sh_degree);
@@ -300,7 +317,10 @@ type PixelTrace = (Vec<(usize, f64, f64, f64)>, f64);
 fn depth_order(proj: &[Option<Projected>]) -> Vec<usize> {
     let mut order: Vec<usize> = (0..proj.len()).filter(|&i| proj[i].is_some()).collect();
     order.sort_by(|&a, &b| {
-        let (da, db) = (proj[a].as_ref().unwrap().depth, proj[b].as_ref().unwrap().depth);
+        let (da, db) = (
+            proj[a].as_ref().unwrap().depth,
+            proj[b].as_ref().unwrap().depth,
+        );
         da.partial_cmp(&db).unwrap().then(a.cmp(&b))
     });
     order
@@ -387,7 +407,10 @@ pub fn backward(params: &[f64], cam: &Camera, st: &RenderSettings, dl_dimage: &[
     let states: Vec<Option<ProjState>> = (0..n)
         .map(|i| project_state(&params[i * p..(i + 1) * p], cam, st))
         .collect();
-    let proj: Vec<Option<Projected>> = states.iter().map(|s| s.as_ref().map(|s| s.out.clone())).collect();
+    let proj: Vec<Option<Projected>> = states
+        .iter()
+        .map(|s| s.as_ref().map(|s| s.out.clone()))
+        .collect();
     let order = depth_order(&proj);
     let hw = (cam.width * cam.height) as usize;
     // Gradients with respect to the projected quantities.
@@ -402,7 +425,13 @@ pub fn backward(params: &[f64], cam: &Camera, st: &RenderSettings, dl_dimage: &[
             let dl: Vec<f64> = (0..ch).map(|c| dl_dimage[c * hw + pix]).collect();
             // `behind[c]`: everything composited behind the current Gaussian, background included.
             let mut behind: Vec<f64> = (0..ch)
-                .map(|c| if c < 3 { t_final * st.background[c] as f64 } else { 0.0 })
+                .map(|c| {
+                    if c < 3 {
+                        t_final * st.background[c] as f64
+                    } else {
+                        0.0
+                    }
+                })
                 .collect();
             let pc = [px as f64 + 0.5, py as f64 + 0.5];
             for &(g, alpha, t, gval) in list.iter().rev() {
@@ -433,7 +462,17 @@ pub fn backward(params: &[f64], cam: &Camera, st: &RenderSettings, dl_dimage: &[
         if let Some(s) = &states[i] {
             let row = &params[i * p..(i + 1) * p];
             let g = &mut grads[i * p..(i + 1) * p];
-            project_backward(row, s, cam, st, d_mean[i], d_conic[i], d_opacity[i], &d_color[i], g);
+            project_backward(
+                row,
+                s,
+                cam,
+                st,
+                d_mean[i],
+                d_conic[i],
+                d_opacity[i],
+                &d_color[i],
+                g,
+            );
         }
     }
     RefGrads {
@@ -460,7 +499,11 @@ fn project_backward(
     let n_coeff = sh::coeff_count(st.sh_degree);
     let mut d_dir = [0.0; 3];
     for ch in 0..3 {
-        let dc = if s.raw_color[ch] < 0.0 { 0.0 } else { d_color[ch] };
+        let dc = if s.raw_color[ch] < 0.0 {
+            0.0
+        } else {
+            d_color[ch]
+        };
         for k in 0..n_coeff {
             g[SH + 3 * k + ch] = basis[k] * dc;
             for (a, dd) in d_dir.iter_mut().enumerate() {
@@ -473,9 +516,7 @@ fn project_backward(
     for a in 0..3 {
         d_p[a] += (d_dir[a] - s.dir[a] * dot) / s.dist;
     }
-    for f in 0..st.feature_dim {
-        g[FEAT + f] = d_color[3 + f];
-    }
+    g[FEAT..FEAT + st.feature_dim].copy_from_slice(&d_color[3..3 + st.feature_dim]);
 
     // Opacity: sigmoid(logit) * compensation.
     g[OPACITY] = d_opacity * s.comp * s.sig * (1.0 - s.sig);
@@ -487,7 +528,9 @@ fn project_backward(
     let det2 = det * det;
     let [gx, gy, gz] = d_conic;
     let mut da = gx * (-c * c / det2) + gy * (b * c / det2) + gz * (1.0 / det - a * c / det2);
-    let mut db = gx * (2.0 * b * c / det2) + gy * (-1.0 / det - 2.0 * b * b / det2) + gz * (2.0 * a * b / det2);
+    let mut db = gx * (2.0 * b * c / det2)
+        + gy * (-1.0 / det - 2.0 * b * b / det2)
+        + gz * (2.0 * a * b / det2);
     let mut dc = gx * (1.0 / det - a * c / det2) + gy * (a * b / det2) + gz * (-a * a / det2);
     if st.antialias && s.comp > 0.0 {
         let det0 = s.a0 * s.c0 - b * b;
@@ -574,7 +617,8 @@ fn project_backward(
     let [qw, qx, qy, qz] = s.qn;
     let r = d_r;
     let dq = [
-        2.0 * (-qz * r[0][1] + qy * r[0][2] + qz * r[1][0] - qx * r[1][2] - qy * r[2][0] + qx * r[2][1]),
+        2.0 * (-qz * r[0][1] + qy * r[0][2] + qz * r[1][0] - qx * r[1][2] - qy * r[2][0]
+            + qx * r[2][1]),
         2.0 * (qy * r[0][1] + qz * r[0][2] + qy * r[1][0] - 2.0 * qx * r[1][1] - qw * r[1][2]
             + qz * r[2][0]
             + qw * r[2][1]
@@ -583,7 +627,8 @@ fn project_backward(
             - qw * r[2][0]
             + qz * r[2][1]
             - 2.0 * qy * r[2][2]),
-        2.0 * (-2.0 * qz * r[0][0] - qw * r[0][1] + qx * r[0][2] + qw * r[1][0] - 2.0 * qz * r[1][1]
+        2.0 * (-2.0 * qz * r[0][0] - qw * r[0][1] + qx * r[0][2] + qw * r[1][0]
+            - 2.0 * qz * r[1][1]
             + qy * r[1][2]
             + qx * r[2][0]
             + qy * r[2][1]),
@@ -671,7 +716,11 @@ mod tests {
                 - weighted_loss(&render(&minus, &cam, &st), &w))
                 / (2.0 * h);
             let err = (fd - an).abs() / (1.0 + an.abs());
-            assert!(err < 1e-3, "param {i} (col {}): fd {fd} analytic {an}", i % rows.len().max(1));
+            assert!(
+                err < 1e-3,
+                "param {i} (col {}): fd {fd} analytic {an}",
+                i % rows.len().max(1)
+            );
             max_err = max_err.max(err);
             max_g = max_g.max(an.abs());
         }
@@ -706,11 +755,15 @@ mod tests {
         let pr = project(&rows, &cam, &st).unwrap();
         let hw = (cam.width * cam.height) as usize;
         let alpha = &img.data[4 * hw..5 * hw];
-        let (best, _) = alpha
-            .iter()
-            .enumerate()
-            .fold((0, -1.0), |(bi, bv), (i, &v)| if v > bv { (i, v) } else { (bi, bv) });
-        let (bx, by) = ((best as u32 % cam.width) as f64 + 0.5, (best as u32 / cam.width) as f64 + 0.5);
+        let (best, _) =
+            alpha.iter().enumerate().fold(
+                (0, -1.0),
+                |(bi, bv), (i, &v)| if v > bv { (i, v) } else { (bi, bv) },
+            );
+        let (bx, by) = (
+            (best as u32 % cam.width) as f64 + 0.5,
+            (best as u32 / cam.width) as f64 + 0.5,
+        );
         assert!((bx - pr.mean[0]).abs() <= 1.0 && (by - pr.mean[1]).abs() <= 1.0);
         assert!((pr.mean[0] - cam.cx).abs() < 1e-9 && (pr.mean[1] - cam.cy).abs() < 1e-9);
     }

@@ -78,21 +78,32 @@ impl Rendered {
 }
 
 /// Render `cloud` from `cam`.
-pub fn render_cloud(ctx: &GpuContext, cloud: &GaussianCloud, cam: &Camera, opts: &CloudRenderOptions) -> Result<Rendered, SplatError> {
+pub fn render_cloud(
+    ctx: &GpuContext,
+    cloud: &GaussianCloud,
+    cam: &Camera,
+    opts: &CloudRenderOptions,
+) -> Result<Rendered, SplatError> {
     let rows = layout::rows_from_cloud(cloud);
     let scene = GpuScene::new(ctx, &rows, cloud.feature_dim, None)?;
     let select = match &opts.subset {
         Subset::All => None,
         Subset::Mask(m) => {
             if m.len() != cloud.len() {
-                return Err(SplatError::invalid("mask", format!("{} flags for {} Gaussians", m.len(), cloud.len())));
+                return Err(SplatError::invalid(
+                    "mask",
+                    format!("{} flags for {} Gaussians", m.len(), cloud.len()),
+                ));
             }
             scene.write_select(ctx, &m.iter().map(|&b| b as u32).collect::<Vec<_>>())?;
             Some(1)
         }
         Subset::Cluster(id) => {
             if cloud.cluster_ids.len() != cloud.len() {
-                return Err(SplatError::invalid("cluster", "the cloud has no cluster ids"));
+                return Err(SplatError::invalid(
+                    "cluster",
+                    "the cloud has no cluster ids",
+                ));
             }
             scene.write_select(ctx, &cloud.cluster_ids)?;
             Some(*id)
@@ -149,8 +160,18 @@ mod tests {
 
     #[test]
     fn render_cluster_subset_draws_only_that_cluster() {
-        let Some(ctx) = crate::splat::device::test_context() else { return };
-        let cam = Camera::look_at(DVec3::new(0.0, 0.0, -3.0), DVec3::ZERO, DVec3::new(0.0, -1.0, 0.0), 50.0, 64, 32).unwrap();
+        let Some(ctx) = crate::splat::device::test_context() else {
+            return;
+        };
+        let cam = Camera::look_at(
+            DVec3::new(0.0, 0.0, -3.0),
+            DVec3::ZERO,
+            DVec3::new(0.0, -1.0, 0.0),
+            50.0,
+            64,
+            32,
+        )
+        .unwrap();
         let c = cloud();
         let all = render_cloud(&ctx, &c, &cam, &CloudRenderOptions::default()).unwrap();
         let one = render_cloud(

@@ -53,13 +53,24 @@ impl GpuScene {
     /// Upload parameter rows (`stride(feature_dim)` f32 each). `max_chunk` caps the Gaussians
     /// per chunk (tests use a small cap to exercise chunking); it is further capped by the
     /// binding limit.
-    pub fn new(ctx: &GpuContext, rows: &[f32], feature_dim: usize, max_chunk: Option<usize>) -> Result<GpuScene, SplatError> {
+    pub fn new(
+        ctx: &GpuContext,
+        rows: &[f32],
+        feature_dim: usize,
+        max_chunk: Option<usize>,
+    ) -> Result<GpuScene, SplatError> {
         if feature_dim > super::layout::MAX_FEATURES {
-            return Err(SplatError::invalid("feature_dim", format!("{feature_dim} exceeds {}", super::layout::MAX_FEATURES)));
+            return Err(SplatError::invalid(
+                "feature_dim",
+                format!("{feature_dim} exceeds {}", super::layout::MAX_FEATURES),
+            ));
         }
         let p = stride(feature_dim);
-        if rows.len() % p != 0 {
-            return Err(SplatError::invalid("rows", format!("length {} is not a multiple of the stride {p}", rows.len())));
+        if !rows.len().is_multiple_of(p) {
+            return Err(SplatError::invalid(
+                "rows",
+                format!("length {} is not a multiple of the stride {p}", rows.len()),
+            ));
         }
         let n = rows.len() / p;
         let by_binding = (ctx.max_binding() / (4 * p as u64)) as usize;
@@ -71,8 +82,11 @@ impl GpuScene {
             let bytes = (count * p * 4) as u64;
             let params = ctx.storage("params", bytes);
             if count > 0 {
-                ctx.queue
-                    .write_buffer(&params, 0, bytemuck::cast_slice(&rows[offset * p..(offset + count) * p]));
+                ctx.queue.write_buffer(
+                    &params,
+                    0,
+                    bytemuck::cast_slice(&rows[offset * p..(offset + count) * p]),
+                );
             }
             let uniform = ctx.uniform("chunk", 16);
             ctx.queue.write_buffer(
@@ -117,7 +131,12 @@ impl GpuScene {
         self.len == 0
     }
 
-    fn read_all(&self, ctx: &GpuContext, pick: impl Fn(&Chunk) -> &GpuBuffer, per: usize) -> Result<Vec<f32>, SplatError> {
+    fn read_all(
+        &self,
+        ctx: &GpuContext,
+        pick: impl Fn(&Chunk) -> &GpuBuffer,
+        per: usize,
+    ) -> Result<Vec<f32>, SplatError> {
         let mut out = Vec::with_capacity(self.len * per);
         for c in &self.chunks {
             out.extend(ctx.read::<f32>(pick(c), 0, c.count as usize * per)?);
@@ -143,14 +162,24 @@ impl GpuScene {
         self.read_all(ctx, |c| &c.stats, 4)
     }
 
-    fn write_all(&self, ctx: &GpuContext, pick: impl Fn(&Chunk) -> &GpuBuffer, per: usize, data: &[f32]) -> Result<(), SplatError> {
+    fn write_all(
+        &self,
+        ctx: &GpuContext,
+        pick: impl Fn(&Chunk) -> &GpuBuffer,
+        per: usize,
+        data: &[f32],
+    ) -> Result<(), SplatError> {
         if data.len() != self.len * per {
-            return Err(SplatError::invalid("data", format!("expected {} values, got {}", self.len * per, data.len())));
+            return Err(SplatError::invalid(
+                "data",
+                format!("expected {} values, got {}", self.len * per, data.len()),
+            ));
         }
         for c in &self.chunks {
             let (a, b) = (c.offset as usize * per, (c.offset + c.count) as usize * per);
             if b > a {
-                ctx.queue.write_buffer(pick(c), 0, bytemuck::cast_slice(&data[a..b]));
+                ctx.queue
+                    .write_buffer(pick(c), 0, bytemuck::cast_slice(&data[a..b]));
             }
         }
         Ok(())
@@ -177,12 +206,16 @@ impl GpuScene {
     /// Set the per-Gaussian selection ids (a 0/1 mask or cluster ids) used by subset renders.
     pub fn write_select(&self, ctx: &GpuContext, ids: &[u32]) -> Result<(), SplatError> {
         if ids.len() != self.len {
-            return Err(SplatError::invalid("select", format!("expected {} ids, got {}", self.len, ids.len())));
+            return Err(SplatError::invalid(
+                "select",
+                format!("expected {} ids, got {}", self.len, ids.len()),
+            ));
         }
         for c in &self.chunks {
             let (a, b) = (c.offset as usize, (c.offset + c.count) as usize);
             if b > a {
-                ctx.queue.write_buffer(&c.select, 0, bytemuck::cast_slice(&ids[a..b]));
+                ctx.queue
+                    .write_buffer(&c.select, 0, bytemuck::cast_slice(&ids[a..b]));
             }
         }
         Ok(())

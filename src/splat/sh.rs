@@ -72,7 +72,10 @@ pub fn basis_grad(d: [f64; 3]) -> [[f64; 3]; 16] {
         s(C3[0], [6.0 * x * y, 3.0 * xx - 3.0 * yy, 0.0]),
         s(C3[1], [y * z, x * z, x * y]),
         s(C3[2], [-2.0 * x * y, 4.0 * zz - xx - 3.0 * yy, 8.0 * y * z]),
-        s(C3[3], [-6.0 * x * z, -6.0 * y * z, 6.0 * zz - 3.0 * xx - 3.0 * yy]),
+        s(
+            C3[3],
+            [-6.0 * x * z, -6.0 * y * z, 6.0 * zz - 3.0 * xx - 3.0 * yy],
+        ),
         s(C3[4], [4.0 * zz - 3.0 * xx - yy, -2.0 * x * y, 8.0 * x * z]),
         s(C3[5], [2.0 * x * z, -2.0 * y * z, xx - yy]),
         s(C3[6], [3.0 * xx - 3.0 * yy, -6.0 * x * y, 0.0]),
@@ -96,7 +99,11 @@ mod tests {
             let (bp, bm) = (basis(p), basis(m));
             for k in 0..16 {
                 let fd = (bp[k] - bm[k]) / (2.0 * h);
-                assert!((fd - g[k][axis]).abs() < 1e-7, "k={k} axis={axis}: fd {fd} vs {}", g[k][axis]);
+                assert!(
+                    (fd - g[k][axis]).abs() < 1e-7,
+                    "k={k} axis={axis}: fd {fd} vs {}",
+                    g[k][axis]
+                );
             }
         }
     }

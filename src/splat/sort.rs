@@ -10,9 +10,9 @@
 //! Invariant: after [`RadixSort::encode`] the sorted pairs are in the buffers it returns, and
 //! equal keys keep their input order.
 
+use super::GpuContext;
 use super::device::{GpuBuffer, grid};
 use super::shaders;
-use super::GpuContext;
 
 #[repr(C)]
 #[derive(Clone, Copy, Debug, bytemuck::Pod, bytemuck::Zeroable)]
@@ -55,7 +55,14 @@ pub struct PrefixSum {
 
 impl PrefixSum {
     /// Record an in-place exclusive scan of the first `n` values of `data`.
-    pub fn encode(&mut self, ctx: &GpuContext, k: &SortKernels, enc: &mut wgpu::CommandEncoder, data: &wgpu::Buffer, n: u32) {
+    pub fn encode(
+        &mut self,
+        ctx: &GpuContext,
+        k: &SortKernels,
+        enc: &mut wgpu::CommandEncoder,
+        data: &wgpu::Buffer,
+        n: u32,
+    ) {
         self.encode_level(ctx, k, enc, data, n, 0);
     }
 
@@ -89,8 +96,13 @@ impl PrefixSum {
             num_blocks: blocks,
             pad: 0,
         };
-        ctx.queue.write_buffer(&self.levels[level].0, 0, bytemuck::bytes_of(&p));
-        let bg = shaders::bind(ctx, &k.scan_blocks, &[&self.levels[level].0, data, &self.levels[level].1]);
+        ctx.queue
+            .write_buffer(&self.levels[level].0, 0, bytemuck::bytes_of(&p));
+        let bg = shaders::bind(
+            ctx,
+            &k.scan_blocks,
+            &[&self.levels[level].0, data, &self.levels[level].1],
+        );
         shaders::dispatch(enc, &k.scan_blocks, &bg, grid(blocks as u64, 1));
         if blocks > 1 {
             // Scan the block sums (the next level's data), then add them back.
@@ -127,12 +139,21 @@ impl RadixSort {
     /// The scratch key and value buffers (valid after an `encode` that returned `Scratch`).
     pub fn scratch(&self) -> (&wgpu::Buffer, &wgpu::Buffer) {
         (
-            &self.tmp_keys.as_ref().expect("sort scratch allocated").buffer,
-            &self.tmp_vals.as_ref().expect("sort scratch allocated").buffer,
+            &self
+                .tmp_keys
+                .as_ref()
+                .expect("sort scratch allocated")
+                .buffer,
+            &self
+                .tmp_vals
+                .as_ref()
+                .expect("sort scratch allocated")
+                .buffer,
         )
     }
 
     /// Record a sort of the first `n` pairs of `keys`/`vals` on key bits `0..bits`.
+    #[allow(clippy::too_many_arguments)] // context, kernels, encoder, two buffers, two sizes
     pub fn encode(
         &mut self,
         ctx: &GpuContext,
@@ -183,7 +204,11 @@ impl RadixSort {
             shaders::dispatch(enc, &k.scatter, &bg, grid(blocks as u64, 1));
             std::mem::swap(&mut src, &mut dst);
         }
-        if passes % 2 == 0 { SortedIn::Input } else { SortedIn::Scratch }
+        if passes.is_multiple_of(2) {
+            SortedIn::Input
+        } else {
+            SortedIn::Scratch
+        }
     }
 }
 
@@ -228,11 +253,30 @@ mod tests {
         let k = SortKernels::new(&ctx);
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(8);
         let mut sorter = RadixSort::default();
-        for &(n, bits) in &[(0u32, 32u32), (1, 32), (2, 32), (777, 32), (1024, 12), (5000, 32), (70_001, 13), (300_000, 32)] {
-            let mask = if bits >= 32 { u32::MAX } else { (1u32 << bits) - 1 };
+        for &(n, bits) in &[
+            (0u32, 32u32),
+            (1, 32),
+            (2, 32),
+            (777, 32),
+            (1024, 12),
+            (5000, 32),
+            (70_001, 13),
+            (300_000, 32),
+        ] {
+            let mask = if bits >= 32 {
+                u32::MAX
+            } else {
+                (1u32 << bits) - 1
+            };
             // Few distinct keys in the 13-bit case, to exercise stability.
             let keys: Vec<u32> = (0..n)
-                .map(|_| if bits == 13 { rng.random_range(0..50) } else { rng.random::<u32>() & mask })
+                .map(|_| {
+                    if bits == 13 {
+                        rng.random_range(0..50)
+                    } else {
+                        rng.random::<u32>() & mask
+                    }
+                })
                 .collect();
             let vals: Vec<u32> = (0..n).collect();
             let kb = ctx.storage_init("k", &keys);
@@ -246,7 +290,8 @@ mod tests {
             };
             let gk: Vec<u32> = ctx.read(ko, 0, n as usize).unwrap();
             let gv: Vec<u32> = ctx.read(vo, 0, n as usize).unwrap();
-            let mut want: Vec<(u32, u32)> = keys.iter().copied().zip(vals.iter().copied()).collect();
+            let mut want: Vec<(u32, u32)> =
+                keys.iter().copied().zip(vals.iter().copied()).collect();
             want.sort_by_key(|p| p.0); // stable
             let got: Vec<(u32, u32)> = gk.into_iter().zip(gv).collect();
             assert_eq!(got, want, "n = {n}, bits = {bits}");

@@ -129,7 +129,11 @@ pub enum Init {
     /// From sparse coloured points (e.g. COLMAP `points3D`).
     Points(Vec<Point3>),
     /// `count` points uniformly in the box `lo..hi`, random colours.
-    Random { count: usize, lo: [f64; 3], hi: [f64; 3] },
+    Random {
+        count: usize,
+        lo: [f64; 3],
+        hi: [f64; 3],
+    },
     /// Continue from existing Gaussians.
     Cloud(GaussianCloud),
 }
@@ -174,14 +178,19 @@ pub fn scene_extent(cams: &[Camera]) -> f64 {
     }
     let centers: Vec<glam::DVec3> = cams.iter().map(|c| c.center()).collect();
     let mean = centers.iter().copied().sum::<glam::DVec3>() / centers.len() as f64;
-    let r = centers.iter().map(|c| (*c - mean).length()).fold(0.0, f64::max);
+    let r = centers
+        .iter()
+        .map(|c| (*c - mean).length())
+        .fold(0.0, f64::max);
     (1.1 * r).max(1e-6)
 }
 
 /// The exponential learning-rate decay of 3DGS (log-linear between init and final).
 pub fn position_lr(cfg: &TrainConfig, step: u32, extent: f64) -> f32 {
     let t = (step as f64 / cfg.position_lr_max_steps.max(1) as f64).clamp(0.0, 1.0);
-    let lr = ((1.0 - t) * (cfg.position_lr_init as f64).ln() + t * (cfg.position_lr_final as f64).ln()).exp();
+    let lr = ((1.0 - t) * (cfg.position_lr_init as f64).ln()
+        + t * (cfg.position_lr_final as f64).ln())
+    .exp();
     (lr * extent) as f32
 }
 
@@ -200,31 +209,46 @@ fn learning_rates(cfg: &TrainConfig, step: u32, extent: f64) -> Vec<f32> {
         .collect()
 }
 
-fn initial_rows(init: &Init, feature_dim: usize, rng: &mut ChaCha8Rng) -> Result<Vec<f32>, SplatError> {
+fn initial_rows(
+    init: &Init,
+    feature_dim: usize,
+    rng: &mut ChaCha8Rng,
+) -> Result<Vec<f32>, SplatError> {
     match init {
         Init::Points(pts) => {
             if pts.is_empty() {
                 return Err(SplatError::invalid("init", "no points to initialise from"));
             }
             let xyz: Vec<[f32; 3]> = pts.iter().map(|p| p.xyz.map(|v| v as f32)).collect();
-            let rgb: Vec<[f32; 3]> = pts.iter().map(|p| p.rgb.map(|v| v as f32 / 255.0)).collect();
+            let rgb: Vec<[f32; 3]> = pts
+                .iter()
+                .map(|p| p.rgb.map(|v| v as f32 / 255.0))
+                .collect();
             Ok(densify::rows_from_points(&xyz, &rgb, feature_dim, rng))
         }
         Init::Random { count, lo, hi } => {
             if *count == 0 {
-                return Err(SplatError::invalid("init", "random initialisation needs at least one point"));
+                return Err(SplatError::invalid(
+                    "init",
+                    "random initialisation needs at least one point",
+                ));
             }
             let xyz: Vec<[f32; 3]> = (0..*count)
                 .map(|_| std::array::from_fn(|a| rng.random_range(lo[a]..=hi[a].max(lo[a])) as f32))
                 .collect();
-            let rgb: Vec<[f32; 3]> = (0..*count).map(|_| std::array::from_fn(|_| rng.random_range(0.0..1.0))).collect();
+            let rgb: Vec<[f32; 3]> = (0..*count)
+                .map(|_| std::array::from_fn(|_| rng.random_range(0.0..1.0)))
+                .collect();
             Ok(densify::rows_from_points(&xyz, &rgb, feature_dim, rng))
         }
         Init::Cloud(c) => {
             if c.feature_dim != feature_dim {
                 return Err(SplatError::invalid(
                     "init",
-                    format!("cloud has {} feature channels, config {}", c.feature_dim, feature_dim),
+                    format!(
+                        "cloud has {} feature channels, config {}",
+                        c.feature_dim, feature_dim
+                    ),
                 ));
             }
             Ok(layout::rows_from_cloud(c))
@@ -268,21 +292,36 @@ pub fn train(
     progress: &mut dyn FnMut(&TrainProgress) -> bool,
 ) -> Result<TrainOutcome, SplatError> {
     if images.len() != dataset.views.len() {
-        return Err(SplatError::invalid("images", format!("{} images for {} views", images.len(), dataset.views.len())));
+        return Err(SplatError::invalid(
+            "images",
+            format!("{} images for {} views", images.len(), dataset.views.len()),
+        ));
     }
     if cfg.feature_dim > layout::MAX_FEATURES || cfg.sh_degree > layout::MAX_SH_DEGREE {
-        return Err(SplatError::invalid("config", "feature_dim ≤ 16 and sh_degree ≤ 3 are required"));
+        return Err(SplatError::invalid(
+            "config",
+            "feature_dim ≤ 16 and sh_degree ≤ 3 are required",
+        ));
     }
-    let cams: Vec<Camera> = dataset.views.iter().map(|v| Camera::from_view(v, cfg.downscale)).collect();
+    let cams: Vec<Camera> = dataset
+        .views
+        .iter()
+        .map(|v| Camera::from_view(v, cfg.downscale))
+        .collect();
     for (i, (c, img)) in cams.iter().zip(images).enumerate() {
-        if (c.width, c.height) != (img.width, img.height) || img.data.len() != 3 * (img.width * img.height) as usize {
+        if (c.width, c.height) != (img.width, img.height)
+            || img.data.len() != 3 * (img.width * img.height) as usize
+        {
             return Err(SplatError::Image {
                 file: dataset.views[i].name.clone(),
-                message: format!("image is {}×{}, camera expects {}×{}", img.width, img.height, c.width, c.height),
+                message: format!(
+                    "image is {}×{}, camera expects {}×{}",
+                    img.width, img.height, c.width, c.height
+                ),
             });
         }
     }
-    let is_test = |i: usize| cfg.holdout_every > 1 && i % cfg.holdout_every == 0;
+    let is_test = |i: usize| cfg.holdout_every > 1 && i.is_multiple_of(cfg.holdout_every);
     let train_idx: Vec<usize> = (0..cams.len()).filter(|&i| !is_test(i)).collect();
     let test_idx: Vec<usize> = (0..cams.len()).filter(|&i| is_test(i)).collect();
     if train_idx.is_empty() {
@@ -301,7 +340,9 @@ pub fn train(
         Some(ck) => {
             if ck.feature_dim != fd {
                 return Err(SplatError::Checkpoint {
-                    file: checkpoint::path_in(cfg.checkpoint_dir.as_deref().expect("dir")).display().to_string(),
+                    file: checkpoint::path_in(cfg.checkpoint_dir.as_deref().expect("dir"))
+                        .display()
+                        .to_string(),
                     message: format!("has {} feature channels, config {}", ck.feature_dim, fd),
                 });
             }
@@ -357,11 +398,13 @@ pub fn train(
         }
         Ok(())
     };
-    let test_views: Vec<(Camera, &Image)> = test_idx.iter().map(|&i| (cams[i], &images[i])).collect();
+    let test_views: Vec<(Camera, &Image)> =
+        test_idx.iter().map(|&i| (cams[i], &images[i])).collect();
     let mut it = start;
     while it < cfg.iterations {
         it += 1;
-        let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed ^ (it as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15));
+        let mut rng =
+            ChaCha8Rng::seed_from_u64(cfg.seed ^ (it as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15));
         let vi = train_idx[rng.random_range(0..train_idx.len())];
         let cam = cams[vi];
         let degree = (it.saturating_sub(1) / cfg.sh_increase_interval.max(1)).min(cfg.sh_degree);
@@ -384,14 +427,20 @@ pub fn train(
         let hw = (cam.width * cam.height) as usize;
         let rgb: Vec<f32> = ctx.read(renderer.image_buffer().expect("rendered"), 0, 3 * hw)?;
         let target = &images[vi].data;
-        let lo = loss::loss_and_grad(&rgb, target, cam.width as usize, cam.height as usize, cfg.lambda_dssim);
+        let lo = loss::loss_and_grad(
+            &rgb,
+            target,
+            cam.width as usize,
+            cam.height as usize,
+            cfg.lambda_dssim,
+        );
         let mut dl = lo.grad;
         dl.resize(ch * hw, 0.0);
         let densifying = it < cfg.densify_until;
         renderer.backward(ctx, &scene, &dl, densifying)?;
         adam.step(ctx, &scene, &learning_rates(cfg, it, extent), it)?;
 
-        if densifying && it > cfg.densify_from && it % cfg.densify_interval.max(1) == 0 {
+        if densifying && it > cfg.densify_from && it.is_multiple_of(cfg.densify_interval.max(1)) {
             let (m, v) = scene.read_adam(ctx)?;
             state = HostState {
                 feature_dim: fd,
@@ -410,14 +459,27 @@ pub fn train(
                 max_gaussians: cfg.max_gaussians,
             };
             let (next, rep) = densify::densify_and_prune(&state, &stats, &p, &mut rng);
-            tracing::debug!(iteration = it, cloned = rep.cloned, split = rep.split, pruned = rep.pruned, n = next.len(), "densify");
+            tracing::debug!(
+                iteration = it,
+                cloned = rep.cloned,
+                split = rep.split,
+                pruned = rep.pruned,
+                n = next.len(),
+                "densify"
+            );
             state = next;
             if state.is_empty() {
-                return Err(SplatError::invalid("training", format!("every Gaussian was pruned at iteration {it}")));
+                return Err(SplatError::invalid(
+                    "training",
+                    format!("every Gaussian was pruned at iteration {it}"),
+                ));
             }
             scene = upload(&state)?;
         }
-        if densifying && cfg.opacity_reset_interval > 0 && it % cfg.opacity_reset_interval == 0 {
+        if densifying
+            && cfg.opacity_reset_interval > 0
+            && it.is_multiple_of(cfg.opacity_reset_interval)
+        {
             let (m, v) = scene.read_adam(ctx)?;
             state = HostState {
                 feature_dim: fd,
@@ -439,7 +501,9 @@ pub fn train(
             test_psnr: None,
             test_ssim: None,
         };
-        let eval_now = !test_idx.is_empty() && (it == cfg.iterations || (cfg.eval_interval > 0 && it % cfg.eval_interval == 0));
+        let eval_now = !test_idx.is_empty()
+            && (it == cfg.iterations
+                || (cfg.eval_interval > 0 && it.is_multiple_of(cfg.eval_interval)));
         if eval_now {
             let eval_settings = RenderSettings {
                 background: cfg.background,
@@ -450,7 +514,7 @@ pub fn train(
             report.test_ssim = Some(s);
             last_eval = (Some(p), Some(s));
         }
-        if cfg.checkpoint_interval > 0 && it % cfg.checkpoint_interval == 0 {
+        if cfg.checkpoint_interval > 0 && it.is_multiple_of(cfg.checkpoint_interval) {
             save(&scene, it)?;
         }
         if !progress(&report) {
@@ -487,7 +551,11 @@ pub fn reconstruct(
 ) -> Result<TrainOutcome, SplatError> {
     let images = super::images::load_dataset_images(dataset, cfg.downscale)?;
     let init = if dataset.points.is_empty() {
-        let cams: Vec<Camera> = dataset.views.iter().map(|v| Camera::from_view(v, 1)).collect();
+        let cams: Vec<Camera> = dataset
+            .views
+            .iter()
+            .map(|v| Camera::from_view(v, 1))
+            .collect();
         let mut lo = [f64::MAX; 3];
         let mut hi = [f64::MIN; 3];
         for c in &cams {

@@ -4,7 +4,9 @@
 
 #![allow(dead_code)]
 
-use gaussiangraph::scene::{Dataset, Distortion, GaussianCloud, Intrinsics, Pose, PoseFormat, View};
+use gaussiangraph::scene::{
+    Dataset, Distortion, GaussianCloud, Intrinsics, Pose, PoseFormat, View,
+};
 use gaussiangraph::splat::images::Image;
 use gaussiangraph::splat::raster::{RenderOptions, Renderer};
 use gaussiangraph::splat::scene::GpuScene;
@@ -30,13 +32,16 @@ pub fn ground_truth(n: usize, seed: u64) -> GaussianCloud {
         ..Default::default()
     };
     for _ in 0..n {
-        c.positions.push(std::array::from_fn(|_| rng.random_range(-0.6..0.6)));
+        c.positions
+            .push(std::array::from_fn(|_| rng.random_range(-0.6..0.6)));
         c.normals.push([0.0; 3]);
-        c.log_scales.push(std::array::from_fn(|_| rng.random_range(0.06f32..0.2).ln()));
+        c.log_scales
+            .push(std::array::from_fn(|_| rng.random_range(0.06f32..0.2).ln()));
         let q: [f32; 4] = std::array::from_fn(|_| rng.random_range(-1.0..1.0));
         c.rotations.push(q);
         c.opacity_logits.push(rng.random_range(0.5..3.0));
-        c.sh_dc.push(std::array::from_fn(|_| rng.random_range(-1.5..1.5)));
+        c.sh_dc
+            .push(std::array::from_fn(|_| rng.random_range(-1.5..1.5)));
     }
     c
 }
@@ -101,14 +106,26 @@ pub fn render_images(ctx: &GpuContext, cloud: &GaussianCloud, cams: &[Camera]) -
 }
 
 /// A synthetic dataset: `n_views` orbit cameras at `size`², images of `ground_truth(n_gauss)`.
-pub fn synthetic(ctx: &GpuContext, n_gauss: usize, n_views: usize, size: u32, seed: u64) -> (Dataset, Vec<Image>, GaussianCloud) {
+pub fn synthetic(
+    ctx: &GpuContext,
+    n_gauss: usize,
+    n_views: usize,
+    size: u32,
+    seed: u64,
+) -> (Dataset, Vec<Image>, GaussianCloud) {
     let gt = ground_truth(n_gauss, seed);
-    let cams: Vec<Camera> = (0..n_views).map(|i| orbit_camera(i, n_views, 3.0, size)).collect();
+    let cams: Vec<Camera> = (0..n_views)
+        .map(|i| orbit_camera(i, n_views, 3.0, size))
+        .collect();
     let images = render_images(ctx, &gt, &cams);
     let ds = Dataset {
         root: std::env::temp_dir(),
         format: PoseFormat::Transforms,
-        views: cams.iter().enumerate().map(|(i, c)| view_of(c, &format!("view_{i:03}.png"))).collect(),
+        views: cams
+            .iter()
+            .enumerate()
+            .map(|(i, c)| view_of(c, &format!("view_{i:03}.png")))
+            .collect(),
         points: vec![],
         warnings: vec![],
     };
