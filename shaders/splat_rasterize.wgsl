@@ -6,12 +6,16 @@
 //   6 out_img (write: CHANNELS colour/feature planes, then expected depth, then alpha; planar
 //   width × height each), 7 final_t (write, per pixel transmittance), 8 last_idx (write, per
 //   pixel: 1 + index within its tile's range of the last Gaussian composited, 0 if none).
-// Threads: one 16×16 workgroup per tile, one thread per pixel. The tile's splats are streamed
-// through workgroup memory BATCH at a time; the loop ends early once every pixel's
-// transmittance would fall under 1e-4. CHANNELS and BATCH are substituted by the host.
+// Threads: one 64-thread workgroup per 16×16 tile; thread t owns the 4 pixels
+// (t % 16, t / 16 + 4k), k = 0..3 — the lanes of vec4 state — so each splat read from
+// workgroup memory serves 4 pixels with branch-free vector math.
+// The tile's splats are streamed through workgroup memory BATCH at a time; the loop ends
+// early once every pixel's transmittance would fall under 1e-4. CHANNELS and BATCH are
+// substituted by the host.
 
 const CHANNELS: u32 = 3u;
 const BATCH: u32 = 256u;
+const PPT: u32 = 4u;
 
 @group(0) @binding(0) var<uniform> cam: Camera;
 @group(0) @binding(1) var<storage, read> geo_a: array<vec4<f32>>;
@@ -29,9 +33,8 @@ var<workgroup> s_c: array<f32, BATCH * CHANNELS>;
 var<workgroup> n_done: atomic<u32>;
 var<workgroup> done_snapshot: u32;
 
-@compute @workgroup_size(16, 16)
+@compute @workgroup_size(64)
 fn main(
-    @builtin(local_invocation_id) lid3: vec3<u32>,
     @builtin(local_invocation_index) lid: u32,
     @builtin(workgroup_id) wid: vec3<u32>,
     @builtin(num_workgroups) nwg: vec3<u32>,
@@ -43,10 +46,8 @@ fn main(
     let n_tiles = tiles_x * cam.dims.w;
     let tile_ok = tile < n_tiles;
     let t_safe = min(tile, n_tiles - 1u);
-    let px = (t_safe % tiles_x) * 16u + lid3.x;
-    let py = (t_safe / tiles_x) * 16u + lid3.y;
-    let inside = tile_ok && px < width && py < height;
-    let pc = vec2<f32>(f32(px) + 0.5, f32(py) + 0.5);
+    let px = (t_safe % tiles_x) * 16u + lid % 16u;
+    let py0 = (t_safe / tiles_x) * 16u + lid / 16u;
     let start = ranges[2u * t_safe];
     let end = ranges[2u * t_safe + 1u];
     var n_batches = (end - start + BATCH - 1u) / BATCH;
@@ -54,18 +55,24 @@ fn main(
         n_batches = 0u;
     }
 
+    // The 4 pixels of a thread are the 4 lanes of each vec4 below (branch-free SIMD math).
+    let pys = vec4<u32>(py0) + vec4<u32>(0u, 4u, 8u, 12u);
+    let inside = vec4<bool>(tile_ok && px < width) & (pys < vec4<u32>(height));
+    var done = !inside;
+    let pcy = vec4<f32>(pys) + vec4<f32>(0.5);
+    let pcx = f32(px) + 0.5;
+    var t = vec4<f32>(1.0);
+    var acc: array<vec4<f32>, CHANNELS>;
+    var depth = vec4<f32>(0.0);
+    var last = vec4<u32>(0u);
     if lid == 0u {
         atomicStore(&n_done, 0u);
     }
     workgroupBarrier();
-    var done = !inside;
-    if done {
+    var finished = all(done);
+    if finished {
         atomicAdd(&n_done, 1u);
     }
-    var t = 1.0;
-    var acc: array<f32, CHANNELS>;
-    var depth = 0.0;
-    var last = 0u;
     var seen = 0u;
     for (var b = 0u; b < n_batches; b++) {
         workgroupBarrier();
@@ -73,64 +80,66 @@ fn main(
             done_snapshot = atomicLoad(&n_done);
         }
         let all_done = workgroupUniformLoad(&done_snapshot);
-        if all_done >= 256u {
+        if all_done >= 64u {
             break;
         }
-        let idx = start + b * BATCH + lid;
-        if lid < BATCH && idx < end {
-            let s = isect_vals[idx];
-            s_a[lid] = geo_a[s];
-            s_b[lid] = geo_b[s];
-            for (var c = 0u; c < CHANNELS; c++) {
-                s_c[lid * CHANNELS + c] = colors[s * CHANNELS + c];
+        for (var l = lid; l < BATCH; l += 64u) {
+            let idx = start + b * BATCH + l;
+            if idx < end {
+                let s = isect_vals[idx];
+                s_a[l] = geo_a[s];
+                s_b[l] = geo_b[s];
+                for (var c = 0u; c < CHANNELS; c++) {
+                    s_c[l * CHANNELS + c] = colors[s * CHANNELS + c];
+                }
             }
         }
         workgroupBarrier();
         let cnt = min(BATCH, end - start - b * BATCH);
         for (var j = 0u; j < cnt; j++) {
-            if done {
+            if finished {
                 break;
             }
             seen += 1u;
             let ga = s_a[j];
             let gb = s_b[j];
-            let d = ga.xy - pc;
-            let power = -0.5 * (ga.z * d.x * d.x + gb.x * d.y * d.y) - ga.w * d.x * d.y;
-            if power > 0.0 {
-                continue;
-            }
-            let alpha = min(0.99, gb.y * exp(power));
-            if alpha < 1.0 / 255.0 {
-                continue;
-            }
-            let next_t = t * (1.0 - alpha);
-            if next_t < 1e-4 {
-                done = true;
-                atomicAdd(&n_done, 1u);
-                break;
-            }
-            let wgt = alpha * t;
+            let dx = ga.x - pcx;
+            let dy = vec4<f32>(ga.y) - pcy;
+            let power = -0.5 * (ga.z * dx * dx + gb.x * dy * dy) - ga.w * dx * dy;
+            let alpha = min(vec4<f32>(0.99), gb.y * exp(power));
+            let next_t = t * (vec4<f32>(1.0) - alpha);
+            let valid = !done & (power <= vec4<f32>(0.0)) & (alpha >= vec4<f32>(1.0 / 255.0));
+            let stop = valid & (next_t < vec4<f32>(1e-4));
+            let contrib = valid & !stop;
+            done = done | stop;
+            let wgt = select(vec4<f32>(0.0), alpha * t, contrib);
             for (var c = 0u; c < CHANNELS; c++) {
                 acc[c] += s_c[j * CHANNELS + c] * wgt;
             }
             depth += gb.w * wgt;
-            t = next_t;
-            last = seen;
+            t = select(t, next_t, contrib);
+            last = select(last, vec4<u32>(seen), contrib);
+            if all(done) {
+                finished = true;
+                atomicAdd(&n_done, 1u);
+            }
         }
     }
-    if inside {
-        let hw = width * height;
-        let pix = py * width + px;
-        for (var c = 0u; c < CHANNELS; c++) {
-            var bgc = 0.0;
-            if c < 3u {
-                bgc = cam.bg[c];
+    let hw = width * height;
+    for (var k = 0u; k < PPT; k++) {
+        if inside[k] {
+            let pix = pys[k] * width + px;
+            for (var c = 0u; c < CHANNELS; c++) {
+                var bgc = 0.0;
+                if c < 3u {
+                    bgc = cam.bg[c];
+                }
+                out_img[c * hw + pix] = acc[c][k] + t[k] * bgc;
             }
-            out_img[c * hw + pix] = acc[c] + t * bgc;
+            out_img[CHANNELS * hw + pix] = depth[k];
+            out_img[(CHANNELS + 1u) * hw + pix] = 1.0 - t[k];
+            final_t[pix] = t[k];
+            last_idx[pix] = last[k];
         }
-        out_img[CHANNELS * hw + pix] = depth;
-        out_img[(CHANNELS + 1u) * hw + pix] = 1.0 - t;
-        final_t[pix] = t;
-        last_idx[pix] = last;
     }
 }

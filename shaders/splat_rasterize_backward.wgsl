@@ -4,16 +4,18 @@
 //   6 final_t, 7 last_idx (read, saved by the forward pass), 8 dl_dimg (read: CHANNELS planes),
 //   9 grad_a (atomic, per slot: d mean.x, d mean.y, d conic.x, d conic.y),
 //   10 grad_b (atomic, per slot: d conic.z, d opacity), 11 grad_c (atomic, per slot: CHANNELS).
-// Threads: one 16×16 workgroup per tile, one thread per pixel. Batches of BATCH splats are
-// walked from the tile's last contributor back to its first; each pixel recovers the
-// transmittance before a splat as T / (1 - alpha) and accumulates its gradients into
-// workgroup memory (float add by compare-exchange), which one thread per splat then adds to
-// the global buffers: one global atomic per splat per tile rather than per pixel.
+// Threads: one 64-thread workgroup per 16×16 tile; thread t owns the 4 pixels
+// (t % 16, t / 16 + 4k) as in the forward (the lanes of its vec4 state). Batches of BATCH splats are walked from the tile's
+// last contributor back to its first; each pixel recovers the transmittance before a splat as
+// T / (1 - alpha). A thread sums its 4 pixels' gradients for a splat in registers, adds them
+// to workgroup memory (float add by compare-exchange), and after each batch one thread per
+// splat adds the totals to the global buffers: one global atomic per splat and tile.
 // The forward saves only the final transmittance and last index per pixel.
 
 const CHANNELS: u32 = 3u;
 const BATCH: u32 = 256u;
 const GSTRIDE: u32 = CHANNELS + 6u;
+const PPT: u32 = 4u;
 
 @group(0) @binding(0) var<uniform> cam: Camera;
 @group(0) @binding(1) var<storage, read> geo_a: array<vec4<f32>>;
@@ -80,9 +82,8 @@ fn add_gc(i: u32, v: f32) {
     }
 }
 
-@compute @workgroup_size(16, 16)
+@compute @workgroup_size(64)
 fn main(
-    @builtin(local_invocation_id) lid3: vec3<u32>,
     @builtin(local_invocation_index) lid: u32,
     @builtin(workgroup_id) wid: vec3<u32>,
     @builtin(num_workgroups) nwg: vec3<u32>,
@@ -94,36 +95,42 @@ fn main(
     let n_tiles = tiles_x * cam.dims.w;
     let tile_ok = tile < n_tiles;
     let t_safe = min(tile, n_tiles - 1u);
-    let px = (t_safe % tiles_x) * 16u + lid3.x;
-    let py = (t_safe / tiles_x) * 16u + lid3.y;
-    let inside = tile_ok && px < width && py < height;
-    let pc = vec2<f32>(f32(px) + 0.5, f32(py) + 0.5);
+    let px = (t_safe % tiles_x) * 16u + lid % 16u;
+    let py0 = (t_safe / tiles_x) * 16u + lid / 16u;
     let start = ranges[2u * t_safe];
     let hw = width * height;
-    let pix = min(py * width + px, hw - 1u);
+    let pcx = f32(px) + 0.5;
 
-    var t = 1.0;
-    var last = 0u;
-    var dl: array<f32, CHANNELS>;
-    var behind: array<f32, CHANNELS>;
-    if inside {
-        t = final_t[pix];
-        last = last_idx[pix];
-        for (var c = 0u; c < CHANNELS; c++) {
-            dl[c] = dl_dimg[c * hw + pix];
-            if c < 3u {
-                behind[c] = t * cam.bg[c];
+    // The 4 pixels of a thread are the 4 lanes of each vec4 below (branch-free SIMD math).
+    let pys = vec4<u32>(py0) + vec4<u32>(0u, 4u, 8u, 12u);
+    let inside = vec4<bool>(tile_ok && px < width) & (pys < vec4<u32>(height));
+    let pcy = vec4<f32>(pys) + vec4<f32>(0.5);
+    var t = vec4<f32>(1.0);
+    var last = vec4<u32>(0u);
+    var dl: array<vec4<f32>, CHANNELS>;
+    var behind: array<vec4<f32>, CHANNELS>;
+    for (var k = 0u; k < PPT; k++) {
+        if inside[k] {
+            let pix = pys[k] * width + px;
+            t[k] = final_t[pix];
+            last[k] = last_idx[pix];
+            for (var c = 0u; c < CHANNELS; c++) {
+                dl[c][k] = dl_dimg[c * hw + pix];
             }
         }
     }
+    for (var c = 0u; c < min(CHANNELS, 3u); c++) {
+        behind[c] = t * cam.bg[c];
+    }
+    let my_max = max(max(last.x, last.y), max(last.z, last.w));
     if lid == 0u {
         atomicStore(&max_last, 0u);
     }
-    for (var k = lid; k < BATCH * GSTRIDE; k += 256u) {
-        atomicStore(&s_g[k], 0u);
+    for (var i = lid; i < BATCH * GSTRIDE; i += 64u) {
+        atomicStore(&s_g[i], 0u);
     }
     workgroupBarrier();
-    atomicMax(&max_last, last);
+    atomicMax(&max_last, my_max);
     workgroupBarrier();
     if lid == 0u {
         max_last_snapshot = atomicLoad(&max_last);
@@ -137,59 +144,62 @@ fn main(
         // Batch b covers range positions [hi - cnt, hi), walked downwards.
         let hi = count - b * BATCH;
         let cnt = min(BATCH, hi);
-        if lid < cnt {
-            let s = isect_vals[start + hi - 1u - lid];
-            s_slot[lid] = s;
-            s_a[lid] = geo_a[s];
-            s_b[lid] = geo_b[s];
+        for (var l = lid; l < cnt; l += 64u) {
+            let s = isect_vals[start + hi - 1u - l];
+            s_slot[l] = s;
+            s_a[l] = geo_a[s];
+            s_b[l] = geo_b[s];
             for (var c = 0u; c < CHANNELS; c++) {
-                s_c[lid * CHANNELS + c] = colors[s * CHANNELS + c];
+                s_c[l * CHANNELS + c] = colors[s * CHANNELS + c];
             }
         }
         workgroupBarrier();
-        if inside {
-            for (var j = 0u; j < cnt; j++) {
-                let pos = hi - 1u - j;
-                if pos >= last {
-                    continue;
-                }
-                let ga = s_a[j];
-                let gb = s_b[j];
-                let d = ga.xy - pc;
-                let power = -0.5 * (ga.z * d.x * d.x + gb.x * d.y * d.y) - ga.w * d.x * d.y;
-                if power > 0.0 {
-                    continue;
-                }
-                let gval = exp(power);
-                let alpha = min(0.99, gb.y * gval);
-                if alpha < 1.0 / 255.0 {
-                    continue;
-                }
-                t = t / (1.0 - alpha);
-                let wgt = alpha * t;
-                var d_alpha = 0.0;
-                let g0 = j * GSTRIDE;
+        for (var j = 0u; j < cnt; j++) {
+            let pos = hi - 1u - j;
+            let ga = s_a[j];
+            let gb = s_b[j];
+            let dx = ga.x - pcx;
+            var vals: array<f32, GSTRIDE>;
+            let dy = vec4<f32>(ga.y) - pcy;
+            let power = -0.5 * (ga.z * dx * dx + gb.x * dy * dy) - ga.w * dx * dy;
+            let gval = exp(power);
+            let alpha = min(vec4<f32>(0.99), gb.y * gval);
+            let valid = inside & (vec4<u32>(pos) < last) & (power <= vec4<f32>(0.0)) & (alpha >= vec4<f32>(1.0 / 255.0));
+            let hit = any(valid);
+            if hit {
+                let one_minus = vec4<f32>(1.0) - alpha;
+                t = select(t, t / one_minus, valid);
+                let wgt = select(vec4<f32>(0.0), alpha * t, valid);
+                var d_alpha = vec4<f32>(0.0);
                 for (var c = 0u; c < CHANNELS; c++) {
                     let col = s_c[j * CHANNELS + c];
-                    d_alpha += dl[c] * (col * t - behind[c] / (1.0 - alpha));
+                    d_alpha += dl[c] * (col * t - behind[c] / one_minus);
                     behind[c] += col * wgt;
-                    add_shared(g0 + 6u + c, wgt * dl[c]);
+                    vals[6u + c] = dot(wgt, dl[c]);
                 }
-                if gb.y * gval <= 0.99 {
-                    let d_power = d_alpha * alpha;
-                    add_shared(g0 + 0u, -(ga.z * d.x + ga.w * d.y) * d_power);
-                    add_shared(g0 + 1u, -(gb.x * d.y + ga.w * d.x) * d_power);
-                    add_shared(g0 + 2u, -0.5 * d.x * d.x * d_power);
-                    add_shared(g0 + 3u, -d.x * d.y * d_power);
-                    add_shared(g0 + 4u, -0.5 * d.y * d.y * d_power);
-                    add_shared(g0 + 5u, d_alpha * gval);
+                let unclamped = valid & (gb.y * gval <= vec4<f32>(0.99));
+                let d_power = select(vec4<f32>(0.0), d_alpha * alpha, unclamped);
+                let one = vec4<f32>(1.0);
+                vals[0] = dot(-(ga.z * dx + ga.w * dy), d_power);
+                vals[1] = dot(-(gb.x * dy + ga.w * dx), d_power);
+                vals[2] = -0.5 * dx * dx * dot(d_power, one);
+                vals[3] = -dx * dot(dy, d_power);
+                vals[4] = -0.5 * dot(dy * dy, d_power);
+                vals[5] = dot(select(vec4<f32>(0.0), d_alpha * gval, unclamped), one);
+            }
+            if hit {
+                let g0 = j * GSTRIDE;
+                for (var kk = 0u; kk < GSTRIDE; kk++) {
+                    if vals[kk] != 0.0 {
+                        add_shared(g0 + kk, vals[kk]);
+                    }
                 }
             }
         }
         workgroupBarrier();
-        if lid < cnt {
-            let s = s_slot[lid];
-            let g0 = lid * GSTRIDE;
+        for (var l = lid; l < cnt; l += 64u) {
+            let s = s_slot[l];
+            let g0 = l * GSTRIDE;
             for (var k = 0u; k < 4u; k++) {
                 let v = bitcast<f32>(atomicExchange(&s_g[g0 + k], 0u));
                 if v != 0.0 {

@@ -1,23 +1,15 @@
-// splat_rasterize_backward_subgroup.wgsl — as splat_rasterize_backward.wgsl, but each
-// splat's per-pixel gradients are first summed across the subgroup (subgroupAdd) and only one
-// lane per subgroup adds them to workgroup memory: 8–32× fewer compare-exchange loops. Used
-// when the adapter has the SUBGROUP feature. Every lane walks every splat of the batch (the
-// loop bound is workgroup-uniform) and contributes zeros where the splat does not reach it.
+// splat_rasterize_backward_subgroup.wgsl — as splat_rasterize_backward.wgsl, but a splat's
+// gradients are also summed across the subgroup (subgroupAdd) before one lane adds them to
+// workgroup memory: 8–32× fewer compare-exchange loops. Used when the adapter has the
+// SUBGROUP feature. Every lane walks every splat of the batch (the loop bound is
+// workgroup-uniform) and contributes zeros where the splat does not reach its pixels.
 //
-// Bindings: 0 uniform Camera, 1 geo_a, 2 geo_b, 3 colors, 4 isect_vals, 5 ranges (as forward),
-//   6 final_t, 7 last_idx (read, saved by the forward pass), 8 dl_dimg (read: CHANNELS planes),
-//   9 grad_a (atomic, per slot: d mean.x, d mean.y, d conic.x, d conic.y),
-//   10 grad_b (atomic, per slot: d conic.z, d opacity), 11 grad_c (atomic, per slot: CHANNELS).
-// Threads: one 16×16 workgroup per tile, one thread per pixel. Batches of BATCH splats are
-// walked from the tile's last contributor back to its first; each pixel recovers the
-// transmittance before a splat as T / (1 - alpha) and accumulates its gradients into
-// workgroup memory (float add by compare-exchange), which one thread per splat then adds to
-// the global buffers: one global atomic per splat per tile rather than per pixel.
-// The forward saves only the final transmittance and last index per pixel.
+// Bindings and thread mapping: as splat_rasterize_backward.wgsl.
 
 const CHANNELS: u32 = 3u;
 const BATCH: u32 = 256u;
 const GSTRIDE: u32 = CHANNELS + 6u;
+const PPT: u32 = 4u;
 
 @group(0) @binding(0) var<uniform> cam: Camera;
 @group(0) @binding(1) var<storage, read> geo_a: array<vec4<f32>>;
@@ -84,8 +76,7 @@ fn add_gc(i: u32, v: f32) {
     }
 }
 
-// 1D workgroup: subgroup_invocation_id requires it; pixel (x, y) = (lid % 16, lid / 16).
-@compute @workgroup_size(256)
+@compute @workgroup_size(64)
 fn main(
     @builtin(local_invocation_index) lid: u32,
     @builtin(workgroup_id) wid: vec3<u32>,
@@ -100,35 +91,41 @@ fn main(
     let tile_ok = tile < n_tiles;
     let t_safe = min(tile, n_tiles - 1u);
     let px = (t_safe % tiles_x) * 16u + lid % 16u;
-    let py = (t_safe / tiles_x) * 16u + lid / 16u;
-    let inside = tile_ok && px < width && py < height;
-    let pc = vec2<f32>(f32(px) + 0.5, f32(py) + 0.5);
+    let py0 = (t_safe / tiles_x) * 16u + lid / 16u;
     let start = ranges[2u * t_safe];
     let hw = width * height;
-    let pix = min(py * width + px, hw - 1u);
+    let pcx = f32(px) + 0.5;
 
-    var t = 1.0;
-    var last = 0u;
-    var dl: array<f32, CHANNELS>;
-    var behind: array<f32, CHANNELS>;
-    if inside {
-        t = final_t[pix];
-        last = last_idx[pix];
-        for (var c = 0u; c < CHANNELS; c++) {
-            dl[c] = dl_dimg[c * hw + pix];
-            if c < 3u {
-                behind[c] = t * cam.bg[c];
+    // The 4 pixels of a thread are the 4 lanes of each vec4 below (branch-free SIMD math).
+    let pys = vec4<u32>(py0) + vec4<u32>(0u, 4u, 8u, 12u);
+    let inside = vec4<bool>(tile_ok && px < width) & (pys < vec4<u32>(height));
+    let pcy = vec4<f32>(pys) + vec4<f32>(0.5);
+    var t = vec4<f32>(1.0);
+    var last = vec4<u32>(0u);
+    var dl: array<vec4<f32>, CHANNELS>;
+    var behind: array<vec4<f32>, CHANNELS>;
+    for (var k = 0u; k < PPT; k++) {
+        if inside[k] {
+            let pix = pys[k] * width + px;
+            t[k] = final_t[pix];
+            last[k] = last_idx[pix];
+            for (var c = 0u; c < CHANNELS; c++) {
+                dl[c][k] = dl_dimg[c * hw + pix];
             }
         }
     }
+    for (var c = 0u; c < min(CHANNELS, 3u); c++) {
+        behind[c] = t * cam.bg[c];
+    }
+    let my_max = max(max(last.x, last.y), max(last.z, last.w));
     if lid == 0u {
         atomicStore(&max_last, 0u);
     }
-    for (var k = lid; k < BATCH * GSTRIDE; k += 256u) {
-        atomicStore(&s_g[k], 0u);
+    for (var i = lid; i < BATCH * GSTRIDE; i += 64u) {
+        atomicStore(&s_g[i], 0u);
     }
     workgroupBarrier();
-    atomicMax(&max_last, last);
+    atomicMax(&max_last, my_max);
     workgroupBarrier();
     if lid == 0u {
         max_last_snapshot = atomicLoad(&max_last);
@@ -142,61 +139,63 @@ fn main(
         // Batch b covers range positions [hi - cnt, hi), walked downwards.
         let hi = count - b * BATCH;
         let cnt = min(BATCH, hi);
-        if lid < cnt {
-            let s = isect_vals[start + hi - 1u - lid];
-            s_slot[lid] = s;
-            s_a[lid] = geo_a[s];
-            s_b[lid] = geo_b[s];
+        for (var l = lid; l < cnt; l += 64u) {
+            let s = isect_vals[start + hi - 1u - l];
+            s_slot[l] = s;
+            s_a[l] = geo_a[s];
+            s_b[l] = geo_b[s];
             for (var c = 0u; c < CHANNELS; c++) {
-                s_c[lid * CHANNELS + c] = colors[s * CHANNELS + c];
+                s_c[l * CHANNELS + c] = colors[s * CHANNELS + c];
             }
         }
         workgroupBarrier();
         for (var j = 0u; j < cnt; j++) {
             let pos = hi - 1u - j;
-            var vals: array<f32, GSTRIDE>;
-            var hit = false;
             let ga = s_a[j];
             let gb = s_b[j];
-            let d = ga.xy - pc;
-            let power = -0.5 * (ga.z * d.x * d.x + gb.x * d.y * d.y) - ga.w * d.x * d.y;
-            let gval = exp(min(power, 0.0));
-            let alpha = min(0.99, gb.y * gval);
-            if inside && pos < last && power <= 0.0 && alpha >= 1.0 / 255.0 {
-                hit = true;
-                t = t / (1.0 - alpha);
-                let wgt = alpha * t;
-                var d_alpha = 0.0;
+            let dx = ga.x - pcx;
+            var vals: array<f32, GSTRIDE>;
+            let dy = vec4<f32>(ga.y) - pcy;
+            let power = -0.5 * (ga.z * dx * dx + gb.x * dy * dy) - ga.w * dx * dy;
+            let gval = exp(power);
+            let alpha = min(vec4<f32>(0.99), gb.y * gval);
+            let valid = inside & (vec4<u32>(pos) < last) & (power <= vec4<f32>(0.0)) & (alpha >= vec4<f32>(1.0 / 255.0));
+            let hit = any(valid);
+            if hit {
+                let one_minus = vec4<f32>(1.0) - alpha;
+                t = select(t, t / one_minus, valid);
+                let wgt = select(vec4<f32>(0.0), alpha * t, valid);
+                var d_alpha = vec4<f32>(0.0);
                 for (var c = 0u; c < CHANNELS; c++) {
                     let col = s_c[j * CHANNELS + c];
-                    d_alpha += dl[c] * (col * t - behind[c] / (1.0 - alpha));
+                    d_alpha += dl[c] * (col * t - behind[c] / one_minus);
                     behind[c] += col * wgt;
-                    vals[6u + c] = wgt * dl[c];
+                    vals[6u + c] = dot(wgt, dl[c]);
                 }
-                if gb.y * gval <= 0.99 {
-                    let d_power = d_alpha * alpha;
-                    vals[0] = -(ga.z * d.x + ga.w * d.y) * d_power;
-                    vals[1] = -(gb.x * d.y + ga.w * d.x) * d_power;
-                    vals[2] = -0.5 * d.x * d.x * d_power;
-                    vals[3] = -d.x * d.y * d_power;
-                    vals[4] = -0.5 * d.y * d.y * d_power;
-                    vals[5] = d_alpha * gval;
-                }
+                let unclamped = valid & (gb.y * gval <= vec4<f32>(0.99));
+                let d_power = select(vec4<f32>(0.0), d_alpha * alpha, unclamped);
+                let one = vec4<f32>(1.0);
+                vals[0] = dot(-(ga.z * dx + ga.w * dy), d_power);
+                vals[1] = dot(-(gb.x * dy + ga.w * dx), d_power);
+                vals[2] = -0.5 * dx * dx * dot(d_power, one);
+                vals[3] = -dx * dot(dy, d_power);
+                vals[4] = -0.5 * dot(dy * dy, d_power);
+                vals[5] = dot(select(vec4<f32>(0.0), d_alpha * gval, unclamped), one);
             }
             if subgroupAny(hit) {
                 let g0 = j * GSTRIDE;
-                for (var k = 0u; k < GSTRIDE; k++) {
-                    let s = subgroupAdd(vals[k]);
+                for (var kk = 0u; kk < GSTRIDE; kk++) {
+                    let s = subgroupAdd(vals[kk]);
                     if sg_lane == 0u && s != 0.0 {
-                        add_shared(g0 + k, s);
+                        add_shared(g0 + kk, s);
                     }
                 }
             }
         }
         workgroupBarrier();
-        if lid < cnt {
-            let s = s_slot[lid];
-            let g0 = lid * GSTRIDE;
+        for (var l = lid; l < cnt; l += 64u) {
+            let s = s_slot[l];
+            let g0 = l * GSTRIDE;
             for (var k = 0u; k < 4u; k++) {
                 let v = bitcast<f32>(atomicExchange(&s_g[g0 + k], 0u));
                 if v != 0.0 {

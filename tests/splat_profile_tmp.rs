@@ -2,44 +2,36 @@
 mod splat_common;
 use gaussiangraph::splat::raster::{RenderOptions, Renderer};
 use gaussiangraph::splat::scene::GpuScene;
-use gaussiangraph::splat::{RenderSettings, layout};
+use gaussiangraph::splat::{Camera, RenderSettings, densify, loss};
+use rand::SeedableRng;
 use std::time::Instant;
 
 #[test]
-fn profile() {
+fn profile_fox() {
     let ctx = splat_common::gpu().unwrap();
-    let gt = splat_common::ground_truth(400, 1);
-    let rows = layout::rows_from_cloud(&gt);
+    let ds = gaussiangraph::scene::load_dataset(&splat_common::data_dir().join("fox"), &Default::default()).unwrap();
+    let xyz: Vec<[f32; 3]> = ds.points.iter().map(|p| p.xyz.map(|v| v as f32)).collect();
+    let rgb: Vec<[f32; 3]> = ds.points.iter().map(|p| p.rgb.map(|v| v as f32 / 255.0)).collect();
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
+    let rows = densify::rows_from_points(&xyz, &rgb, 0, &mut rng);
     let scene = GpuScene::new(&ctx, &rows, 0, None).unwrap();
     let mut r = Renderer::new(&ctx, 0).unwrap();
-    let size: u32 = std::env::var("SZ")
-        .map(|v| v.parse().unwrap())
-        .unwrap_or(64);
-    let cam = splat_common::orbit_camera(3, 24, 3.0, size);
-    let opts = RenderOptions {
-        settings: RenderSettings {
-            sh_degree: 0,
-            ..Default::default()
-        },
-        ..Default::default()
-    };
-    let dl = vec![0.001f32; 3 * (size * size) as usize];
+    let cam = Camera::from_view(&ds.views[3], 4);
+    let opts = RenderOptions { settings: RenderSettings { sh_degree: 0, ..Default::default() }, ..Default::default() };
+    let hw = (cam.width * cam.height) as usize;
+    let target = vec![0.5f32; 3 * hw];
     for _ in 0..3 {
         let t = Instant::now();
-        r.forward(&ctx, &scene, &cam, &opts).unwrap();
+        let st = r.forward(&ctx, &scene, &cam, &opts).unwrap();
         ctx.wait().unwrap();
         let t1 = t.elapsed();
-        let _img = ctx
-            .read::<f32>(r.image_buffer().unwrap(), 0, 3 * (size * size) as usize)
-            .unwrap();
+        let img = ctx.read::<f32>(r.image_buffer().unwrap(), 0, 3 * hw).unwrap();
         let t2 = t.elapsed();
-        r.backward(&ctx, &scene, &dl, true).unwrap();
-        ctx.wait().unwrap();
+        let lo = loss::loss_and_grad(&img, &target, cam.width as usize, cam.height as usize, 0.2);
         let t3 = t.elapsed();
-        let t4 = Instant::now();
-        r.forward(&ctx, &scene, &cam, &opts).unwrap();
+        r.backward(&ctx, &scene, &lo.grad, true).unwrap();
         ctx.wait().unwrap();
-        eprintln!("fwd again {:?}", t4.elapsed());
-        eprintln!("fwd {:?} read {:?} bwd {:?}", t1, t2 - t1, t3 - t2);
+        let t4 = t.elapsed();
+        eprintln!("{}x{} visible {} isect {}: fwd {:?} read {:?} loss {:?} bwd {:?}", cam.width, cam.height, st.visible, st.intersections, t1, t2 - t1, t3 - t2, t4 - t3);
     }
 }

@@ -42,9 +42,12 @@ pub struct TrainArgs {
     /// Evaluate held-out views every N iterations.
     #[arg(long)]
     pub eval_interval: Option<u32>,
-    /// Adapter index (see `--list-adapters`).
+    /// Adapter index (see `gaussiangraph bench splat --list-adapters`).
     #[arg(long)]
     pub adapter: Option<usize>,
+    /// Print progress every N iterations.
+    #[arg(long, default_value_t = 100)]
+    pub log_every: u32,
 }
 
 /// `gaussiangraph render`
@@ -212,7 +215,7 @@ pub fn train(args: TrainArgs) -> CliResult {
         ds.views.len(),
         ds.points.len()
     );
-    let out = super::train::reconstruct(&ctx, &ds, &cfg, &mut progress_printer(100))?;
+    let out = super::train::reconstruct(&ctx, &ds, &cfg, &mut progress_printer(args.log_every.max(1)))?;
     write_ply_file(&args.out, &out.cloud)?;
     eprintln!(
         "done: {} iterations in {:.1}s ({:.2} it/s), {} Gaussians, held-out PSNR {} SSIM {} over {} views; wrote {}",

@@ -102,6 +102,7 @@ pub fn source(name: &str, channels: u32, batch: u32) -> String {
 /// Workgroup bytes the rasteriser kernels use for a channel count and batch size.
 pub fn raster_shared_bytes(channels: u32, batch: u32) -> u32 {
     let fwd = batch * (16 + 16 + 4 * channels) + 8;
+    // geo_a, geo_b, colours, slot id, and the gradient accumulators.
     let bwd = batch * (16 + 16 + 4 * channels + 4 + 4 * (channels + 6)) + 8;
     fwd.max(bwd)
 }
