@@ -11,7 +11,9 @@ use glam::DVec3;
 
 #[test]
 fn render_donut_ply_covers_the_image_centre() {
-    let Some(ctx) = splat_common::gpu() else { return };
+    let Some(ctx) = splat_common::gpu() else {
+        return;
+    };
     let path = splat_common::data_dir().join("donut/fused.ply");
     let bytes = std::fs::read(&path).unwrap();
     let cloud = gaussiangraph::scene::read_ply(&bytes, "donut/fused.ply").unwrap();
@@ -23,7 +25,15 @@ fn render_donut_ply_covers_the_image_centre() {
         (lo[2] + hi[2]) as f64 / 2.0,
     );
     let size = (0..3).map(|a| (hi[a] - lo[a]) as f64).fold(0.0, f64::max);
-    let cam = Camera::look_at(center + DVec3::new(0.0, 0.3, 1.0) * size, center, DVec3::Y, 50.0, 96, 96).unwrap();
+    let cam = Camera::look_at(
+        center + DVec3::new(0.0, 0.3, 1.0) * size,
+        center,
+        DVec3::Y,
+        50.0,
+        96,
+        96,
+    )
+    .unwrap();
     let img = render_cloud(&ctx, &cloud, &cam, &CloudRenderOptions::default()).unwrap();
     let covered = img.alpha().iter().filter(|&&a| a > 0.5).count();
     assert!(covered > 96 * 96 / 20, "only {covered} pixels covered");
@@ -34,7 +44,9 @@ fn render_donut_ply_covers_the_image_centre() {
 
 #[test]
 fn render_after_ply_round_trip_is_identical() {
-    let Some(ctx) = splat_common::gpu() else { return };
+    let Some(ctx) = splat_common::gpu() else {
+        return;
+    };
     let mut cloud = splat_common::ground_truth(50, 3);
     cloud.feature_dim = 6;
     cloud.features = (0..50 * 6).map(|i| (i as f32 * 0.37).sin()).collect();

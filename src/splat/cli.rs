@@ -215,7 +215,12 @@ pub fn train(args: TrainArgs) -> CliResult {
         ds.views.len(),
         ds.points.len()
     );
-    let out = super::train::reconstruct(&ctx, &ds, &cfg, &mut progress_printer(args.log_every.max(1)))?;
+    let out = super::train::reconstruct(
+        &ctx,
+        &ds,
+        &cfg,
+        &mut progress_printer(args.log_every.max(1)),
+    )?;
     write_ply_file(&args.out, &out.cloud)?;
     eprintln!(
         "done: {} iterations in {:.1}s ({:.2} it/s), {} Gaussians, held-out PSNR {} SSIM {} over {} views; wrote {}",

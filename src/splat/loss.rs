@@ -21,32 +21,45 @@ fn window() -> [f64; WIN] {
     w.map(|v| v / s)
 }
 
-/// Separable "same" Gaussian filter with zero padding, on one plane.
+/// Separable "same" Gaussian filter with zero padding, on one plane. Interior samples take a
+/// branch-free path; only the `WIN / 2` border samples check bounds.
 fn blur(src: &[f32], w: usize, h: usize, win: &[f64; WIN], tmp: &mut [f32], dst: &mut [f32]) {
-    let r = (WIN / 2) as isize;
+    let r = WIN / 2;
+    let wf: [f32; WIN] = win.map(|v| v as f32);
+    let tap = |get: &dyn Fn(isize) -> f32, i: usize, n: usize| -> f32 {
+        let mut acc = 0.0f32;
+        for (k, &wk) in wf.iter().enumerate() {
+            let ii = i as isize + k as isize - r as isize;
+            if ii >= 0 && (ii as usize) < n {
+                acc += wk * get(ii);
+            }
+        }
+        acc
+    };
     for y in 0..h {
         let row = &src[y * w..(y + 1) * w];
+        let out = &mut tmp[y * w..(y + 1) * w];
         for x in 0..w {
-            let mut acc = 0.0f32;
-            for (k, &wk) in win.iter().enumerate() {
-                let xx = x as isize + k as isize - r;
-                if xx >= 0 && (xx as usize) < w {
-                    acc += wk as f32 * row[xx as usize];
-                }
+            if x >= r && x + r < w {
+                let win_src = &row[x - r..x + r + 1];
+                out[x] = win_src.iter().zip(wf.iter()).map(|(a, b)| a * b).sum();
+            } else {
+                out[x] = tap(&|i| row[i as usize], x, w);
             }
-            tmp[y * w + x] = acc;
         }
     }
+    dst[..w * h].fill(0.0);
     for y in 0..h {
-        for x in 0..w {
-            let mut acc = 0.0f32;
-            for (k, &wk) in win.iter().enumerate() {
-                let yy = y as isize + k as isize - r;
-                if yy >= 0 && (yy as usize) < h {
-                    acc += wk as f32 * tmp[yy as usize * w + x];
-                }
+        let out = &mut dst[y * w..(y + 1) * w];
+        for (k, &wk) in wf.iter().enumerate() {
+            let yy = y as isize + k as isize - r as isize;
+            if yy < 0 || yy as usize >= h {
+                continue;
             }
-            dst[y * w + x] = acc;
+            let src_row = &tmp[yy as usize * w..(yy as usize + 1) * w];
+            for (o, &v) in out.iter_mut().zip(src_row) {
+                *o += wk * v;
+            }
         }
     }
 }

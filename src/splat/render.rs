@@ -185,10 +185,10 @@ mod tests {
         )
         .unwrap();
         let w = cam.width as usize;
-        let row = 16 * w;
-        // Gaussian at x = +0.5 projects right of centre with the camera looking along +z
-        // from -z with y down: image x grows with world x.
-        let (left, right) = (row + w / 4, row + 3 * w / 4);
+        // Pixel under each Gaussian's centre (x = ±0.5 at depth 3; image x grows with world x).
+        let col = |x: f64| (cam.cx + cam.fx * x / 3.0) as usize;
+        let row = cam.cy as usize * w;
+        let (left, right) = (row + col(-0.5), row + col(0.5));
         assert!(all.alpha()[left] > 0.5 && all.alpha()[right] > 0.5);
         assert!(one.alpha()[left] < 0.01 && one.alpha()[right] > 0.5);
         // Feature 0 of Gaussian 1 is 1.0, so the feature image shows ~alpha there.
