@@ -1,0 +1,220 @@
+// splat_rasterize_backward_subgroup.wgsl — as splat_rasterize_backward.wgsl, but a splat's
+// gradients are also summed across the subgroup (subgroupAdd) before one lane adds them to
+// workgroup memory: 8–32× fewer compare-exchange loops. Used when the adapter has the
+// SUBGROUP feature. Every lane walks every splat of the batch (the loop bound is
+// workgroup-uniform) and contributes zeros where the splat does not reach its pixels.
+//
+// Bindings and thread mapping: as splat_rasterize_backward.wgsl.
+
+const CHANNELS: u32 = 3u;
+const BATCH: u32 = 256u;
+const GSTRIDE: u32 = CHANNELS + 6u;
+const PPT: u32 = 4u;
+
+@group(0) @binding(0) var<uniform> cam: Camera;
+@group(0) @binding(1) var<storage, read> geo_a: array<vec4<f32>>;
+@group(0) @binding(2) var<storage, read> geo_b: array<vec4<f32>>;
+@group(0) @binding(3) var<storage, read> colors: array<f32>;
+@group(0) @binding(4) var<storage, read> isect_vals: array<u32>;
+@group(0) @binding(5) var<storage, read> ranges: array<u32>;
+@group(0) @binding(6) var<storage, read> final_t: array<f32>;
+@group(0) @binding(7) var<storage, read> last_idx: array<u32>;
+@group(0) @binding(8) var<storage, read> dl_dimg: array<f32>;
+@group(0) @binding(9) var<storage, read_write> grad_a: array<atomic<u32>>;
+@group(0) @binding(10) var<storage, read_write> grad_b: array<atomic<u32>>;
+@group(0) @binding(11) var<storage, read_write> grad_c: array<atomic<u32>>;
+
+var<workgroup> s_a: array<vec4<f32>, BATCH>;
+var<workgroup> s_b: array<vec4<f32>, BATCH>;
+var<workgroup> s_c: array<f32, BATCH * CHANNELS>;
+var<workgroup> s_slot: array<u32, BATCH>;
+var<workgroup> s_g: array<atomic<u32>, BATCH * GSTRIDE>;
+var<workgroup> max_last: atomic<u32>;
+var<workgroup> max_last_snapshot: u32;
+
+fn add_shared(i: u32, v: f32) {
+    var old = atomicLoad(&s_g[i]);
+    loop {
+        let r = atomicCompareExchangeWeak(&s_g[i], old, bitcast<u32>(bitcast<f32>(old) + v));
+        if r.exchanged {
+            break;
+        }
+        old = r.old_value;
+    }
+}
+
+fn add_ga(i: u32, v: f32) {
+    var old = atomicLoad(&grad_a[i]);
+    loop {
+        let r = atomicCompareExchangeWeak(&grad_a[i], old, bitcast<u32>(bitcast<f32>(old) + v));
+        if r.exchanged {
+            break;
+        }
+        old = r.old_value;
+    }
+}
+
+fn add_gb(i: u32, v: f32) {
+    var old = atomicLoad(&grad_b[i]);
+    loop {
+        let r = atomicCompareExchangeWeak(&grad_b[i], old, bitcast<u32>(bitcast<f32>(old) + v));
+        if r.exchanged {
+            break;
+        }
+        old = r.old_value;
+    }
+}
+
+fn add_gc(i: u32, v: f32) {
+    var old = atomicLoad(&grad_c[i]);
+    loop {
+        let r = atomicCompareExchangeWeak(&grad_c[i], old, bitcast<u32>(bitcast<f32>(old) + v));
+        if r.exchanged {
+            break;
+        }
+        old = r.old_value;
+    }
+}
+
+@compute @workgroup_size(64)
+fn main(
+    @builtin(local_invocation_index) lid: u32,
+    @builtin(workgroup_id) wid: vec3<u32>,
+    @builtin(num_workgroups) nwg: vec3<u32>,
+    @builtin(subgroup_invocation_id) sg_lane: u32,
+) {
+    let width = cam.dims.x;
+    let height = cam.dims.y;
+    let tiles_x = cam.dims.z;
+    let tile = wid.x + wid.y * nwg.x;
+    let n_tiles = tiles_x * cam.dims.w;
+    let tile_ok = tile < n_tiles;
+    let t_safe = min(tile, n_tiles - 1u);
+    let px = (t_safe % tiles_x) * 16u + lid % 16u;
+    let py0 = (t_safe / tiles_x) * 16u + lid / 16u;
+    let start = ranges[2u * t_safe];
+    let hw = width * height;
+    let pcx = f32(px) + 0.5;
+
+    // The 4 pixels of a thread are the 4 lanes of each vec4 below (branch-free SIMD math).
+    let pys = vec4<u32>(py0) + vec4<u32>(0u, 4u, 8u, 12u);
+    let inside = vec4<bool>(tile_ok && px < width) & (pys < vec4<u32>(height));
+    let pcy = vec4<f32>(pys) + vec4<f32>(0.5);
+    var t = vec4<f32>(1.0);
+    var last = vec4<u32>(0u);
+    var dl: array<vec4<f32>, CHANNELS>;
+    var behind: array<vec4<f32>, CHANNELS>;
+    for (var k = 0u; k < PPT; k++) {
+        if inside[k] {
+            let pix = pys[k] * width + px;
+            t[k] = final_t[pix];
+            last[k] = last_idx[pix];
+            for (var c = 0u; c < CHANNELS; c++) {
+                dl[c][k] = dl_dimg[c * hw + pix];
+            }
+        }
+    }
+    for (var c = 0u; c < min(CHANNELS, 3u); c++) {
+        behind[c] = t * cam.bg[c];
+    }
+    let my_max = max(max(last.x, last.y), max(last.z, last.w));
+    if lid == 0u {
+        atomicStore(&max_last, 0u);
+    }
+    for (var i = lid; i < BATCH * GSTRIDE; i += 64u) {
+        atomicStore(&s_g[i], 0u);
+    }
+    workgroupBarrier();
+    atomicMax(&max_last, my_max);
+    workgroupBarrier();
+    if lid == 0u {
+        max_last_snapshot = atomicLoad(&max_last);
+    }
+    var count = workgroupUniformLoad(&max_last_snapshot);
+    if !tile_ok {
+        count = 0u;
+    }
+    let n_batches = (count + BATCH - 1u) / BATCH;
+    for (var b = 0u; b < n_batches; b++) {
+        // Batch b covers range positions [hi - cnt, hi), walked downwards.
+        let hi = count - b * BATCH;
+        let cnt = min(BATCH, hi);
+        for (var l = lid; l < cnt; l += 64u) {
+            let s = isect_vals[start + hi - 1u - l];
+            s_slot[l] = s;
+            s_a[l] = geo_a[s];
+            s_b[l] = geo_b[s];
+            for (var c = 0u; c < CHANNELS; c++) {
+                s_c[l * CHANNELS + c] = colors[s * CHANNELS + c];
+            }
+        }
+        workgroupBarrier();
+        for (var j = 0u; j < cnt; j++) {
+            let pos = hi - 1u - j;
+            let ga = s_a[j];
+            let gb = s_b[j];
+            let dx = ga.x - pcx;
+            var vals: array<f32, GSTRIDE>;
+            let dy = vec4<f32>(ga.y) - pcy;
+            let power = -0.5 * (ga.z * dx * dx + gb.x * dy * dy) - ga.w * dx * dy;
+            let gval = exp(power);
+            let alpha = min(vec4<f32>(0.99), gb.y * gval);
+            let valid = inside & (vec4<u32>(pos) < last) & (power <= vec4<f32>(0.0)) & (alpha >= vec4<f32>(1.0 / 255.0));
+            let hit = any(valid);
+            if hit {
+                let one_minus = vec4<f32>(1.0) - alpha;
+                t = select(t, t / one_minus, valid);
+                let wgt = select(vec4<f32>(0.0), alpha * t, valid);
+                var d_alpha = vec4<f32>(0.0);
+                for (var c = 0u; c < CHANNELS; c++) {
+                    let col = s_c[j * CHANNELS + c];
+                    d_alpha += dl[c] * (col * t - behind[c] / one_minus);
+                    behind[c] += col * wgt;
+                    vals[6u + c] = dot(wgt, dl[c]);
+                }
+                let unclamped = valid & (gb.y * gval <= vec4<f32>(0.99));
+                let d_power = select(vec4<f32>(0.0), d_alpha * alpha, unclamped);
+                let one = vec4<f32>(1.0);
+                vals[0] = dot(-(ga.z * dx + ga.w * dy), d_power);
+                vals[1] = dot(-(gb.x * dy + ga.w * dx), d_power);
+                vals[2] = -0.5 * dx * dx * dot(d_power, one);
+                vals[3] = -dx * dot(dy, d_power);
+                vals[4] = -0.5 * dot(dy * dy, d_power);
+                vals[5] = dot(select(vec4<f32>(0.0), d_alpha * gval, unclamped), one);
+            }
+            if subgroupAny(hit) {
+                let g0 = j * GSTRIDE;
+                for (var kk = 0u; kk < GSTRIDE; kk++) {
+                    let s = subgroupAdd(vals[kk]);
+                    if sg_lane == 0u && s != 0.0 {
+                        add_shared(g0 + kk, s);
+                    }
+                }
+            }
+        }
+        workgroupBarrier();
+        for (var l = lid; l < cnt; l += 64u) {
+            let s = s_slot[l];
+            let g0 = l * GSTRIDE;
+            for (var k = 0u; k < 4u; k++) {
+                let v = bitcast<f32>(atomicExchange(&s_g[g0 + k], 0u));
+                if v != 0.0 {
+                    add_ga(4u * s + k, v);
+                }
+            }
+            for (var k = 0u; k < 2u; k++) {
+                let v = bitcast<f32>(atomicExchange(&s_g[g0 + 4u + k], 0u));
+                if v != 0.0 {
+                    add_gb(2u * s + k, v);
+                }
+            }
+            for (var c = 0u; c < CHANNELS; c++) {
+                let v = bitcast<f32>(atomicExchange(&s_g[g0 + 6u + c], 0u));
+                if v != 0.0 {
+                    add_gc(CHANNELS * s + c, v);
+                }
+            }
+        }
+        workgroupBarrier();
+    }
+}
