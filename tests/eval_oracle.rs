@@ -47,21 +47,37 @@ fn oracle_without_noise_reproduces_gt_masks_objects_and_relations() {
         let visible: BTreeSet<u32> = mask_of
             .keys()
             .copied()
-            .filter(|&id| out.gt.object(id).unwrap().kind != gaussiangraph::eval::synth::scene::ObjectKind::Structure)
+            .filter(|&id| {
+                out.gt.object(id).unwrap().kind
+                    != gaussiangraph::eval::synth::scene::ObjectKind::Structure
+            })
             .collect();
         assert_eq!(p.objects.len(), visible.len());
         let mut obj_ids = Vec::new();
         for o in &p.objects {
-            let id = *mask_of.iter().find(|(_, m)| **m == o.mask as i32).expect("object mask is an object-level mask").0;
+            let id = *mask_of
+                .iter()
+                .find(|(_, m)| **m == o.mask as i32)
+                .expect("object mask is an object-level mask")
+                .0;
             let g = out.gt.object(id).unwrap();
-            assert_eq!((o.category.as_str(), o.caption.as_str()), (g.category.as_str(), g.caption.as_str()));
+            assert_eq!(
+                (o.category.as_str(), o.caption.as_str()),
+                (g.category.as_str(), g.caption.as_str())
+            );
             obj_ids.push(id);
         }
         // Relations: exactly the GT triples among the visible objects.
         let got: BTreeSet<(u32, String, u32)> = p
             .relations
             .iter()
-            .map(|r| (obj_ids[r.subject as usize], r.predicate.clone(), obj_ids[r.object as usize]))
+            .map(|r| {
+                (
+                    obj_ids[r.subject as usize],
+                    r.predicate.clone(),
+                    obj_ids[r.object as usize],
+                )
+            })
             .collect();
         let want: BTreeSet<(u32, String, u32)> = out
             .gt
@@ -115,26 +131,58 @@ fn oracle_noise_acts_as_configured() {
     let (dir, out) = synth_tiny(6);
     let emb = TrigramEmbedder::new();
     let m = FrameMasks::read(dir.path(), &out.views[1].name, &out.gt).unwrap();
-    let clean = Oracle::new(&out.gt, &emb, OracleNoise::none(), 0).unwrap().perceive(&m).unwrap();
-    let run = |noise: OracleNoise| Oracle::new(&out.gt, &emb, noise, 1).unwrap().perceive(&m).unwrap();
+    let clean = Oracle::new(&out.gt, &emb, OracleNoise::none(), 0)
+        .unwrap()
+        .perceive(&m)
+        .unwrap();
+    let run = |noise: OracleNoise| {
+        Oracle::new(&out.gt, &emb, noise, 1)
+            .unwrap()
+            .perceive(&m)
+            .unwrap()
+    };
 
-    let dropped = run(OracleNoise { drop_mask: 1.0, ..OracleNoise::none() });
+    let dropped = run(OracleNoise {
+        drop_mask: 1.0,
+        ..OracleNoise::none()
+    });
     assert!(dropped.masks.is_empty() && dropped.objects.is_empty() && dropped.relations.is_empty());
 
-    let merged = run(OracleNoise { merge_mask: 1.0, ..OracleNoise::none() });
-    let level1 = |p: &gaussiangraph::perceive::ImagePerception| p.masks.iter().filter(|m| m.level == 1).count();
-    assert!(level1(&merged) < level1(&clean), "{} vs {}", level1(&merged), level1(&clean));
+    let merged = run(OracleNoise {
+        merge_mask: 1.0,
+        ..OracleNoise::none()
+    });
+    let level1 = |p: &gaussiangraph::perceive::ImagePerception| {
+        p.masks.iter().filter(|m| m.level == 1).count()
+    };
+    assert!(
+        level1(&merged) < level1(&clean),
+        "{} vs {}",
+        level1(&merged),
+        level1(&clean)
+    );
     assert!(merged.masks.iter().any(|m| m.confidence < 1.0));
 
-    let eroded = run(OracleNoise { boundary_px: -1, ..OracleNoise::none() });
-    let covered = |p: &gaussiangraph::perceive::ImagePerception| p.levels[1].iter().filter(|&&x| x >= 0).count();
+    let eroded = run(OracleNoise {
+        boundary_px: -1,
+        ..OracleNoise::none()
+    });
+    let covered = |p: &gaussiangraph::perceive::ImagePerception| {
+        p.levels[1].iter().filter(|&&x| x >= 0).count()
+    };
     assert!(covered(&eroded) < covered(&clean));
-    let dilated = run(OracleNoise { boundary_px: 2, ..OracleNoise::none() });
+    let dilated = run(OracleNoise {
+        boundary_px: 2,
+        ..OracleNoise::none()
+    });
     // Dilation keeps coverage but moves pixels from large masks to small ones.
     assert_eq!(covered(&dilated), covered(&clean));
     assert_ne!(dilated.levels[1], clean.levels[1]);
 
-    let flipped = run(OracleNoise { flip_direction: 1.0, ..OracleNoise::none() });
+    let flipped = run(OracleNoise {
+        flip_direction: 1.0,
+        ..OracleNoise::none()
+    });
     let dir_preds = ["in front of", "behind", "left of", "right of"];
     for (a, b) in clean.relations.iter().zip(&flipped.relations) {
         if dir_preds.contains(&a.predicate.as_str()) {
@@ -144,18 +192,35 @@ fn oracle_noise_acts_as_configured() {
         }
     }
 
-    let no_rel = run(OracleNoise { drop_relation: 1.0, ..OracleNoise::none() });
+    let no_rel = run(OracleNoise {
+        drop_relation: 1.0,
+        ..OracleNoise::none()
+    });
     assert!(no_rel.relations.is_empty());
 
-    let spurious = run(OracleNoise { spurious_next_to: 3.0, spurious_on: 2.0, ..OracleNoise::none() });
+    let spurious = run(OracleNoise {
+        spurious_next_to: 3.0,
+        spurious_on: 2.0,
+        ..OracleNoise::none()
+    });
     assert_eq!(spurious.relations.len(), clean.relations.len() + 5);
     let ids: Vec<u32> = spurious
         .objects
         .iter()
-        .map(|o| out.gt.objects.iter().find(|g| g.caption == o.caption && g.category == o.category).unwrap().id)
+        .map(|o| {
+            out.gt
+                .objects
+                .iter()
+                .find(|g| g.caption == o.caption && g.category == o.category)
+                .unwrap()
+                .id
+        })
         .collect();
     for r in &spurious.relations[clean.relations.len()..] {
-        let (a, b) = (out.gt.object(ids[r.subject as usize]).unwrap().obb, out.gt.object(ids[r.object as usize]).unwrap().obb);
+        let (a, b) = (
+            out.gt.object(ids[r.subject as usize]).unwrap().obb,
+            out.gt.object(ids[r.object as usize]).unwrap().obb,
+        );
         match r.predicate.as_str() {
             "next to" => assert!((a.center_v() - b.center_v()).length() > 1.5),
             "on" => assert!((a.z_min() - b.z_max()).abs() > 0.05),
@@ -164,7 +229,10 @@ fn oracle_noise_acts_as_configured() {
     }
 
     // Same seed, same output.
-    let again = run(OracleNoise { merge_mask: 1.0, ..OracleNoise::none() });
+    let again = run(OracleNoise {
+        merge_mask: 1.0,
+        ..OracleNoise::none()
+    });
     assert_eq!(again, merged);
 }
 
@@ -173,11 +241,28 @@ fn oracle_rejects_bad_inputs() {
     let (dir, out) = synth_tiny(7);
     let emb = TrigramEmbedder::new();
     assert!(Oracle::new(&out.gt, &FailingEmbedder, OracleNoise::none(), 0).is_err());
-    assert!(Oracle::new(&out.gt, &emb, OracleNoise { merge_mask: -0.1, ..OracleNoise::none() }, 0).is_err());
+    assert!(
+        Oracle::new(
+            &out.gt,
+            &emb,
+            OracleNoise {
+                merge_mask: -0.1,
+                ..OracleNoise::none()
+            },
+            0
+        )
+        .is_err()
+    );
     let oracle = Oracle::new(&out.gt, &emb, OracleNoise::none(), 0).unwrap();
     let mut m = FrameMasks::read(dir.path(), &out.views[0].name, &out.gt).unwrap();
     m.levels[1][0] = 60_000;
-    assert!(oracle.perceive(&m).unwrap_err().to_string().contains("60000"));
+    assert!(
+        oracle
+            .perceive(&m)
+            .unwrap_err()
+            .to_string()
+            .contains("60000")
+    );
     m.levels.pop();
     assert!(oracle.perceive(&m).is_err());
 }
@@ -199,7 +284,10 @@ fn metrics_score_gt_against_itself_and_known_perturbations() {
     assert_eq!((s.miou, s.macc), (1.0, 1.0));
     let mug = gt.categories.iter().position(|c| c == "mug").unwrap() as u32;
     let table = gt.categories.iter().position(|c| c == "table").unwrap() as u32;
-    let swapped: Vec<u32> = labels.iter().map(|&l| if l == mug { table } else { l }).collect();
+    let swapped: Vec<u32> = labels
+        .iter()
+        .map(|&l| if l == mug { table } else { l })
+        .collect();
     let s = metrics::point_semantic(&labels, &swapped, n_cls, None).unwrap();
     assert_eq!(s.iou[mug as usize], Some(0.0));
     let n_mug = labels.iter().filter(|&&l| l == mug).count() as f64;
@@ -209,14 +297,31 @@ fn metrics_score_gt_against_itself_and_known_perturbations() {
     // Instances: GT against itself, then all mugs merged into one cluster.
     let q = metrics::instance_quality(&inst, &inst, None).unwrap();
     assert_eq!((q.miou, q.purity, q.count_error), (1.0, 1.0, 0));
-    let mugs: Vec<u32> = gt.objects.iter().filter(|o| o.category == "mug").map(|o| o.id).collect();
-    let merged: Vec<u32> = inst.iter().map(|&i| if mugs.contains(&i) { mugs[0] } else { i }).collect();
+    let mugs: Vec<u32> = gt
+        .objects
+        .iter()
+        .filter(|o| o.category == "mug")
+        .map(|o| o.id)
+        .collect();
+    let merged: Vec<u32> = inst
+        .iter()
+        .map(|&i| if mugs.contains(&i) { mugs[0] } else { i })
+        .collect();
     let q = metrics::instance_quality(&inst, &merged, None).unwrap();
     assert_eq!(q.count_error, -(mugs.len() as i64 - 1));
     assert!(q.miou < 1.0 && q.purity < 1.0);
 
     // Grounding: the GT box gives A@0.5 = 1; shifting every box by half its length gives 1/3.
-    let exact: Vec<(Option<Obb>, Obb)> = gt.expressions.iter().map(|e| (Some(gt.object(e.target).unwrap().obb), gt.object(e.target).unwrap().obb)).collect();
+    let exact: Vec<(Option<Obb>, Obb)> = gt
+        .expressions
+        .iter()
+        .map(|e| {
+            (
+                Some(gt.object(e.target).unwrap().obb),
+                gt.object(e.target).unwrap().obb,
+            )
+        })
+        .collect();
     let s = metrics::grounding(&exact, &[0.25, 0.5]);
     assert!(s.acc.iter().all(|(_, a)| *a == 1.0) || exact.is_empty());
     let shifted: Vec<(Option<Obb>, Obb)> = gt
@@ -226,7 +331,11 @@ fn metrics_score_gt_against_itself_and_known_perturbations() {
         .map(|o| {
             let b = o.obb;
             let (ax, _) = b.axes_xy();
-            let c = [b.center[0] + 0.5 * b.size[0] * ax.x, b.center[1] + 0.5 * b.size[0] * ax.y, b.center[2]];
+            let c = [
+                b.center[0] + 0.5 * b.size[0] * ax.x,
+                b.center[1] + 0.5 * b.size[0] * ax.y,
+                b.center[2],
+            ];
             (Some(Obb { center: c, ..b }), b)
         })
         .collect();
@@ -236,30 +345,73 @@ fn metrics_score_gt_against_itself_and_known_perturbations() {
 
     // 2D per frame: GT masks as predictions score 1; the eroding oracle scores less.
     let emb = TrigramEmbedder::new();
-    let eroded = Oracle::new(gt, &emb, OracleNoise { boundary_px: -1, ..OracleNoise::none() }, 0).unwrap();
+    let eroded = Oracle::new(
+        gt,
+        &emb,
+        OracleNoise {
+            boundary_px: -1,
+            ..OracleNoise::none()
+        },
+        0,
+    )
+    .unwrap();
     let mut gts = Vec::new();
     let mut preds = Vec::new();
     for v in out.views.iter().take(3) {
         let m = FrameMasks::read(dir.path(), &v.name, gt).unwrap();
         let p = eroded.perceive(&m).unwrap();
         for o in &p.objects {
-            let id = gt.objects.iter().find(|g| g.caption == o.caption).unwrap().id;
+            let id = gt
+                .objects
+                .iter()
+                .find(|g| g.caption == o.caption)
+                .unwrap()
+                .id;
             gts.push(m.levels[1].iter().map(|&x| x == id).collect::<Vec<bool>>());
-            preds.push(p.levels[1].iter().map(|&x| x == o.mask as i32).collect::<Vec<bool>>());
+            preds.push(
+                p.levels[1]
+                    .iter()
+                    .map(|&x| x == o.mask as i32)
+                    .collect::<Vec<bool>>(),
+            );
         }
     }
-    let same: Vec<FrameQuery> = gts.iter().map(|g| FrameQuery { gt: g, pred: Some(g) }).collect();
+    let same: Vec<FrameQuery> = gts
+        .iter()
+        .map(|g| FrameQuery {
+            gt: g,
+            pred: Some(g),
+        })
+        .collect();
     assert_eq!(metrics::frame_query(&same, &[0.5]).unwrap().miou, 1.0);
-    let noisy: Vec<FrameQuery> = gts.iter().zip(&preds).map(|(g, p)| FrameQuery { gt: g, pred: Some(p) }).collect();
+    let noisy: Vec<FrameQuery> = gts
+        .iter()
+        .zip(&preds)
+        .map(|(g, p)| FrameQuery {
+            gt: g,
+            pred: Some(p),
+        })
+        .collect();
     let s = metrics::frame_query(&noisy, &[0.25]).unwrap();
     assert!(s.miou < 1.0 && s.miou > 0.0, "{}", s.miou);
 
     // Relations: GT against itself recalls everything at k = 5; ranking the flipped predicate
     // first moves directional triples out of R@1 but keeps them in R@3.
-    let rels: Vec<GtRelation> = gt.relations.iter().map(|r| GtRelation { subject: r.subject, object: r.object, predicate: r.predicate.clone() }).collect();
+    let rels: Vec<GtRelation> = gt
+        .relations
+        .iter()
+        .map(|r| GtRelation {
+            subject: r.subject,
+            object: r.object,
+            predicate: r.predicate.clone(),
+        })
+        .collect();
     let mut ranked: HashMap<(u32, u32), Vec<String>> = HashMap::new();
     for r in &rels {
-        ranked.entry((r.subject, r.object)).or_default().push(r.predicate.clone());
+        ranked
+            .entry((r.subject, r.object))
+            .or_default()
+            .push(r.predicate.clone());
     }
     let s = metrics::relation_recall(&rels, &ranked, &[1, 3, 5]);
     assert_eq!(s.recall[2].1, 1.0);

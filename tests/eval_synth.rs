@@ -10,13 +10,21 @@ use gaussiangraph::eval::synth::gt::{FrameMasks, GroundTruth};
 use gaussiangraph::eval::synth::layout::{Preset, generate};
 use gaussiangraph::eval::synth::relations::{self, ReferenceType};
 use gaussiangraph::eval::synth::render::{intrinsics, look_at, pixel_ray, render};
-use gaussiangraph::eval::synth::scene::{ObjectKind, Part, SceneObject, Shape, SynthScene, Texture};
+use gaussiangraph::eval::synth::scene::{
+    ObjectKind, Part, SceneObject, Shape, SynthScene, Texture,
+};
 use gaussiangraph::eval::synth::{SynthOptions, synthesize, visible_in};
 use gaussiangraph::scene::View;
 use glam::{DVec2, DVec3};
 
 fn part(shape: Shape) -> Part {
-    Part { name: "p".into(), shape, rgb: [0.5; 3], texture: Texture::Solid, gloss: 0.0 }
+    Part {
+        name: "p".into(),
+        shape,
+        rgb: [0.5; 3],
+        texture: Texture::Solid,
+        gloss: 0.0,
+    }
 }
 
 /// Floor (z ≤ 0), a box 1 × 0.6 × 0.4 centred at (2, 2) rotated 30°, a sphere r 0.3 at
@@ -25,13 +33,19 @@ fn analytic_scene() -> SynthScene {
     let mut floor = SceneObject::new(
         "floor",
         ObjectKind::Structure,
-        vec![part(Shape::Box { min: DVec3::new(-10.0, -10.0, -0.1), max: DVec3::new(10.0, 10.0, 0.0) })],
+        vec![part(Shape::Box {
+            min: DVec3::new(-10.0, -10.0, -0.1),
+            max: DVec3::new(10.0, 10.0, 0.0),
+        })],
     );
     floor.id = 1;
     let mut b = SceneObject::new(
         "box",
         ObjectKind::Small,
-        vec![part(Shape::Box { min: DVec3::new(-0.5, -0.3, 0.0), max: DVec3::new(0.5, 0.3, 0.4) })],
+        vec![part(Shape::Box {
+            min: DVec3::new(-0.5, -0.3, 0.0),
+            max: DVec3::new(0.5, 0.3, 0.4),
+        })],
     );
     b.id = 2;
     b.position = DVec3::new(2.0, 2.0, 0.0);
@@ -39,14 +53,23 @@ fn analytic_scene() -> SynthScene {
     let mut s = SceneObject::new(
         "ball",
         ObjectKind::Small,
-        vec![part(Shape::Sphere { center: DVec3::new(0.0, 0.0, 0.3), radius: 0.3 })],
+        vec![part(Shape::Sphere {
+            center: DVec3::new(0.0, 0.0, 0.3),
+            radius: 0.3,
+        })],
     );
     s.id = 3;
     s.position = DVec3::new(1.0, 1.0, 0.0);
     let mut c = SceneObject::new(
         "can",
         ObjectKind::Small,
-        vec![part(Shape::Cylinder { cx: 0.0, cy: 0.0, radius: 0.2, z0: 0.0, z1: 0.5 })],
+        vec![part(Shape::Cylinder {
+            cx: 0.0,
+            cy: 0.0,
+            radius: 0.2,
+            z0: 0.0,
+            z1: 0.5,
+        })],
     );
     c.id = 4;
     c.position = DVec3::new(3.0, 1.0, 0.0);
@@ -76,7 +99,10 @@ fn analytic_hit(o: DVec3, d: DVec3) -> (f64, u32) {
     let lo = rot(o - DVec3::new(2.0, 2.0, 0.0));
     let ld = rot(d);
     let (mut t0, mut t1) = (0.0f64, f64::INFINITY);
-    for (k, (a, b)) in [(-0.5, 0.5), (-0.3, 0.3), (0.0, 0.4)].into_iter().enumerate() {
+    for (k, (a, b)) in [(-0.5, 0.5), (-0.3, 0.3), (0.0, 0.4)]
+        .into_iter()
+        .enumerate()
+    {
         let (ta, tb) = ((a - lo[k]) / ld[k], (b - lo[k]) / ld[k]);
         t0 = t0.max(ta.min(tb));
         t1 = t1.min(ta.max(tb));
@@ -96,7 +122,11 @@ fn analytic_hit(o: DVec3, d: DVec3) -> (f64, u32) {
     }
     // Cylinder side and top cap.
     let (ox, oy) = (o.x - 3.0, o.y - 1.0);
-    let (a, b, c) = (d.x * d.x + d.y * d.y, 2.0 * (ox * d.x + oy * d.y), ox * ox + oy * oy - 0.04);
+    let (a, b, c) = (
+        d.x * d.x + d.y * d.y,
+        2.0 * (ox * d.x + oy * d.y),
+        ox * ox + oy * oy - 0.04,
+    );
     let disc = b * b - 4.0 * a * c;
     if disc >= 0.0 {
         let t = (-b - disc.sqrt()) / (2.0 * a);
@@ -123,7 +153,11 @@ fn ray_tracer_depth_and_ids_match_analytic_intersections() {
         (DVec3::new(-0.5, -0.5, 1.5), DVec3::new(2.5, 2.0, 0.2)),
         (DVec3::new(4.5, 0.2, 0.8), DVec3::new(1.5, 1.5, 0.2)),
     ] {
-        let view = View { name: "v.png".into(), intrinsics: intr, pose: look_at(eye, target) };
+        let view = View {
+            name: "v.png".into(),
+            intrinsics: intr,
+            pose: look_at(eye, target),
+        };
         let f = render(&scene, &accel, &view);
         let mut id_mismatch = 0;
         let mut hits = [0usize; 5];
@@ -139,7 +173,11 @@ fn ray_tracer_depth_and_ids_match_analytic_intersections() {
                 }
                 if id != 0 {
                     // d has unit camera z, so t is the depth.
-                    assert!((f.depth[i] as f64 - t).abs() < 1e-4 * t.max(1.0), "pixel ({x},{y}) {} vs {t}", f.depth[i]);
+                    assert!(
+                        (f.depth[i] as f64 - t).abs() < 1e-4 * t.max(1.0),
+                        "pixel ({x},{y}) {} vs {t}",
+                        f.depth[i]
+                    );
                 } else {
                     assert_eq!(f.depth[i], 0.0);
                 }
@@ -161,7 +199,10 @@ fn ray_tracer_ids_agree_with_projected_surface_points() {
     // At the preset's 96 × 72 a mug is a few pixels wide and most of its points sit next to an
     // edge, so look from the same poses at 320 × 240.
     for v in out.views.iter().take(3) {
-        let view = &View { intrinsics: intrinsics(320, 240, 70.0), ..v.clone() };
+        let view = &View {
+            intrinsics: intrinsics(320, 240, 70.0),
+            ..v.clone()
+        };
         let f = render(&out.scene, &accel, view);
         for o in &out.gt.objects {
             for p in o.surface_points.iter().step_by(5) {
@@ -169,7 +210,13 @@ fn ray_tracer_ids_agree_with_projected_surface_points() {
                 // A point seen unoccluded must be the surface its pixel sees, at its depth.
                 let local = out.scene.object(o.id).to_local(pw);
                 let n = outward_normal(&out.scene.object(o.id).parts, local);
-                let Some((x, y)) = visible_in(&out.scene, &accel, view, pw, out.scene.object(o.id).dir_to_world(n)) else {
+                let Some((x, y)) = visible_in(
+                    &out.scene,
+                    &accel,
+                    view,
+                    pw,
+                    out.scene.object(o.id).dir_to_world(n),
+                ) else {
                     continue;
                 };
                 let i = y as usize * f.width as usize + x as usize;
@@ -203,7 +250,13 @@ fn outward_normal(parts: &[Part], l: DVec3) -> DVec3 {
                     }
                 }
             }
-            Shape::Cylinder { cx, cy, radius, z0, z1 } => {
+            Shape::Cylinder {
+                cx,
+                cy,
+                radius,
+                z0,
+                z1,
+            } => {
                 let r = DVec2::new(l.x - cx, l.y - cy);
                 let d = (r.length() - radius).abs();
                 if d < best.0 && l.z >= z0 - 1e-9 && l.z <= z1 + 1e-9 {
@@ -232,7 +285,12 @@ fn centre_xy(b: &Obb) -> DVec2 {
 }
 
 /// Each GT relation checked with plain box arithmetic, written apart from the generator's.
-fn check_relation(gt: &GroundTruth, subject: u32, predicate: &str, object: u32) -> Result<(), String> {
+fn check_relation(
+    gt: &GroundTruth,
+    subject: u32,
+    predicate: &str,
+    object: u32,
+) -> Result<(), String> {
     let (a, b) = (gt.object(subject).unwrap(), gt.object(object).unwrap());
     let (ba, bb) = (a.obb, b.obb);
     let in_footprint = |outer: &Obb, p: DVec2| {
@@ -247,14 +305,23 @@ fn check_relation(gt: &GroundTruth, subject: u32, predicate: &str, object: u32) 
             b.category == "shelf"
                 && ba.z_min() >= bb.z_min() - 0.01
                 && ba.z_max() <= bb.z_max() + 0.01
-                && ba.footprint().iter().all(|p| in_footprint(&Obb { size: [bb.size[0] + 0.02, bb.size[1] + 0.02, bb.size[2]], ..bb }, *p))
+                && ba.footprint().iter().all(|p| {
+                    in_footprint(
+                        &Obb {
+                            size: [bb.size[0] + 0.02, bb.size[1] + 0.02, bb.size[2]],
+                            ..bb
+                        },
+                        *p,
+                    )
+                })
         }
         "under" => ba.z_max() < bb.z_max() && in_footprint(&bb, centre_xy(&ba)),
         "next to" => {
             let small = ba.size[0].max(ba.size[1]).min(bb.size[0].max(bb.size[1]));
             let d = (centre_xy(&ba) - centre_xy(&bb)).length();
             // Centres can be no farther apart than both half-diagonals plus the allowed gap.
-            let reach = 0.5 * (ba.size[0].hypot(ba.size[1]) + bb.size[0].hypot(bb.size[1])) + (0.5 * small).max(0.1);
+            let reach = 0.5 * (ba.size[0].hypot(ba.size[1]) + bb.size[0].hypot(bb.size[1]))
+                + (0.5 * small).max(0.1);
             (ba.z_min() - bb.z_min()).abs() < 0.01 && d <= reach + 1e-9
         }
         "in front of" | "behind" | "left of" | "right of" => {
@@ -271,7 +338,14 @@ fn check_relation(gt: &GroundTruth, subject: u32, predicate: &str, object: u32) 
         }
         other => return Err(format!("unknown predicate {other}")),
     };
-    if ok { Ok(()) } else { Err(format!("{} {subject} {predicate} {} {object} fails", a.category, b.category)) }
+    if ok {
+        Ok(())
+    } else {
+        Err(format!(
+            "{} {subject} {predicate} {} {object} fails",
+            a.category, b.category
+        ))
+    }
 }
 
 #[test]
@@ -279,20 +353,37 @@ fn relations_hold_geometrically_in_generated_scenes() {
     for (preset, seed) in [("tiny", 0), ("room", 1), ("room", 2), ("cluttered", 3)] {
         let scene = generate(&Preset::by_name(preset).unwrap(), seed);
         let gt = gaussiangraph::eval::synth::ground_truth(&scene, &[], Vec::new(), &[]);
-        assert!(gt.relations.len() > 5, "{preset}: only {} relations", gt.relations.len());
+        assert!(
+            gt.relations.len() > 5,
+            "{preset}: only {} relations",
+            gt.relations.len()
+        );
         for r in &gt.relations {
-            check_relation(&gt, r.subject, &r.predicate, r.object).unwrap_or_else(|e| panic!("{preset}/{seed}: {e}"));
+            check_relation(&gt, r.subject, &r.predicate, r.object)
+                .unwrap_or_else(|e| panic!("{preset}/{seed}: {e}"));
         }
-        let kinds: std::collections::BTreeSet<&str> = gt.relations.iter().map(|r| r.predicate.as_str()).collect();
-        assert!(kinds.contains("on") && kinds.contains("next to"), "{preset}: {kinds:?}");
+        let kinds: std::collections::BTreeSet<&str> =
+            gt.relations.iter().map(|r| r.predicate.as_str()).collect();
+        assert!(
+            kinds.contains("on") && kinds.contains("next to"),
+            "{preset}: {kinds:?}"
+        );
         // Every recorded support is also a stated relation (the layout put it there).
         for o in &gt.objects {
             if let Some(s) = &o.support
-                && gt.object(s.object).is_some_and(|p| p.kind != ObjectKind::Structure)
+                && gt
+                    .object(s.object)
+                    .is_some_and(|p| p.kind != ObjectKind::Structure)
             {
-                let pred = if s.kind == gaussiangraph::eval::synth::scene::SupportKind::In { "in" } else { "on" };
+                let pred = if s.kind == gaussiangraph::eval::synth::scene::SupportKind::In {
+                    "in"
+                } else {
+                    "on"
+                };
                 assert!(
-                    gt.relations.iter().any(|r| r.subject == o.id && r.object == s.object && r.predicate == pred),
+                    gt.relations
+                        .iter()
+                        .any(|r| r.subject == o.id && r.object == s.object && r.predicate == pred),
                     "{preset}: {} {} not stated {pred} {}",
                     o.category,
                     o.id,
@@ -311,27 +402,60 @@ fn referring_expressions_have_exactly_one_answer() {
     for (preset, seed) in [("room", 0), ("room", 1), ("cluttered", 2)] {
         let scene = generate(&Preset::by_name(preset).unwrap(), seed);
         let exprs = relations::expressions(&scene);
-        assert!(exprs.len() >= 5, "{preset}/{seed}: {} expressions", exprs.len());
+        assert!(
+            exprs.len() >= 5,
+            "{preset}/{seed}: {} expressions",
+            exprs.len()
+        );
         for e in &exprs {
-            assert_eq!(relations::resolve(&scene, e), vec![e.target], "{}", e.utterance);
+            assert_eq!(
+                relations::resolve(&scene, e),
+                vec![e.target],
+                "{}",
+                e.utterance
+            );
             let t = scene.object(e.target);
             assert_eq!(t.category, e.target_category);
-            let same: Vec<u32> =
-                scene.objects.iter().filter(|o| o.category == t.category && o.id != t.id).map(|o| o.id).collect();
+            let same: Vec<u32> = scene
+                .objects
+                .iter()
+                .filter(|o| o.category == t.category && o.id != t.id)
+                .map(|o| o.id)
+                .collect();
             assert_eq!(e.distractors, same, "{}", e.utterance);
             assert!(!e.distractors.is_empty());
             assert_eq!(e.hard, e.distractors.len() >= 2);
-            assert!(e.utterance.contains(&e.target_category) && e.anchor_categories.iter().all(|c| e.utterance.contains(c.as_str()) || e.utterance.contains("two")));
+            assert!(
+                e.utterance.contains(&e.target_category)
+                    && e.anchor_categories
+                        .iter()
+                        .all(|c| e.utterance.contains(c.as_str()) || e.utterance.contains("two"))
+            );
             // The anchors named are in relation to the target as stated.
             match e.reference_type {
                 ReferenceType::Support | ReferenceType::Allocentric => {
-                    assert!(relations::holds(&scene, &e.relation, e.target, e.anchors[0]), "{}", e.utterance)
+                    assert!(
+                        relations::holds(&scene, &e.relation, e.target, e.anchors[0]),
+                        "{}",
+                        e.utterance
+                    )
                 }
                 ReferenceType::Between => {
-                    assert!(relations::between(&scene, e.target, e.anchors[0], e.anchors[1]), "{}", e.utterance)
+                    assert!(
+                        relations::between(&scene, e.target, e.anchors[0], e.anchors[1]),
+                        "{}",
+                        e.utterance
+                    )
                 }
                 ReferenceType::Superlative => {
-                    assert_eq!(scene.objects.iter().filter(|o| o.category == e.anchor_categories[0]).count(), 1)
+                    assert_eq!(
+                        scene
+                            .objects
+                            .iter()
+                            .filter(|o| o.category == e.anchor_categories[0])
+                            .count(),
+                        1
+                    )
                 }
             }
             types.insert(format!("{:?}", e.reference_type));
@@ -348,17 +472,37 @@ fn synthesize_writes_every_format_and_reads_back() {
     let (dir, out) = eval_common::synth_tiny(5);
     let root = dir.path();
     for v in &out.views {
-        for sub in ["images", "depth", "masks/part", "masks/object", "masks/group"] {
+        for sub in [
+            "images",
+            "depth",
+            "masks/part",
+            "masks/object",
+            "masks/group",
+        ] {
             assert!(root.join(sub).join(&v.name).is_file(), "{sub}/{}", v.name);
         }
     }
     let gt = GroundTruth::read(root).unwrap();
     // JSON keeps ids, names, relations and expressions exactly; floats to within printing.
-    assert_eq!((&gt.categories, &gt.relations, &gt.expressions, &gt.views), (&out.gt.categories, &out.gt.relations, &out.gt.expressions, &out.gt.views));
+    assert_eq!(
+        (&gt.categories, &gt.relations, &gt.expressions, &gt.views),
+        (
+            &out.gt.categories,
+            &out.gt.relations,
+            &out.gt.expressions,
+            &out.gt.views
+        )
+    );
     for (a, b) in gt.objects.iter().zip(&out.gt.objects) {
-        assert_eq!((a.id, &a.caption, &a.parts, a.group), (b.id, &b.caption, &b.parts, b.group));
+        assert_eq!(
+            (a.id, &a.caption, &a.parts, a.group),
+            (b.id, &b.caption, &b.parts, b.group)
+        );
         for k in 0..3 {
-            assert!((a.obb.center[k] - b.obb.center[k]).abs() < 1e-9 && (a.obb.size[k] - b.obb.size[k]).abs() < 1e-9);
+            assert!(
+                (a.obb.center[k] - b.obb.center[k]).abs() < 1e-9
+                    && (a.obb.size[k] - b.obb.size[k]).abs() < 1e-9
+            );
         }
         assert_eq!(a.surface_points.len(), b.surface_points.len());
     }
@@ -367,9 +511,14 @@ fn synthesize_writes_every_format_and_reads_back() {
     let roots = relations::group_roots(&out.scene);
     let f = render(&out.scene, &accel, &out.views[2]);
     let m = FrameMasks::read(root, &out.views[2].name, &gt).unwrap();
-    assert_eq!(m, gaussiangraph::eval::synth::frame_masks(&f, &roots, &out.views[2].name));
+    assert_eq!(
+        m,
+        gaussiangraph::eval::synth::frame_masks(&f, &roots, &out.views[2].name)
+    );
     // Depth PNG in millimetres.
-    let (_, _, depth) = gaussiangraph::eval::synth::gt::read_id_png(&root.join("depth").join(&out.views[2].name)).unwrap();
+    let (_, _, depth) =
+        gaussiangraph::eval::synth::gt::read_id_png(&root.join("depth").join(&out.views[2].name))
+            .unwrap();
     for (d, z) in depth.iter().zip(&f.depth) {
         assert!((*d as f64 - (*z as f64 * 1000.0)).abs() <= 0.5 + 1e-3);
     }
@@ -384,7 +533,10 @@ fn synthesize_writes_every_format_and_reads_back() {
     for l in pts.iter().take(50) {
         let t: Vec<&str> = l.split_whitespace().collect();
         let id: usize = t[0].parse().unwrap();
-        assert!((t.len() - 8) % 2 == 0 && t.len() >= 12, "track of at least 2: {l}");
+        assert!(
+            (t.len() - 8).is_multiple_of(2) && t.len() >= 12,
+            "track of at least 2: {l}"
+        );
         for pair in t[8..].chunks(2) {
             let (img, idx): (usize, usize) = (pair[0].parse().unwrap(), pair[1].parse().unwrap());
             let obs: Vec<&str> = lines[2 * (img - 1) + 1].split_whitespace().collect();
@@ -396,8 +548,12 @@ fn synthesize_writes_every_format_and_reads_back() {
     let n: usize = gt.objects.iter().map(|o| o.surface_points.len()).sum();
     assert_eq!(cloud.labels.len(), n);
     let transforms: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(root.join("transforms.json")).unwrap()).unwrap();
-    assert_eq!(transforms["frames"].as_array().unwrap().len(), out.views.len());
+        serde_json::from_str(&std::fs::read_to_string(root.join("transforms.json")).unwrap())
+            .unwrap();
+    assert_eq!(
+        transforms["frames"].as_array().unwrap().len(),
+        out.views.len()
+    );
 }
 
 #[test]
@@ -412,14 +568,28 @@ fn synthesize_is_deterministic_per_seed_and_thread_count() {
     ob.preset.views = 4;
     synthesize(&oa).unwrap();
     synthesize(&ob).unwrap();
-    for f in ["gt.json", "sparse/0/points3D.txt", "sparse/0/images.txt", "transforms.json", "images/frame_00003.png", "masks/part/frame_00001.png"] {
-        assert_eq!(std::fs::read(a.path().join(f)).unwrap(), std::fs::read(b.path().join(f)).unwrap(), "{f}");
+    for f in [
+        "gt.json",
+        "sparse/0/points3D.txt",
+        "sparse/0/images.txt",
+        "transforms.json",
+        "images/frame_00003.png",
+        "masks/part/frame_00001.png",
+    ] {
+        assert_eq!(
+            std::fs::read(a.path().join(f)).unwrap(),
+            std::fs::read(b.path().join(f)).unwrap(),
+            "{f}"
+        );
     }
     let c = tempfile::tempdir().unwrap();
     let mut oc = SynthOptions::new("tiny", 10, c.path()).unwrap();
     oc.preset.views = 4;
     synthesize(&oc).unwrap();
-    assert_ne!(std::fs::read(a.path().join("gt.json")).unwrap(), std::fs::read(c.path().join("gt.json")).unwrap());
+    assert_ne!(
+        std::fs::read(a.path().join("gt.json")).unwrap(),
+        std::fs::read(c.path().join("gt.json")).unwrap()
+    );
 }
 
 #[test]
@@ -443,8 +613,86 @@ fn gt_read_rejects_malformed_file() {
     let (_d, out) = eval_common::synth_tiny(1);
     let mut gt = out.gt.clone();
     gt.objects[2].id = 99;
-    assert!(gt.validate("gt.json").unwrap_err().to_string().contains("objects[2].id"));
+    assert!(
+        gt.validate("gt.json")
+            .unwrap_err()
+            .to_string()
+            .contains("objects[2].id")
+    );
     let mut gt = out.gt.clone();
-    gt.relations.push(gaussiangraph::eval::synth::relations::Triple { subject: 500, predicate: "on".into(), object: 1 });
+    gt.relations
+        .push(gaussiangraph::eval::synth::relations::Triple {
+            subject: 500,
+            predicate: "on".into(),
+            object: 1,
+        });
     assert!(gt.validate("gt.json").is_err());
+}
+
+fn assert_views_match(got: &[View], want: &[View], what: &str) {
+    assert_eq!(got.len(), want.len(), "{what}: view count");
+    for (g, w) in got.iter().zip(want) {
+        assert_eq!(g.name, w.name, "{what}");
+        let (gi, wi) = (&g.intrinsics, &w.intrinsics);
+        assert_eq!((gi.width, gi.height), (wi.width, wi.height), "{what}");
+        for (a, b) in [
+            (gi.fx, wi.fx),
+            (gi.fy, wi.fy),
+            (gi.cx, wi.cx),
+            (gi.cy, wi.cy),
+        ] {
+            assert!(
+                (a - b).abs() < 1e-9,
+                "{what} {}: intrinsics {a} vs {b}",
+                g.name
+            );
+        }
+        assert!(gi.distortion.is_none(), "{what}: {:?}", gi.distortion);
+        // Same rotation up to the quaternion sign, same centre.
+        let dq = g.pose.rotation.dot(w.pose.rotation).abs();
+        assert!(
+            (dq - 1.0).abs() < 1e-9,
+            "{what} {}: rotation differs ({dq})",
+            g.name
+        );
+        assert!(
+            (g.pose.center() - w.pose.center()).length() < 1e-9,
+            "{what} {}: centre",
+            g.name
+        );
+    }
+}
+
+#[test]
+fn synth_dataset_round_trips_through_service_parsers() {
+    use gaussiangraph::scene::{LoadOptions, PoseFormat, load_dataset};
+    let (dir, out) = eval_common::synth_tiny(11);
+    let opts = LoadOptions {
+        strict: true,
+        decode_images: true,
+    };
+    // COLMAP text is found first.
+    let ds = load_dataset(dir.path(), &opts).unwrap();
+    assert_eq!(ds.format, PoseFormat::ColmapText);
+    assert!(ds.warnings.is_empty(), "{:?}", ds.warnings);
+    assert_views_match(&ds.views, &out.views, "colmap");
+    assert_eq!(ds.points.len(), out.sparse_points);
+    // transforms.json alone (a copy without sparse/).
+    let only = tempfile::tempdir().unwrap();
+    std::fs::create_dir(only.path().join("images")).unwrap();
+    for v in &out.views {
+        std::fs::copy(
+            dir.path().join("images").join(&v.name),
+            only.path().join("images").join(&v.name),
+        )
+        .unwrap();
+    }
+    std::fs::copy(
+        dir.path().join("transforms.json"),
+        only.path().join("transforms.json"),
+    )
+    .unwrap();
+    let ds = load_dataset(only.path(), &opts).unwrap();
+    assert_eq!(ds.format, PoseFormat::Transforms);
+    assert_views_match(&ds.views, &out.views, "transforms");
 }

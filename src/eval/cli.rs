@@ -47,7 +47,12 @@ pub fn synth(args: SynthArgs) -> CliResult {
     opts.threads = args.threads;
     opts.points_per_m2 = args.points_per_m2;
     let out = synthesize(&opts)?;
-    let referable = out.gt.objects.iter().filter(|o| o.kind != crate::eval::synth::scene::ObjectKind::Structure).count();
+    let referable = out
+        .gt
+        .objects
+        .iter()
+        .filter(|o| o.kind != crate::eval::synth::scene::ObjectKind::Structure)
+        .count();
     eprintln!(
         "synth {} seed {}: {} objects ({} referable), {} relations, {} expressions, {} views at {}x{}, \
          {} sparse points; rendered in {:.2} s, total {:.2} s on {} threads -> {}",

@@ -21,7 +21,11 @@ impl Obb {
     pub fn from_min_max(min: [f64; 3], max: [f64; 3]) -> Self {
         let c = [0, 1, 2].map(|k| 0.5 * (min[k] + max[k]));
         let s = [0, 1, 2].map(|k| (max[k] - min[k]).abs());
-        Obb { center: c, size: s, yaw: 0.0 }
+        Obb {
+            center: c,
+            size: s,
+            yaw: 0.0,
+        }
     }
 
     pub fn center_v(&self) -> DVec3 {
@@ -78,10 +82,10 @@ impl Obb {
     /// True when every corner of `inner` lies in this box, with `margin` slack.
     pub fn contains_box(&self, inner: &Obb, margin: f64) -> bool {
         let (z0, z1) = (inner.z_min(), inner.z_max());
-        inner
-            .footprint()
-            .iter()
-            .all(|p| self.contains(DVec3::new(p.x, p.y, z0), margin) && self.contains(DVec3::new(p.x, p.y, z1), margin))
+        inner.footprint().iter().all(|p| {
+            self.contains(DVec3::new(p.x, p.y, z0), margin)
+                && self.contains(DVec3::new(p.x, p.y, z1), margin)
+        })
     }
 
     /// The smallest axis-aligned box holding this one.
@@ -132,7 +136,11 @@ pub fn intersection_volume(a: &Obb, b: &Obb) -> f64 {
 pub fn box_iou(a: &Obb, b: &Obb) -> f64 {
     let inter = intersection_volume(a, b);
     let union = a.volume() + b.volume() - inter;
-    if union <= 0.0 { 0.0 } else { (inter / union).clamp(0.0, 1.0) }
+    if union <= 0.0 {
+        0.0
+    } else {
+        (inter / union).clamp(0.0, 1.0)
+    }
 }
 
 /// 3D IoU of the axis-aligned boxes that hold `a` and `b` (the ScanRefer / ReferIt3D convention
@@ -172,10 +180,15 @@ pub fn convex_hull(points: &[DVec2]) -> Vec<DVec2> {
     let mut hull: Vec<DVec2> = Vec::with_capacity(pts.len() * 2);
     for pass in 0..2 {
         let start = hull.len();
-        let iter: Box<dyn Iterator<Item = &DVec2>> =
-            if pass == 0 { Box::new(pts.iter()) } else { Box::new(pts.iter().rev()) };
+        let iter: Box<dyn Iterator<Item = &DVec2>> = if pass == 0 {
+            Box::new(pts.iter())
+        } else {
+            Box::new(pts.iter().rev())
+        };
         for &p in iter {
-            while hull.len() >= start + 2 && cross(hull[hull.len() - 2], hull[hull.len() - 1], p) <= 0.0 {
+            while hull.len() >= start + 2
+                && cross(hull[hull.len() - 2], hull[hull.len() - 1], p) <= 0.0
+            {
                 hull.pop();
             }
             hull.push(p);
@@ -224,7 +237,11 @@ pub fn clip_convex(subject: &[DVec2], clip: &[DVec2]) -> Vec<DVec2> {
 pub fn point_segment_distance(p: DVec2, a: DVec2, b: DVec2) -> f64 {
     let ab = b - a;
     let len2 = ab.length_squared();
-    let t = if len2 == 0.0 { 0.0 } else { ((p - a).dot(ab) / len2).clamp(0.0, 1.0) };
+    let t = if len2 == 0.0 {
+        0.0
+    } else {
+        ((p - a).dot(ab) / len2).clamp(0.0, 1.0)
+    };
     (a + ab * t - p).length()
 }
 
@@ -233,12 +250,20 @@ mod tests {
     use super::*;
 
     fn unit_box(center: [f64; 3], yaw: f64) -> Obb {
-        Obb { center, size: [1.0, 1.0, 1.0], yaw }
+        Obb {
+            center,
+            size: [1.0, 1.0, 1.0],
+            yaw,
+        }
     }
 
     #[test]
     fn box_iou_identical_is_one() {
-        let a = Obb { center: [1.0, 2.0, 0.5], size: [0.4, 1.3, 0.9], yaw: 0.7 };
+        let a = Obb {
+            center: [1.0, 2.0, 0.5],
+            size: [0.4, 1.3, 0.9],
+            yaw: 0.7,
+        };
         assert!((box_iou(&a, &a) - 1.0).abs() < 1e-12);
     }
 
@@ -291,16 +316,32 @@ mod tests {
 
     #[test]
     fn footprint_gap_measures_edge_distance() {
-        let a = Obb { center: [0.0, 0.0, 0.0], size: [1.0, 1.0, 1.0], yaw: 0.0 };
-        let b = Obb { center: [1.75, 0.0, 0.0], size: [0.5, 0.5, 1.0], yaw: 0.0 };
+        let a = Obb {
+            center: [0.0, 0.0, 0.0],
+            size: [1.0, 1.0, 1.0],
+            yaw: 0.0,
+        };
+        let b = Obb {
+            center: [1.75, 0.0, 0.0],
+            size: [0.5, 0.5, 1.0],
+            yaw: 0.0,
+        };
         assert!((a.footprint_gap(&b) - 1.0).abs() < 1e-12);
-        let c = Obb { center: [0.7, 0.0, 0.0], size: [0.5, 0.5, 1.0], yaw: 0.0 };
+        let c = Obb {
+            center: [0.7, 0.0, 0.0],
+            size: [0.5, 0.5, 1.0],
+            yaw: 0.0,
+        };
         assert_eq!(a.footprint_gap(&c), 0.0);
     }
 
     #[test]
     fn to_local_inverts_yaw() {
-        let b = Obb { center: [1.0, 1.0, 0.0], size: [2.0, 1.0, 1.0], yaw: std::f64::consts::FRAC_PI_2 };
+        let b = Obb {
+            center: [1.0, 1.0, 0.0],
+            size: [2.0, 1.0, 1.0],
+            yaw: std::f64::consts::FRAC_PI_2,
+        };
         // Local +x points along world +y after a quarter turn.
         let l = b.to_local(DVec3::new(1.0, 1.8, 0.0));
         assert!((l.x - 0.8).abs() < 1e-12 && l.y.abs() < 1e-12);

@@ -14,7 +14,9 @@ pub fn min_cost_assignment(cost: &[f64], rows: usize, cols: usize) -> Vec<Option
     }
     if rows > cols {
         // Solve the transpose and invert the matching.
-        let t: Vec<f64> = (0..cols * rows).map(|k| cost[(k % rows) * cols + k / rows]).collect();
+        let t: Vec<f64> = (0..cols * rows)
+            .map(|k| cost[(k % rows) * cols + k / rows])
+            .collect();
         let by_col = min_cost_assignment(&t, cols, rows);
         let mut out = vec![None; rows];
         for (c, r) in by_col.into_iter().enumerate() {
@@ -97,12 +99,23 @@ mod tests {
     use rand::{Rng, SeedableRng};
 
     fn total(cost: &[f64], cols: usize, a: &[Option<usize>]) -> f64 {
-        a.iter().enumerate().filter_map(|(r, c)| c.map(|c| cost[r * cols + c])).sum()
+        a.iter()
+            .enumerate()
+            .filter_map(|(r, c)| c.map(|c| cost[r * cols + c]))
+            .sum()
     }
 
     /// Exhaustive minimum over injective maps from the smaller side.
     fn brute(cost: &[f64], rows: usize, cols: usize) -> f64 {
-        fn rec(cost: &[f64], rows: usize, cols: usize, r: usize, used: &mut Vec<bool>, acc: f64, best: &mut f64) {
+        fn rec(
+            cost: &[f64],
+            rows: usize,
+            cols: usize,
+            r: usize,
+            used: &mut Vec<bool>,
+            acc: f64,
+            best: &mut f64,
+        ) {
             if r == rows {
                 *best = best.min(acc);
                 return;
@@ -115,7 +128,15 @@ mod tests {
             for c in 0..cols {
                 if !used[c] {
                     used[c] = true;
-                    rec(cost, rows, cols, r + 1, used, acc + cost[r * cols + c], best);
+                    rec(
+                        cost,
+                        rows,
+                        cols,
+                        r + 1,
+                        used,
+                        acc + cost[r * cols + c],
+                        best,
+                    );
                     used[c] = false;
                 }
             }
@@ -139,7 +160,9 @@ mod tests {
         for _ in 0..200 {
             let rows = rng.random_range(1..6);
             let cols = rng.random_range(1..6);
-            let cost: Vec<f64> = (0..rows * cols).map(|_| rng.random_range(-5.0..5.0)).collect();
+            let cost: Vec<f64> = (0..rows * cols)
+                .map(|_| rng.random_range(-5.0..5.0))
+                .collect();
             let a = min_cost_assignment(&cost, rows, cols);
             let matched: Vec<usize> = a.iter().flatten().copied().collect();
             assert_eq!(matched.len(), rows.min(cols));

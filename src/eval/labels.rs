@@ -62,7 +62,11 @@ impl Ty {
         macro_rules! get {
             ($t:ty, $n:expr) => {{
                 let a: [u8; $n] = b[..$n].try_into().expect("slice has the type's size");
-                (if le { <$t>::from_le_bytes(a) } else { <$t>::from_be_bytes(a) }) as f64
+                (if le {
+                    <$t>::from_le_bytes(a)
+                } else {
+                    <$t>::from_be_bytes(a)
+                }) as f64
             }};
         }
         match self {
@@ -92,17 +96,29 @@ const INSTANCE_NAMES: &[&str] = &["instance", "instance_id", "objectId", "object
 pub fn parse_label_ply(bytes: &[u8], file: &str) -> Result<LabelledCloud, EvalError> {
     let bad = |loc: String, msg: String| EvalError::malformed(file, loc, msg);
     // Header: ASCII lines up to and including "end_header\n".
-    let end = find(bytes, b"end_header").ok_or_else(|| bad("header".into(), "no end_header line".into()))?;
+    let end = find(bytes, b"end_header")
+        .ok_or_else(|| bad("header".into(), "no end_header line".into()))?;
     let body_start = bytes[end..]
         .iter()
         .position(|&b| b == b'\n')
         .map(|p| end + p + 1)
-        .ok_or_else(|| bad("header".into(), "end_header is not followed by a newline".into()))?;
-    let header = std::str::from_utf8(&bytes[..end]).map_err(|_| bad("header".into(), "header is not UTF-8".into()))?;
+        .ok_or_else(|| {
+            bad(
+                "header".into(),
+                "end_header is not followed by a newline".into(),
+            )
+        })?;
+    let header = std::str::from_utf8(&bytes[..end])
+        .map_err(|_| bad("header".into(), "header is not UTF-8".into()))?;
     let mut lines = header.lines().enumerate();
     match lines.next() {
         Some((_, l)) if l.trim() == "ply" => {}
-        _ => return Err(bad("line 1".into(), "the file does not start with \"ply\"".into())),
+        _ => {
+            return Err(bad(
+                "line 1".into(),
+                "the file does not start with \"ply\"".into(),
+            ));
+        }
     }
     let mut format = None;
     let mut vertex_count: Option<usize> = None;
@@ -127,9 +143,14 @@ pub fn parse_label_ply(bytes: &[u8], file: &str) -> Result<LabelledCloud, EvalEr
                 });
             }
             ["element", name, n] => {
-                let n: usize = n.parse().map_err(|_| bad(loc.clone(), format!("element count {n:?} is not a number")))?;
+                let n: usize = n.parse().map_err(|_| {
+                    bad(loc.clone(), format!("element count {n:?} is not a number"))
+                })?;
                 if !seen_element && *name != "vertex" {
-                    return Err(bad(loc, format!("the first element must be \"vertex\", found {name:?}")));
+                    return Err(bad(
+                        loc,
+                        format!("the first element must be \"vertex\", found {name:?}"),
+                    ));
                 }
                 if *name == "vertex" {
                     vertex_count = Some(n);
@@ -138,14 +159,18 @@ pub fn parse_label_ply(bytes: &[u8], file: &str) -> Result<LabelledCloud, EvalEr
                 seen_element = true;
             }
             ["property", "list", ..] if in_vertex => {
-                return Err(bad(loc, "list properties on vertices are not supported".into()));
+                return Err(bad(
+                    loc,
+                    "list properties on vertices are not supported".into(),
+                ));
             }
             ["property", "list", ..] => {}
             ["property", ty, name] => {
                 if !seen_element {
                     return Err(bad(loc, "a property before any element".into()));
                 }
-                let ty = Ty::parse(ty).ok_or_else(|| bad(loc.clone(), format!("unknown property type {ty:?}")))?;
+                let ty = Ty::parse(ty)
+                    .ok_or_else(|| bad(loc.clone(), format!("unknown property type {ty:?}")))?;
                 if in_vertex {
                     props.push((name.to_string(), ty));
                 }
@@ -156,12 +181,23 @@ pub fn parse_label_ply(bytes: &[u8], file: &str) -> Result<LabelledCloud, EvalEr
     let format = format.ok_or_else(|| bad("header".into(), "no format line".into()))?;
     let n = vertex_count.ok_or_else(|| bad("header".into(), "no vertex element".into()))?;
     let find_prop = |names: &[&str]| props.iter().position(|(p, _)| names.contains(&p.as_str()));
-    let need = |name: &str| find_prop(&[name]).ok_or_else(|| bad("header".into(), format!("vertex has no {name:?} property")));
+    let need = |name: &str| {
+        find_prop(&[name])
+            .ok_or_else(|| bad("header".into(), format!("vertex has no {name:?} property")))
+    };
     let (px, py, pz) = (need("x")?, need("y")?, need("z")?);
-    let pl = find_prop(LABEL_NAMES)
-        .ok_or_else(|| bad("header".into(), format!("vertex has no label property (one of {LABEL_NAMES:?})")))?;
+    let pl = find_prop(LABEL_NAMES).ok_or_else(|| {
+        bad(
+            "header".into(),
+            format!("vertex has no label property (one of {LABEL_NAMES:?})"),
+        )
+    })?;
     let pi = find_prop(INSTANCE_NAMES);
-    let rgb = match (find_prop(&["red"]), find_prop(&["green"]), find_prop(&["blue"])) {
+    let rgb = match (
+        find_prop(&["red"]),
+        find_prop(&["green"]),
+        find_prop(&["blue"]),
+    ) {
         (Some(r), Some(g), Some(b)) => Some([r, g, b]),
         _ => None,
     };
@@ -171,7 +207,11 @@ pub fn parse_label_ply(bytes: &[u8], file: &str) -> Result<LabelledCloud, EvalEr
     if format != Format::Ascii && body.len() < n.saturating_mul(stride) {
         return Err(bad(
             "body".into(),
-            format!("truncated: {n} vertices of {stride} bytes need {} bytes, found {}", n.saturating_mul(stride), body.len()),
+            format!(
+                "truncated: {n} vertices of {stride} bytes need {} bytes, found {}",
+                n.saturating_mul(stride),
+                body.len()
+            ),
         ));
     }
     let mut values = vec![0f64; props.len()];
@@ -182,20 +222,37 @@ pub fn parse_label_ply(bytes: &[u8], file: &str) -> Result<LabelledCloud, EvalEr
         colors: rgb.map(|_| Vec::new()),
     };
     let mut text_lines = if format == Format::Ascii {
-        Some(std::str::from_utf8(body).map_err(|_| bad("body".into(), "ASCII body is not UTF-8".into()))?.lines())
+        Some(
+            std::str::from_utf8(body)
+                .map_err(|_| bad("body".into(), "ASCII body is not UTF-8".into()))?
+                .lines(),
+        )
     } else {
         None
     };
     for v in 0..n {
         match &mut text_lines {
             Some(lines) => {
-                let line = lines.next().ok_or_else(|| bad(format!("vertex {v}"), format!("truncated: {n} vertices declared, {v} found")))?;
+                let line = lines.next().ok_or_else(|| {
+                    bad(
+                        format!("vertex {v}"),
+                        format!("truncated: {n} vertices declared, {v} found"),
+                    )
+                })?;
                 let toks: Vec<&str> = line.split_whitespace().collect();
                 if toks.len() < props.len() {
-                    return Err(bad(format!("vertex {v}"), format!("{} values, expected {}", toks.len(), props.len())));
+                    return Err(bad(
+                        format!("vertex {v}"),
+                        format!("{} values, expected {}", toks.len(), props.len()),
+                    ));
                 }
                 for (k, (name, _)) in props.iter().enumerate() {
-                    values[k] = toks[k].parse::<f64>().map_err(|_| bad(format!("vertex {v}, property {name}"), format!("{:?} is not a number", toks[k])))?;
+                    values[k] = toks[k].parse::<f64>().map_err(|_| {
+                        bad(
+                            format!("vertex {v}, property {name}"),
+                            format!("{:?} is not a number", toks[k]),
+                        )
+                    })?;
                 }
             }
             None => {
@@ -206,16 +263,23 @@ pub fn parse_label_ply(bytes: &[u8], file: &str) -> Result<LabelledCloud, EvalEr
                 }
             }
         }
-        out.positions.push([values[px] as f32, values[py] as f32, values[pz] as f32]);
+        out.positions
+            .push([values[px] as f32, values[py] as f32, values[pz] as f32]);
         let label = values[pl];
         if !(label >= 0.0 && label.fract() == 0.0 && label <= u32::MAX as f64) {
-            return Err(bad(format!("vertex {v}, property {}", props[pl].0), format!("label {label} is not a non-negative integer")));
+            return Err(bad(
+                format!("vertex {v}, property {}", props[pl].0),
+                format!("label {label} is not a non-negative integer"),
+            ));
         }
         out.labels.push(label as u32);
         if let (Some(i), Some(inst)) = (pi, out.instances.as_mut()) {
             let x = values[i];
             if !(x >= 0.0 && x.fract() == 0.0 && x <= u32::MAX as f64) {
-                return Err(bad(format!("vertex {v}, property {}", props[i].0), format!("instance {x} is not a non-negative integer")));
+                return Err(bad(
+                    format!("vertex {v}, property {}", props[i].0),
+                    format!("instance {x} is not a non-negative integer"),
+                ));
             }
             inst.push(x as u32);
         }
@@ -259,8 +323,18 @@ property ushort label\nelement face 1\nproperty list uchar int vertex_indices\ne
         let dir = tempfile::tempdir().unwrap();
         let p = dir.path().join("gt.ply");
         let pts = vec![
-            LabelledPoint { xyz: [1.0, -2.0, 0.5], rgb: [1, 2, 3], label: 4, instance: 17 },
-            LabelledPoint { xyz: [0.0, 0.25, 9.0], rgb: [7, 8, 9], label: 0, instance: 1 },
+            LabelledPoint {
+                xyz: [1.0, -2.0, 0.5],
+                rgb: [1, 2, 3],
+                label: 4,
+                instance: 17,
+            },
+            LabelledPoint {
+                xyz: [0.0, 0.25, 9.0],
+                rgb: [7, 8, 9],
+                label: 0,
+                instance: 1,
+            },
         ];
         write_labelled_ply(&p, &pts).unwrap();
         let c = load_label_ply(&p).unwrap();
@@ -303,7 +377,9 @@ property double z\nproperty int label\nend_header\n"
             ("ply\nformat binary_little_endian 1.0\nelement vertex 2\nproperty float x\nproperty float y\nproperty float z\nproperty int label\nend_header\n0123".into(), "truncated"),
         ];
         for (text, needle) in cases {
-            let e = parse_label_ply(text.as_bytes(), "bad.ply").unwrap_err().to_string();
+            let e = parse_label_ply(text.as_bytes(), "bad.ply")
+                .unwrap_err()
+                .to_string();
             assert!(e.contains("bad.ply") && e.contains(needle), "{text:?}: {e}");
         }
     }

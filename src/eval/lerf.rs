@@ -34,17 +34,25 @@ pub struct LerfFrame {
 }
 
 fn field<'a>(v: &'a Value, key: &str, file: &str, at: &str) -> Result<&'a Value, EvalError> {
-    v.get(key).ok_or_else(|| EvalError::malformed(file, at, format!("missing field {key:?}")))
+    v.get(key)
+        .ok_or_else(|| EvalError::malformed(file, at, format!("missing field {key:?}")))
 }
 
 fn number(v: &Value, file: &str, at: &str) -> Result<f64, EvalError> {
-    v.as_f64().filter(|x| x.is_finite()).ok_or_else(|| EvalError::malformed(file, at, format!("expected a number, found {v}")))
+    v.as_f64()
+        .filter(|x| x.is_finite())
+        .ok_or_else(|| EvalError::malformed(file, at, format!("expected a number, found {v}")))
 }
 
 /// Parse one label file's text; `file` names it in errors.
 pub fn parse_lerf_json(text: &str, file: &str) -> Result<LerfFrame, EvalError> {
-    let doc: Value = serde_json::from_str(text)
-        .map_err(|e| EvalError::malformed(file, format!("line {} column {}", e.line(), e.column()), e.to_string()))?;
+    let doc: Value = serde_json::from_str(text).map_err(|e| {
+        EvalError::malformed(
+            file,
+            format!("line {} column {}", e.line(), e.column()),
+            e.to_string(),
+        )
+    })?;
     let info = field(&doc, "info", file, "top level")?;
     let name = field(info, "name", file, "info")?
         .as_str()
@@ -55,7 +63,13 @@ pub fn parse_lerf_json(text: &str, file: &str) -> Result<LerfFrame, EvalError> {
         v.as_u64()
             .filter(|&x| x > 0 && x <= 1 << 15)
             .map(|x| x as u32)
-            .ok_or_else(|| EvalError::malformed(file, format!("info.{key}"), format!("expected a positive integer ≤ 32768, found {v}")))
+            .ok_or_else(|| {
+                EvalError::malformed(
+                    file,
+                    format!("info.{key}"),
+                    format!("expected a positive integer ≤ 32768, found {v}"),
+                )
+            })
     };
     let (width, height) = (dim("width")?, dim("height")?);
     let objects = field(&doc, "objects", file, "top level")?
@@ -66,25 +80,45 @@ pub fn parse_lerf_json(text: &str, file: &str) -> Result<LerfFrame, EvalError> {
         let at = format!("objects[{i}]");
         let category = field(o, "category", file, &at)?
             .as_str()
-            .ok_or_else(|| EvalError::malformed(file, format!("{at}.category"), "expected a string"))?
+            .ok_or_else(|| {
+                EvalError::malformed(file, format!("{at}.category"), "expected a string")
+            })?
             .to_string();
         let seg = field(o, "segmentation", file, &at)?
             .as_array()
-            .ok_or_else(|| EvalError::malformed(file, format!("{at}.segmentation"), "expected an array of [x, y] points"))?;
+            .ok_or_else(|| {
+                EvalError::malformed(
+                    file,
+                    format!("{at}.segmentation"),
+                    "expected an array of [x, y] points",
+                )
+            })?;
         let mut poly = Vec::with_capacity(seg.len());
         for (j, p) in seg.iter().enumerate() {
             let pat = format!("{at}.segmentation[{j}]");
-            let xy = p.as_array().filter(|a| a.len() == 2).ok_or_else(|| EvalError::malformed(file, &pat, format!("expected [x, y], found {p}")))?;
+            let xy = p.as_array().filter(|a| a.len() == 2).ok_or_else(|| {
+                EvalError::malformed(file, &pat, format!("expected [x, y], found {p}"))
+            })?;
             poly.push((number(&xy[0], file, &pat)?, number(&xy[1], file, &pat)?));
         }
         if poly.len() < 3 {
-            return Err(EvalError::malformed(file, format!("{at}.segmentation"), format!("a polygon needs at least 3 points, found {}", poly.len())));
+            return Err(EvalError::malformed(
+                file,
+                format!("{at}.segmentation"),
+                format!("a polygon needs at least 3 points, found {}", poly.len()),
+            ));
         }
         let bbox = match o.get("bbox") {
             None | Some(Value::Null) => None,
             Some(b) => {
                 let bat = format!("{at}.bbox");
-                let a = b.as_array().filter(|a| a.len() == 4).ok_or_else(|| EvalError::malformed(file, &bat, format!("expected [x0, y0, x1, y1], found {b}")))?;
+                let a = b.as_array().filter(|a| a.len() == 4).ok_or_else(|| {
+                    EvalError::malformed(
+                        file,
+                        &bat,
+                        format!("expected [x0, y0, x1, y1], found {b}"),
+                    )
+                })?;
                 let mut v = [0.0; 4];
                 for k in 0..4 {
                     v[k] = number(&a[k], file, &bat)?;
@@ -92,15 +126,21 @@ pub fn parse_lerf_json(text: &str, file: &str) -> Result<LerfFrame, EvalError> {
                 Some(v)
             }
         };
-        let entry = categories
-            .entry(category)
-            .or_insert_with(|| LerfCategory { mask: vec![false; (width * height) as usize], boxes: Vec::new() });
+        let entry = categories.entry(category).or_insert_with(|| LerfCategory {
+            mask: vec![false; (width * height) as usize],
+            boxes: Vec::new(),
+        });
         fill_polygon(&mut entry.mask, width, height, &poly);
         if let Some(b) = bbox {
             entry.boxes.push(b);
         }
     }
-    Ok(LerfFrame { name, width, height, categories })
+    Ok(LerfFrame {
+        name,
+        width,
+        height,
+        categories,
+    })
 }
 
 /// OR the even-odd fill of `poly` into `mask` (pixel centres).
@@ -162,7 +202,10 @@ mod tests {
     #[test]
     fn parse_lerf_json_fills_and_ors_per_category() {
         let f = parse_lerf_json(GOOD, "f.json").unwrap();
-        assert_eq!((f.name.as_str(), f.width, f.height), ("frame_00001.jpg", 8, 6));
+        assert_eq!(
+            (f.name.as_str(), f.width, f.height),
+            ("frame_00001.jpg", 8, 6)
+        );
         let mug = &f.categories["mug"];
         // 3×2 + 2×2 pixels from the two rectangles.
         assert_eq!(mug.mask.iter().filter(|&&b| b).count(), 10);
@@ -181,7 +224,12 @@ mod tests {
         assert!((n - 5000).abs() <= 100, "{n}");
         // Vertices outside the image are clipped, not an error.
         let mut m = vec![false; 16];
-        fill_polygon(&mut m, 4, 4, &[(-10.0, -10.0), (10.0, -10.0), (10.0, 10.0), (-10.0, 10.0)]);
+        fill_polygon(
+            &mut m,
+            4,
+            4,
+            &[(-10.0, -10.0), (10.0, -10.0), (10.0, 10.0), (-10.0, 10.0)],
+        );
         assert!(m.iter().all(|&b| b));
     }
 
@@ -190,19 +238,46 @@ mod tests {
         let cases = [
             ("not json", "line 1"),
             (r#"{"objects": []}"#, "missing field \"info\""),
-            (r#"{"info": {"name": "a", "width": 0, "height": 4}, "objects": []}"#, "info.width"),
-            (r#"{"info": {"name": 3, "width": 2, "height": 4}, "objects": []}"#, "info.name"),
-            (r#"{"info": {"name": "a", "width": 2, "height": 4}, "objects": {}}"#, "objects"),
-            (r#"{"info": {"name": "a", "width": 2, "height": 4}, "objects": [{"segmentation": []}]}"#, "category"),
-            (r#"{"info": {"name": "a", "width": 2, "height": 4}, "objects": [{"category": "x", "segmentation": [[0,0],[1,1]]}]}"#, "at least 3"),
-            (r#"{"info": {"name": "a", "width": 2, "height": 4}, "objects": [{"category": "x", "segmentation": [[0,0],[1,"a"],[1,0]]}]}"#, "segmentation[1]"),
-            (r#"{"info": {"name": "a", "width": 2, "height": 4}, "objects": [{"category": "x", "segmentation": [[0,0],[1,1,2],[1,0]]}]}"#, "segmentation[1]"),
-            (r#"{"info": {"name": "a", "width": 2, "height": 4}, "objects": [{"category": "x", "segmentation": [[0,0],[1,1],[1,0]], "bbox": [1,2]}]}"#, "bbox"),
+            (
+                r#"{"info": {"name": "a", "width": 0, "height": 4}, "objects": []}"#,
+                "info.width",
+            ),
+            (
+                r#"{"info": {"name": 3, "width": 2, "height": 4}, "objects": []}"#,
+                "info.name",
+            ),
+            (
+                r#"{"info": {"name": "a", "width": 2, "height": 4}, "objects": {}}"#,
+                "objects",
+            ),
+            (
+                r#"{"info": {"name": "a", "width": 2, "height": 4}, "objects": [{"segmentation": []}]}"#,
+                "category",
+            ),
+            (
+                r#"{"info": {"name": "a", "width": 2, "height": 4}, "objects": [{"category": "x", "segmentation": [[0,0],[1,1]]}]}"#,
+                "at least 3",
+            ),
+            (
+                r#"{"info": {"name": "a", "width": 2, "height": 4}, "objects": [{"category": "x", "segmentation": [[0,0],[1,"a"],[1,0]]}]}"#,
+                "segmentation[1]",
+            ),
+            (
+                r#"{"info": {"name": "a", "width": 2, "height": 4}, "objects": [{"category": "x", "segmentation": [[0,0],[1,1,2],[1,0]]}]}"#,
+                "segmentation[1]",
+            ),
+            (
+                r#"{"info": {"name": "a", "width": 2, "height": 4}, "objects": [{"category": "x", "segmentation": [[0,0],[1,1],[1,0]], "bbox": [1,2]}]}"#,
+                "bbox",
+            ),
         ];
         for (text, needle) in cases {
             let e = parse_lerf_json(text, "bad.json").unwrap_err();
             let msg = e.to_string();
-            assert!(msg.contains("bad.json") && msg.contains(needle), "{text}: {msg}");
+            assert!(
+                msg.contains("bad.json") && msg.contains(needle),
+                "{text}: {msg}"
+            );
             assert!(e.is_user_error());
         }
     }

@@ -13,9 +13,9 @@
 
 use std::collections::{BTreeMap, HashMap};
 
+use super::EvalError;
 use super::geom::{Obb, box_iou};
 use super::hungarian::max_score_assignment;
-use super::EvalError;
 
 /// Per-class and mean scores of a point-level semantic segmentation.
 #[derive(Debug, Clone, PartialEq, serde::Serialize)]
@@ -35,7 +35,12 @@ pub struct SemanticScores {
 /// IoU_c = TP_c / (TP_c + FP_c + FN_c) and Acc_c = TP_c / (TP_c + FN_c). mIoU and mAcc are the
 /// means over the classes that have at least one GT point. A prediction outside
 /// `0..n_classes` (e.g. "unlabelled") is simply wrong for every class.
-pub fn point_semantic(gt: &[u32], pred: &[u32], n_classes: usize, ignore: Option<u32>) -> Result<SemanticScores, EvalError> {
+pub fn point_semantic(
+    gt: &[u32],
+    pred: &[u32],
+    n_classes: usize,
+    ignore: Option<u32>,
+) -> Result<SemanticScores, EvalError> {
     if gt.len() != pred.len() {
         return Err(EvalError::Invalid {
             what: "point labels".into(),
@@ -73,12 +78,21 @@ pub fn point_semantic(gt: &[u32], pred: &[u32], n_classes: usize, ignore: Option
             acc.push(Some(tp[c] as f64 / n_gt as f64));
         }
     }
-    Ok(SemanticScores { miou: mean_some(&iou), macc: mean_some(&acc), iou, acc })
+    Ok(SemanticScores {
+        miou: mean_some(&iou),
+        macc: mean_some(&acc),
+        iou,
+        acc,
+    })
 }
 
 fn mean_some(v: &[Option<f64>]) -> f64 {
     let xs: Vec<f64> = v.iter().flatten().copied().collect();
-    if xs.is_empty() { 0.0 } else { xs.iter().sum::<f64>() / xs.len() as f64 }
+    if xs.is_empty() {
+        0.0
+    } else {
+        xs.iter().sum::<f64>() / xs.len() as f64
+    }
 }
 
 /// IoU of two binary masks of equal size, |P ∩ G| / |P ∪ G|; 1 when both are empty.
@@ -89,7 +103,11 @@ pub fn mask_iou(pred: &[bool], gt: &[bool]) -> f64 {
         inter += (p && g) as usize;
         union += (p || g) as usize;
     }
-    if union == 0 { 1.0 } else { inter as f64 / union as f64 }
+    if union == 0 {
+        1.0
+    } else {
+        inter as f64 / union as f64
+    }
 }
 
 /// One (frame, query) pair of the LERF-OVS evaluation.
@@ -128,15 +146,27 @@ pub fn frame_query(items: &[FrameQuery<'_>], ks: &[f64]) -> Result<FrameQuerySco
         };
         ious.push(iou);
     }
-    Ok(FrameQueryScores { miou: mean(&ious), acc: ks.iter().map(|&k| (k, frac_at_least(&ious, k))).collect(), ious })
+    Ok(FrameQueryScores {
+        miou: mean(&ious),
+        acc: ks.iter().map(|&k| (k, frac_at_least(&ious, k))).collect(),
+        ious,
+    })
 }
 
 fn mean(v: &[f64]) -> f64 {
-    if v.is_empty() { 0.0 } else { v.iter().sum::<f64>() / v.len() as f64 }
+    if v.is_empty() {
+        0.0
+    } else {
+        v.iter().sum::<f64>() / v.len() as f64
+    }
 }
 
 fn frac_at_least(v: &[f64], k: f64) -> f64 {
-    if v.is_empty() { 0.0 } else { v.iter().filter(|&&x| x >= k - 1e-12).count() as f64 / v.len() as f64 }
+    if v.is_empty() {
+        0.0
+    } else {
+        v.iter().filter(|&&x| x >= k - 1e-12).count() as f64 / v.len() as f64
+    }
 }
 
 /// Scores of 3D grounding.
@@ -152,8 +182,14 @@ pub struct GroundingScores {
 /// a miss. IoU is exact for gravity-aligned oriented boxes and reduces to the usual
 /// axis-aligned IoU when both yaws are 0.
 pub fn grounding(pairs: &[(Option<Obb>, Obb)], ks: &[f64]) -> GroundingScores {
-    let ious: Vec<f64> = pairs.iter().map(|(p, t)| p.as_ref().map_or(0.0, |p| box_iou(p, t))).collect();
-    GroundingScores { acc: ks.iter().map(|&k| (k, frac_at_least(&ious, k))).collect(), ious }
+    let ious: Vec<f64> = pairs
+        .iter()
+        .map(|(p, t)| p.as_ref().map_or(0.0, |p| box_iou(p, t)))
+        .collect();
+    GroundingScores {
+        acc: ks.iter().map(|&k| (k, frac_at_least(&ious, k))).collect(),
+        ious,
+    }
 }
 
 /// A GT relation for recall.
@@ -181,12 +217,18 @@ pub struct RecallScores {
 /// k. R@k = recalled / all GT triples; mR@k = mean over predicate classes present in the GT of
 /// that class's R@k, so rare predicates weigh as much as common ones. Pairs the method did not
 /// rank are misses.
-pub fn relation_recall(gt: &[GtRelation], ranked: &HashMap<(u32, u32), Vec<String>>, ks: &[usize]) -> RecallScores {
+pub fn relation_recall(
+    gt: &[GtRelation],
+    ranked: &HashMap<(u32, u32), Vec<String>>,
+    ks: &[usize],
+) -> RecallScores {
     let mut hits: BTreeMap<String, Vec<usize>> = BTreeMap::new();
     let mut counts: BTreeMap<String, usize> = BTreeMap::new();
     for r in gt {
         *counts.entry(r.predicate.clone()).or_default() += 1;
-        let h = hits.entry(r.predicate.clone()).or_insert_with(|| vec![0; ks.len()]);
+        let h = hits
+            .entry(r.predicate.clone())
+            .or_insert_with(|| vec![0; ks.len()]);
         if let Some(list) = ranked.get(&(r.subject, r.object))
             && let Some(pos) = list.iter().position(|p| *p == r.predicate)
         {
@@ -201,14 +243,24 @@ pub fn relation_recall(gt: &[GtRelation], ranked: &HashMap<(u32, u32), Vec<Strin
     let mut per_predicate = BTreeMap::new();
     for (p, h) in &hits {
         let n = counts[p] as f64;
-        per_predicate.insert(p.clone(), h.iter().map(|&x| x as f64 / n).collect::<Vec<_>>());
+        per_predicate.insert(
+            p.clone(),
+            h.iter().map(|&x| x as f64 / n).collect::<Vec<_>>(),
+        );
     }
     let recall = ks
         .iter()
         .enumerate()
         .map(|(i, &k)| {
             let hit: usize = hits.values().map(|h| h[i]).sum();
-            (k as f64, if total == 0 { 0.0 } else { hit as f64 / total as f64 })
+            (
+                k as f64,
+                if total == 0 {
+                    0.0
+                } else {
+                    hit as f64 / total as f64
+                },
+            )
         })
         .collect();
     let mean_recall = ks
@@ -219,7 +271,11 @@ pub fn relation_recall(gt: &[GtRelation], ranked: &HashMap<(u32, u32), Vec<Strin
             (k as f64, mean(&v))
         })
         .collect();
-    RecallScores { recall, mean_recall, per_predicate }
+    RecallScores {
+        recall,
+        mean_recall,
+        per_predicate,
+    }
 }
 
 /// Quality of a clustering against GT instances.
@@ -243,7 +299,11 @@ pub struct InstanceScores {
 /// by the Hungarian method maximising total IoU; mIoU is the mean matched IoU over GT
 /// instances (unmatched GT instances score 0). Purity = (1/N) Σ_c max_g |g ∩ c| (the standard
 /// clustering purity). Count error = number of clusters − number of GT instances.
-pub fn instance_quality(gt: &[u32], pred: &[u32], ignore: Option<u32>) -> Result<InstanceScores, EvalError> {
+pub fn instance_quality(
+    gt: &[u32],
+    pred: &[u32],
+    ignore: Option<u32>,
+) -> Result<InstanceScores, EvalError> {
     if gt.len() != pred.len() {
         return Err(EvalError::Invalid {
             what: "instance labels".into(),
@@ -280,7 +340,11 @@ pub fn instance_quality(gt: &[u32], pred: &[u32], ignore: Option<u32>) -> Result
         .map(|k| {
             let (gi, pi) = (k / np, k % np);
             let i = inter[k];
-            if i == 0 { 0.0 } else { i as f64 / (gsize[gi] + psize[pi] - i) as f64 }
+            if i == 0 {
+                0.0
+            } else {
+                i as f64 / (gsize[gi] + psize[pi] - i) as f64
+            }
         })
         .collect();
     let assign = max_score_assignment(&iou, ng, np);
@@ -299,10 +363,16 @@ pub fn instance_quality(gt: &[u32], pred: &[u32], ignore: Option<u32>) -> Result
         sum += v;
         matches.push((g, m.map(|pi| pr_by_index[pi]), v));
     }
-    let purity_hits: u64 = (0..np).map(|pi| (0..ng).map(|gi| inter[gi * np + pi]).max().unwrap_or(0)).sum();
+    let purity_hits: u64 = (0..np)
+        .map(|pi| (0..ng).map(|gi| inter[gi * np + pi]).max().unwrap_or(0))
+        .sum();
     Ok(InstanceScores {
         miou: if ng == 0 { 0.0 } else { sum / ng as f64 },
-        purity: if n == 0 { 0.0 } else { purity_hits as f64 / n as f64 },
+        purity: if n == 0 {
+            0.0
+        } else {
+            purity_hits as f64 / n as f64
+        },
         n_gt: ng,
         n_pred: np,
         count_error: np as i64 - ng as i64,
@@ -343,30 +413,65 @@ mod tests {
     fn frame_query_counts_missing_as_zero() {
         let gt = [true, true, false, false];
         let half = [true, false, false, false];
-        let items = [FrameQuery { gt: &gt, pred: Some(&gt) }, FrameQuery { gt: &gt, pred: Some(&half) }, FrameQuery {
-            gt: &gt,
-            pred: None,
-        }];
+        let items = [
+            FrameQuery {
+                gt: &gt,
+                pred: Some(&gt),
+            },
+            FrameQuery {
+                gt: &gt,
+                pred: Some(&half),
+            },
+            FrameQuery {
+                gt: &gt,
+                pred: None,
+            },
+        ];
         let s = frame_query(&items, &[0.25, 0.5, 0.75]).unwrap();
         assert_eq!(s.ious, vec![1.0, 0.5, 0.0]);
         assert!((s.miou - 0.5).abs() < 1e-12);
-        assert_eq!(s.acc, vec![(0.25, 2.0 / 3.0), (0.5, 2.0 / 3.0), (0.75, 1.0 / 3.0)]);
+        assert_eq!(
+            s.acc,
+            vec![(0.25, 2.0 / 3.0), (0.5, 2.0 / 3.0), (0.75, 1.0 / 3.0)]
+        );
     }
 
     #[test]
     fn mask_iou_shifted_square_matches_overlap() {
         // An 8×8 square shifted by 4 px in x inside a 16×8 image: overlap 32, union 96.
         let (w, h) = (16, 8);
-        let sq = |x0: usize| (0..w * h).map(|i| (i % w) >= x0 && (i % w) < x0 + 8).collect::<Vec<bool>>();
+        let sq = |x0: usize| {
+            (0..w * h)
+                .map(|i| (i % w) >= x0 && (i % w) < x0 + 8)
+                .collect::<Vec<bool>>()
+        };
         assert!((mask_iou(&sq(4), &sq(0)) - 32.0 / 96.0).abs() < 1e-12);
     }
 
     #[test]
     fn grounding_half_shift_passes_a010_not_a025_for_two_axes() {
-        let t = Obb { center: [0.0, 0.0, 0.0], size: [1.0, 1.0, 1.0], yaw: 0.0 };
-        let shift_x = Obb { center: [0.5, 0.0, 0.0], ..t };
-        let shift_xy = Obb { center: [0.5, 0.5, 0.0], ..t };
-        let s = grounding(&[(Some(t), t), (Some(shift_x), t), (Some(shift_xy), t), (None, t)], &[0.1, 0.25, 0.5]);
+        let t = Obb {
+            center: [0.0, 0.0, 0.0],
+            size: [1.0, 1.0, 1.0],
+            yaw: 0.0,
+        };
+        let shift_x = Obb {
+            center: [0.5, 0.0, 0.0],
+            ..t
+        };
+        let shift_xy = Obb {
+            center: [0.5, 0.5, 0.0],
+            ..t
+        };
+        let s = grounding(
+            &[
+                (Some(t), t),
+                (Some(shift_x), t),
+                (Some(shift_xy), t),
+                (None, t),
+            ],
+            &[0.1, 0.25, 0.5],
+        );
         // IoUs: 1, 1/3, 0.25/1.75 = 1/7, 0.
         assert!((s.ious[1] - 1.0 / 3.0).abs() < 1e-12);
         assert!((s.ious[2] - 1.0 / 7.0).abs() < 1e-12);
@@ -375,8 +480,17 @@ mod tests {
 
     #[test]
     fn relation_recall_weighs_predicates_equally() {
-        let r = |s, o, p: &str| GtRelation { subject: s, object: o, predicate: p.into() };
-        let gt = vec![r(1, 2, "on"), r(3, 2, "on"), r(4, 2, "on"), r(5, 6, "under")];
+        let r = |s, o, p: &str| GtRelation {
+            subject: s,
+            object: o,
+            predicate: p.into(),
+        };
+        let gt = vec![
+            r(1, 2, "on"),
+            r(3, 2, "on"),
+            r(4, 2, "on"),
+            r(5, 6, "under"),
+        ];
         let mut ranked = HashMap::new();
         ranked.insert((1, 2), vec!["on".to_string()]);
         ranked.insert((3, 2), vec!["on".to_string()]);

@@ -23,7 +23,11 @@ use std::path::Path;
 pub enum EvalError {
     /// A file's content is malformed; `location` is a line, field, pixel or byte offset.
     #[error("{file}: {location}: {message}")]
-    Malformed { file: String, location: String, message: String },
+    Malformed {
+        file: String,
+        location: String,
+        message: String,
+    },
     /// Arguments or inputs that are well formed but unusable (unknown preset, size mismatch).
     #[error("{what}: {message}")]
     Invalid { what: String, message: String },
@@ -44,13 +48,27 @@ pub enum EvalError {
 
 impl EvalError {
     pub fn io(path: &Path, source: std::io::Error) -> Self {
-        EvalError::Io { path: path.display().to_string(), source }
+        EvalError::Io {
+            path: path.display().to_string(),
+            source,
+        }
     }
-    pub fn malformed(file: impl Into<String>, location: impl Into<String>, message: impl Into<String>) -> Self {
-        EvalError::Malformed { file: file.into(), location: location.into(), message: message.into() }
+    pub fn malformed(
+        file: impl Into<String>,
+        location: impl Into<String>,
+        message: impl Into<String>,
+    ) -> Self {
+        EvalError::Malformed {
+            file: file.into(),
+            location: location.into(),
+            message: message.into(),
+        }
     }
     /// True when the caller's input was at fault (not our disk or a model).
     pub fn is_user_error(&self) -> bool {
-        matches!(self, EvalError::Malformed { .. } | EvalError::Invalid { .. })
+        matches!(
+            self,
+            EvalError::Malformed { .. } | EvalError::Invalid { .. }
+        )
     }
 }

@@ -81,12 +81,21 @@ impl OracleNoise {
             ("flip_direction", self.flip_direction),
         ] {
             if !(0.0..=1.0).contains(&p) {
-                return Err(EvalError::Invalid { what: format!("oracle noise {name}"), message: format!("{p} is not in [0, 1]") });
+                return Err(EvalError::Invalid {
+                    what: format!("oracle noise {name}"),
+                    message: format!("{p} is not in [0, 1]"),
+                });
             }
         }
-        for (name, r) in [("spurious_next_to", self.spurious_next_to), ("spurious_on", self.spurious_on)] {
+        for (name, r) in [
+            ("spurious_next_to", self.spurious_next_to),
+            ("spurious_on", self.spurious_on),
+        ] {
             if !(r >= 0.0 && r.is_finite()) {
-                return Err(EvalError::Invalid { what: format!("oracle noise {name}"), message: format!("{r} is not a rate ≥ 0") });
+                return Err(EvalError::Invalid {
+                    what: format!("oracle noise {name}"),
+                    message: format!("{r} is not a rate ≥ 0"),
+                });
             }
         }
         if !(0.0..=1.0).contains(&self.confidence_jitter) {
@@ -125,7 +134,9 @@ fn normalise(mut v: Vec<f32>) -> Vec<f32> {
 
 fn name_hash(s: &str) -> u64 {
     // FNV-1a: stable across runs and platforms, unlike the std hasher.
-    s.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| (h ^ b as u64).wrapping_mul(0x0000_0100_0000_01B3))
+    s.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| {
+        (h ^ b as u64).wrapping_mul(0x0000_0100_0000_01B3)
+    })
 }
 
 /// The text the oracle embeds for an object.
@@ -134,14 +145,26 @@ pub fn object_text(category: &str, caption: &str) -> String {
 }
 
 impl<'a> Oracle<'a> {
-    pub fn new(gt: &'a GroundTruth, embedder: &dyn TextEmbedder, noise: OracleNoise, seed: u64) -> Result<Self, EvalError> {
+    pub fn new(
+        gt: &'a GroundTruth,
+        embedder: &dyn TextEmbedder,
+        noise: OracleNoise,
+        seed: u64,
+    ) -> Result<Self, EvalError> {
         noise.validate()?;
-        let obj_texts: Vec<String> = gt.objects.iter().map(|o| object_text(&o.category, &o.caption)).collect();
+        let obj_texts: Vec<String> = gt
+            .objects
+            .iter()
+            .map(|o| object_text(&o.category, &o.caption))
+            .collect();
         let part_texts: Vec<String> = gt
             .parts
             .iter()
             .map(|p| {
-                let cat = gt.object(p.object).map(|o| o.category.as_str()).unwrap_or("object");
+                let cat = gt
+                    .object(p.object)
+                    .map(|o| o.category.as_str())
+                    .unwrap_or("object");
                 format!("{} of a {cat}", p.name)
             })
             .collect();
@@ -158,7 +181,11 @@ impl<'a> Oracle<'a> {
                 if members.is_empty() {
                     o.category.clone()
                 } else {
-                    format!("{} with {} on it", o.category, members.into_iter().collect::<Vec<_>>().join(", "))
+                    format!(
+                        "{} with {} on it",
+                        o.category,
+                        members.into_iter().collect::<Vec<_>>().join(", ")
+                    )
                 }
             })
             .collect();
@@ -168,7 +195,11 @@ impl<'a> Oracle<'a> {
             if out.len() != texts.len() || out.iter().any(|v| v.len() != embedder.dim()) {
                 return Err(EvalError::Invalid {
                     what: "text embedder".into(),
-                    message: format!("returned {} vectors for {} texts or a wrong dimension", out.len(), texts.len()),
+                    message: format!(
+                        "returned {} vectors for {} texts or a wrong dimension",
+                        out.len(),
+                        texts.len()
+                    ),
                 });
             }
             Ok(out.into_iter().map(normalise).collect())
@@ -208,7 +239,11 @@ impl<'a> Oracle<'a> {
         // Per level: original id → mask index (after drop / merge).
         let mut id_to_mask: Vec<HashMap<u32, usize>> = Vec::with_capacity(3);
         for (l, ids) in frame.levels.iter().enumerate() {
-            let limit = if l == 0 { self.gt.parts.len() } else { self.gt.objects.len() };
+            let limit = if l == 0 {
+                self.gt.parts.len()
+            } else {
+                self.gt.objects.len()
+            };
             if let Some(bad) = ids.iter().find(|&&v| v as usize > limit) {
                 return Err(EvalError::Invalid {
                     what: format!("masks of {} level {l}", frame.image),
@@ -247,7 +282,10 @@ impl<'a> Oracle<'a> {
             }
             let mut dropped: BTreeSet<u32> = BTreeSet::new();
             for &id in &present {
-                if !merged_into.contains_key(&id) && n.drop_mask > 0.0 && rng.random_bool(n.drop_mask) {
+                if !merged_into.contains_key(&id)
+                    && n.drop_mask > 0.0
+                    && rng.random_bool(n.drop_mask)
+                {
                     dropped.insert(id);
                 }
             }
@@ -263,7 +301,12 @@ impl<'a> Oracle<'a> {
             let mut index: HashMap<u32, usize> = HashMap::new();
             for (&key, &a) in &final_area {
                 let members: Vec<u32> = std::iter::once(key)
-                    .chain(merged_into.iter().filter(|(_, t)| **t == key).map(|(s, _)| *s))
+                    .chain(
+                        merged_into
+                            .iter()
+                            .filter(|(_, t)| **t == key)
+                            .map(|(s, _)| *s),
+                    )
                     .collect();
                 let feature = if members.len() == 1 {
                     self.feature(l, key).to_vec()
@@ -281,12 +324,22 @@ impl<'a> Oracle<'a> {
                     conf *= 0.7;
                 }
                 let mi = masks.len();
-                masks.push(MaskInfo { level: l as u32, bbox: bbox_of(&map, w, key), area: a, confidence: conf, feature });
+                masks.push(MaskInfo {
+                    level: l as u32,
+                    bbox: bbox_of(&map, w, key),
+                    area: a,
+                    confidence: conf,
+                    feature,
+                });
                 for m in members {
                     index.insert(m, mi);
                 }
             }
-            levels_out.push(map.iter().map(|&v| if v == 0 { -1 } else { index[&v] as i32 }).collect());
+            levels_out.push(
+                map.iter()
+                    .map(|&v| if v == 0 { -1 } else { index[&v] as i32 })
+                    .collect(),
+            );
             id_to_mask.push(index);
         }
 
@@ -309,8 +362,13 @@ impl<'a> Oracle<'a> {
             })
             .collect();
         for (&id, &a) in &truth_area {
-            let Some(go) = self.gt.object(id) else { continue };
-            if go.kind == ObjectKind::Structure || a < n.min_pixels || !id_to_mask[1].contains_key(&id) {
+            let Some(go) = self.gt.object(id) else {
+                continue;
+            };
+            if go.kind == ObjectKind::Structure
+                || a < n.min_pixels
+                || !id_to_mask[1].contains_key(&id)
+            {
                 continue;
             }
             // Eq. 1: the mask with the best IoU against the object's own pixels, object level first.
@@ -338,7 +396,9 @@ impl<'a> Oracle<'a> {
 
         let mut relations = Vec::new();
         for r in &self.gt.relations {
-            let (Some(&s), Some(&o)) = (obj_index.get(&r.subject), obj_index.get(&r.object)) else { continue };
+            let (Some(&s), Some(&o)) = (obj_index.get(&r.subject), obj_index.get(&r.object)) else {
+                continue;
+            };
             if n.drop_relation > 0.0 && rng.random_bool(n.drop_relation) {
                 continue;
             }
@@ -350,12 +410,23 @@ impl<'a> Oracle<'a> {
                 _ => None,
             };
             let predicate = match flipped {
-                Some(f) if n.flip_direction > 0.0 && rng.random_bool(n.flip_direction) => f.to_string(),
+                Some(f) if n.flip_direction > 0.0 && rng.random_bool(n.flip_direction) => {
+                    f.to_string()
+                }
                 _ => r.predicate.clone(),
             };
-            relations.push(Relation { subject: s, predicate, object: o });
+            relations.push(Relation {
+                subject: s,
+                predicate,
+                object: o,
+            });
         }
-        let visible: Vec<u32> = obj_index.keys().copied().collect::<BTreeSet<_>>().into_iter().collect();
+        let visible: Vec<u32> = obj_index
+            .keys()
+            .copied()
+            .collect::<BTreeSet<_>>()
+            .into_iter()
+            .collect();
         self.add_spurious(&mut rng, &visible, &obj_index, &mut relations);
         Ok(ImagePerception {
             image: frame.image.clone(),
@@ -368,7 +439,13 @@ impl<'a> Oracle<'a> {
         })
     }
 
-    fn add_spurious(&self, rng: &mut ChaCha8Rng, visible: &[u32], index: &HashMap<u32, u32>, out: &mut Vec<Relation>) {
+    fn add_spurious(
+        &self,
+        rng: &mut ChaCha8Rng,
+        visible: &[u32],
+        index: &HashMap<u32, u32>,
+        out: &mut Vec<Relation>,
+    ) {
         let count = |rng: &mut ChaCha8Rng, rate: f64| -> usize {
             let base = rate.floor();
             base as usize + rng.random_bool(rate - base) as usize
@@ -378,7 +455,10 @@ impl<'a> Oracle<'a> {
             glam::DVec3::from_array(b.center)
         };
         let has_gt = |s: u32, o: u32, p: &str| {
-            self.gt.relations.iter().any(|r| r.predicate == p && ((r.subject == s && r.object == o) || (r.subject == o && r.object == s)))
+            self.gt.relations.iter().any(|r| {
+                r.predicate == p
+                    && ((r.subject == s && r.object == o) || (r.subject == o && r.object == s))
+            })
         };
         let mut far: Vec<(u32, u32)> = Vec::new();
         let mut no_contact: Vec<(u32, u32)> = Vec::new();
@@ -390,19 +470,29 @@ impl<'a> Oracle<'a> {
                 if a < b && (centre(a) - centre(b)).length() > 1.5 && !has_gt(a, b, "next to") {
                     far.push((a, b));
                 }
-                let (ba, bb) = (self.gt.object(a).expect("GT").obb, self.gt.object(b).expect("GT").obb);
+                let (ba, bb) = (
+                    self.gt.object(a).expect("GT").obb,
+                    self.gt.object(b).expect("GT").obb,
+                );
                 if (ba.z_min() - bb.z_max()).abs() > 0.05 && !has_gt(a, b, "on") {
                     no_contact.push((a, b));
                 }
             }
         }
-        for (pairs, rate, pred) in [(&far, self.noise.spurious_next_to, "next to"), (&no_contact, self.noise.spurious_on, "on")] {
+        for (pairs, rate, pred) in [
+            (&far, self.noise.spurious_next_to, "next to"),
+            (&no_contact, self.noise.spurious_on, "on"),
+        ] {
             if pairs.is_empty() || rate == 0.0 {
                 continue;
             }
             for _ in 0..count(rng, rate) {
                 let (s, o) = pairs[rng.random_range(0..pairs.len())];
-                out.push(Relation { subject: index[&s], predicate: pred.into(), object: index[&o] });
+                out.push(Relation {
+                    subject: index[&s],
+                    predicate: pred.into(),
+                    object: index[&o],
+                });
             }
         }
     }
@@ -460,7 +550,11 @@ pub fn reshape_boundaries(map: &[u32], w: usize, h: usize, r: i32) -> Vec<u32> {
                         if v != me {
                             best = 0;
                         }
-                    } else if v != 0 && (best == 0 || area[&v] < area[&best] || (area[&v] == area[&best] && v < best)) {
+                    } else if v != 0
+                        && (best == 0
+                            || area[&v] < area[&best]
+                            || (area[&v] == area[&best] && v < best))
+                    {
                         best = v;
                     }
                 }
@@ -482,7 +576,11 @@ fn bbox_of<T: PartialEq + Copy>(map: &[T], w: usize, id: T) -> [f32; 4] {
             y1 = y1.max(y + 1);
         }
     }
-    if x0 == usize::MAX { [0.0; 4] } else { [x0 as f32, y0 as f32, x1 as f32, y1 as f32] }
+    if x0 == usize::MAX {
+        [0.0; 4]
+    } else {
+        [x0 as f32, y0 as f32, x1 as f32, y1 as f32]
+    }
 }
 
 #[cfg(test)]
@@ -493,7 +591,15 @@ mod tests {
     fn reshape_boundaries_erodes_and_dilates_by_radius() {
         // A 3×3 block of id 2 in a 7×7 field of id 1.
         let (w, h) = (7, 7);
-        let map: Vec<u32> = (0..w * h).map(|i| if (2..5).contains(&(i % w)) && (2..5).contains(&(i / w)) { 2 } else { 1 }).collect();
+        let map: Vec<u32> = (0..w * h)
+            .map(|i| {
+                if (2..5).contains(&(i % w)) && (2..5).contains(&(i / w)) {
+                    2
+                } else {
+                    1
+                }
+            })
+            .collect();
         let eroded = reshape_boundaries(&map, w, h, -1);
         assert_eq!(eroded.iter().filter(|&&v| v == 2).count(), 1);
         let dilated = reshape_boundaries(&map, w, h, 1);
@@ -513,9 +619,15 @@ mod tests {
 
     #[test]
     fn noise_validate_rejects_bad_probability() {
-        let n = OracleNoise { drop_mask: 1.5, ..OracleNoise::none() };
+        let n = OracleNoise {
+            drop_mask: 1.5,
+            ..OracleNoise::none()
+        };
         assert!(n.validate().is_err());
-        let n = OracleNoise { spurious_on: -1.0, ..OracleNoise::none() };
+        let n = OracleNoise {
+            spurious_on: -1.0,
+            ..OracleNoise::none()
+        };
         assert!(n.validate().is_err());
         assert!(OracleNoise::none().validate().is_ok());
     }

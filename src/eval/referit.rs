@@ -75,7 +75,13 @@ pub fn parse_csv(text: &str, file: &str) -> Result<Vec<(usize, Vec<String>)>, Ev
                 in_quotes = true;
                 at_field_start = false;
             }
-            '"' => return Err(EvalError::malformed(file, format!("line {line}"), "a quote inside an unquoted field")),
+            '"' => {
+                return Err(EvalError::malformed(
+                    file,
+                    format!("line {line}"),
+                    "a quote inside an unquoted field",
+                ));
+            }
             ',' => {
                 fields.push(std::mem::take(&mut field));
                 after_quote = false;
@@ -94,7 +100,11 @@ pub fn parse_csv(text: &str, file: &str) -> Result<Vec<(usize, Vec<String>)>, Ev
                 at_field_start = true;
             }
             _ if after_quote => {
-                return Err(EvalError::malformed(file, format!("line {line}"), format!("text {c:?} after a closing quote")));
+                return Err(EvalError::malformed(
+                    file,
+                    format!("line {line}"),
+                    format!("text {c:?} after a closing quote"),
+                ));
             }
             _ => {
                 field.push(c);
@@ -103,7 +113,11 @@ pub fn parse_csv(text: &str, file: &str) -> Result<Vec<(usize, Vec<String>)>, Ev
         }
     }
     if in_quotes {
-        return Err(EvalError::malformed(file, format!("line {start_line}"), "a quoted field is never closed"));
+        return Err(EvalError::malformed(
+            file,
+            format!("line {start_line}"),
+            "a quoted field is never closed",
+        ));
     }
     if !field.is_empty() || !fields.is_empty() {
         fields.push(field);
@@ -119,30 +133,55 @@ fn parse_ids(s: &str, file: &str, at: &str) -> Result<Vec<u32>, EvalError> {
         .trim_end_matches(']')
         .split(|c: char| c == ',' || c.is_whitespace())
         .filter(|t| !t.is_empty())
-        .map(|t| t.parse::<u32>().map_err(|_| EvalError::malformed(file, at, format!("{t:?} is not an object id"))))
+        .map(|t| {
+            t.parse::<u32>()
+                .map_err(|_| EvalError::malformed(file, at, format!("{t:?} is not an object id")))
+        })
         .collect()
 }
 
 /// Split a stimulus id into (scan, instance type, n, target, distractors).
-pub fn parse_stimulus(s: &str, file: &str, at: &str) -> Result<(String, String, u32, u32, Vec<u32>), EvalError> {
+pub fn parse_stimulus(
+    s: &str,
+    file: &str,
+    at: &str,
+) -> Result<(String, String, u32, u32, Vec<u32>), EvalError> {
     let t: Vec<&str> = s.split('-').collect();
     let bad = |m: String| EvalError::malformed(file, at, format!("stimulus_id {s:?}: {m}"));
     if t.len() < 4 {
-        return Err(bad("expected <scan>-<class>-<n>-<target>-<distractors…>".into()));
+        return Err(bad(
+            "expected <scan>-<class>-<n>-<target>-<distractors…>".into()
+        ));
     }
     // The class may itself contain dashes; n sits where the remaining tokens are exactly n+1 ids.
     for k in 2..t.len() {
         let Ok(n) = t[k].parse::<u32>() else { continue };
         let rest = &t[k + 1..];
         if n >= 2 && rest.len() == n as usize && rest.iter().all(|x| x.parse::<u32>().is_ok()) {
-            let ids: Vec<u32> = rest.iter().map(|x| x.parse().expect("checked above")).collect();
+            let ids: Vec<u32> = rest
+                .iter()
+                .map(|x| x.parse().expect("checked above"))
+                .collect();
             return Ok((t[0].into(), t[1..k].join("-"), n, ids[0], ids[1..].to_vec()));
         }
     }
-    Err(bad("the object count does not match the ids that follow it".into()))
+    Err(bad(
+        "the object count does not match the ids that follow it".into(),
+    ))
 }
 
-const VIEW_WORDS: &[&str] = &["facing", "looking", "front", "behind", "back", "left", "right", "leftmost", "rightmost", "across"];
+const VIEW_WORDS: &[&str] = &[
+    "facing",
+    "looking",
+    "front",
+    "behind",
+    "back",
+    "left",
+    "right",
+    "leftmost",
+    "rightmost",
+    "across",
+];
 
 /// True when the utterance uses a view-dependent word.
 pub fn is_view_dependent(utterance: &str) -> bool {
@@ -155,25 +194,64 @@ pub fn is_view_dependent(utterance: &str) -> bool {
 pub fn parse_referit_csv(text: &str, file: &str) -> Result<Vec<ReferItRecord>, EvalError> {
     let rows = parse_csv(text, file)?;
     let Some(((_, header), body)) = rows.split_first() else {
-        return Err(EvalError::malformed(file, "line 1", "empty file: no header"));
+        return Err(EvalError::malformed(
+            file,
+            "line 1",
+            "empty file: no header",
+        ));
     };
     let col = |name: &str| header.iter().position(|h| h.trim() == name);
-    let need = |name: &str| col(name).ok_or_else(|| EvalError::malformed(file, "line 1", format!("missing column {name:?}")));
-    let (c_scan, c_target, c_utt, c_stim) = (need("scan_id")?, need("target_id")?, need("utterance")?, need("stimulus_id")?);
-    let (c_anchor, c_ref, c_coarse, c_guess) = (col("anchor_ids"), col("reference_type"), col("coarse_reference_type"), col("correct_guess"));
+    let need = |name: &str| {
+        col(name)
+            .ok_or_else(|| EvalError::malformed(file, "line 1", format!("missing column {name:?}")))
+    };
+    let (c_scan, c_target, c_utt, c_stim) = (
+        need("scan_id")?,
+        need("target_id")?,
+        need("utterance")?,
+        need("stimulus_id")?,
+    );
+    let (c_anchor, c_ref, c_coarse, c_guess) = (
+        col("anchor_ids"),
+        col("reference_type"),
+        col("coarse_reference_type"),
+        col("correct_guess"),
+    );
     let mut out = Vec::with_capacity(body.len());
     for (line, f) in body {
         if f.len() != header.len() {
-            return Err(EvalError::malformed(file, format!("line {line}"), format!("{} fields, the header has {}", f.len(), header.len())));
+            return Err(EvalError::malformed(
+                file,
+                format!("line {line}"),
+                format!("{} fields, the header has {}", f.len(), header.len()),
+            ));
         }
         let at = |c: &str| format!("line {line}, column {c}");
-        let target_id: u32 = f[c_target].trim().parse().map_err(|_| EvalError::malformed(file, at("target_id"), format!("{:?} is not an object id", f[c_target])))?;
-        let (scan, class, n, stim_target, distractors) = parse_stimulus(f[c_stim].trim(), file, &at("stimulus_id"))?;
+        let target_id: u32 = f[c_target].trim().parse().map_err(|_| {
+            EvalError::malformed(
+                file,
+                at("target_id"),
+                format!("{:?} is not an object id", f[c_target]),
+            )
+        })?;
+        let (scan, class, n, stim_target, distractors) =
+            parse_stimulus(f[c_stim].trim(), file, &at("stimulus_id"))?;
         if stim_target != target_id {
-            return Err(EvalError::malformed(file, at("target_id"), format!("{target_id} differs from the stimulus id's target {stim_target}")));
+            return Err(EvalError::malformed(
+                file,
+                at("target_id"),
+                format!("{target_id} differs from the stimulus id's target {stim_target}"),
+            ));
         }
         if scan != f[c_scan].trim() {
-            return Err(EvalError::malformed(file, at("scan_id"), format!("{:?} differs from the stimulus id's scan {scan:?}", f[c_scan])));
+            return Err(EvalError::malformed(
+                file,
+                at("scan_id"),
+                format!(
+                    "{:?} differs from the stimulus id's scan {scan:?}",
+                    f[c_scan]
+                ),
+            ));
         }
         let anchor_ids = match c_anchor {
             Some(c) => parse_ids(&f[c], file, &at("anchor_ids"))?,
@@ -185,7 +263,13 @@ pub fn parse_referit_csv(text: &str, file: &str) -> Result<Vec<ReferItRecord>, E
                 "true" | "1" => Some(true),
                 "false" | "0" => Some(false),
                 "" => None,
-                other => return Err(EvalError::malformed(file, at("correct_guess"), format!("{other:?} is not a boolean"))),
+                other => {
+                    return Err(EvalError::malformed(
+                        file,
+                        at("correct_guess"),
+                        format!("{other:?} is not a boolean"),
+                    ));
+                }
             },
         };
         let opt = |c: Option<usize>| c.map(|c| f[c].trim().to_string()).filter(|s| !s.is_empty());
@@ -248,7 +332,10 @@ a2,scene0001_00-lamp-3-5-4-6,the other lamp,False,s,l,scene0001_00,lamp,5\n";
         assert_eq!(r.len(), 2);
         assert_eq!(r[0].utterance, "The lamp on the\nnightstand");
         assert_eq!(r[0].correct_guess, Some(true));
-        assert_eq!(r[1].line, 4, "the quoted newline moves the next record down");
+        assert_eq!(
+            r[1].line, 4,
+            "the quoted newline moves the next record down"
+        );
         assert_eq!(r[1].distractor_ids, vec![4, 6]);
     }
 
@@ -257,28 +344,47 @@ a2,scene0001_00-lamp-3-5-4-6,the other lamp,False,s,l,scene0001_00,lamp,5\n";
         let h = "scan_id,target_id,utterance,stimulus_id\n";
         let cases = [
             (String::new(), "no header"),
-            ("scan_id,utterance,stimulus_id\n".to_string(), "missing column \"target_id\""),
+            (
+                "scan_id,utterance,stimulus_id\n".to_string(),
+                "missing column \"target_id\"",
+            ),
             (format!("{h}s0,1,hi\n"), "3 fields"),
             (format!("{h}s0,x,hi,s0-mug-2-1-2\n"), "column target_id"),
             (format!("{h}s0,1,hi,s0-mug-3-1-2\n"), "object count"),
             (format!("{h}s0,1,hi,s0-mug\n"), "stimulus_id"),
             (format!("{h}s0,9,hi,s0-mug-2-1-2\n"), "differs"),
             (format!("{h}s1,1,hi,s0-mug-2-1-2\n"), "column scan_id"),
-            (format!("{h}s0,1,\"unterminated,s0-mug-2-1-2\n"), "never closed"),
-            (format!("{h}s0,1,\"a\"b,s0-mug-2-1-2\n"), "after a closing quote"),
+            (
+                format!("{h}s0,1,\"unterminated,s0-mug-2-1-2\n"),
+                "never closed",
+            ),
+            (
+                format!("{h}s0,1,\"a\"b,s0-mug-2-1-2\n"),
+                "after a closing quote",
+            ),
             (format!("{h}s0,1,a\"b,s0-mug-2-1-2\n"), "quote inside"),
         ];
         for (text, needle) in cases {
             let e = parse_referit_csv(&text, "bad.csv").unwrap_err().to_string();
             assert!(e.contains("bad.csv") && e.contains(needle), "{text:?}: {e}");
         }
-        let e = parse_referit_csv("scan_id,target_id,utterance,stimulus_id,anchor_ids\ns0,1,hi,s0-mug-2-1-2,[x]\n", "a.csv");
+        let e = parse_referit_csv(
+            "scan_id,target_id,utterance,stimulus_id,anchor_ids\ns0,1,hi,s0-mug-2-1-2,[x]\n",
+            "a.csv",
+        );
         assert!(e.unwrap_err().to_string().contains("anchor_ids"));
     }
 
     #[test]
     fn parse_csv_handles_crlf_and_missing_final_newline() {
         let r = parse_csv("a,b\r\n1,\"2\"\r\n3,4", "x").unwrap();
-        assert_eq!(r, vec![(1, vec!["a".into(), "b".into()]), (2, vec!["1".into(), "2".into()]), (3, vec!["3".into(), "4".into()])]);
+        assert_eq!(
+            r,
+            vec![
+                (1, vec!["a".into(), "b".into()]),
+                (2, vec!["1".into(), "2".into()]),
+                (3, vec!["3".into(), "4".into()])
+            ]
+        );
     }
 }

@@ -27,7 +27,9 @@ impl TextEmbedder for TrigramEmbedder {
                 let s: Vec<char> = format!("  {}  ", t.to_lowercase()).chars().collect();
                 let mut v = vec![0f32; self.dim];
                 for w in s.windows(3) {
-                    let h = w.iter().fold(0xcbf2_9ce4_8422_2325u64, |h, c| (h ^ *c as u64).wrapping_mul(0x1_0000_01B3));
+                    let h = w.iter().fold(0xcbf2_9ce4_8422_2325u64, |h, c| {
+                        (h ^ *c as u64).wrapping_mul(0x1_0000_01B3)
+                    });
                     v[(h % self.dim as u64) as usize] += 1.0;
                 }
                 let n = v.iter().map(|x| x * x).sum::<f32>().sqrt().max(1e-12);
@@ -45,7 +47,10 @@ impl TextEmbedder for FailingEmbedder {
         4
     }
     fn embed(&self, _texts: &[&str]) -> Result<Vec<Vec<f32>>, PerceiveError> {
-        Err(PerceiveError::Model { model: "failing".into(), message: "always fails".into() })
+        Err(PerceiveError::Model {
+            model: "failing".into(),
+            message: "always fails".into(),
+        })
     }
 }
 
@@ -56,7 +61,8 @@ pub fn cosine(a: &[f32], b: &[f32]) -> f32 {
 /// Generate the tiny preset into a fresh temp folder.
 pub fn synth_tiny(seed: u64) -> (tempfile::TempDir, gaussiangraph::eval::synth::SynthOutput) {
     let dir = tempfile::tempdir().expect("temp dir");
-    let opts = gaussiangraph::eval::synth::SynthOptions::new("tiny", seed, dir.path()).expect("tiny preset");
+    let opts = gaussiangraph::eval::synth::SynthOptions::new("tiny", seed, dir.path())
+        .expect("tiny preset");
     let out = gaussiangraph::eval::synth::synthesize(&opts).expect("synthesis succeeds");
     (dir, out)
 }

@@ -102,13 +102,23 @@ impl GroundTruth {
 
     /// Check the id invariants stated in the module doc.
     pub fn validate(&self, file: &str) -> Result<(), EvalError> {
-        let bad = |location: String, message: String| EvalError::Malformed { file: file.into(), location, message };
+        let bad = |location: String, message: String| EvalError::Malformed {
+            file: file.into(),
+            location,
+            message,
+        };
         for (i, o) in self.objects.iter().enumerate() {
             if o.id as usize != i + 1 {
-                return Err(bad(format!("objects[{i}].id"), format!("expected {}, found {}", i + 1, o.id)));
+                return Err(bad(
+                    format!("objects[{i}].id"),
+                    format!("expected {}, found {}", i + 1, o.id),
+                ));
             }
             if self.object(o.group).is_none() {
-                return Err(bad(format!("objects[{i}].group"), format!("no object {}", o.group)));
+                return Err(bad(
+                    format!("objects[{i}].group"),
+                    format!("no object {}", o.group),
+                ));
             }
             for &p in &o.parts {
                 if p == 0 || p as usize > self.parts.len() {
@@ -118,17 +128,28 @@ impl GroundTruth {
         }
         for (i, p) in self.parts.iter().enumerate() {
             if p.id as usize != i + 1 || self.object(p.object).is_none() {
-                return Err(bad(format!("parts[{i}]"), format!("bad id {} or object {}", p.id, p.object)));
+                return Err(bad(
+                    format!("parts[{i}]"),
+                    format!("bad id {} or object {}", p.id, p.object),
+                ));
             }
         }
         for (i, r) in self.relations.iter().enumerate() {
             if self.object(r.subject).is_none() || self.object(r.object).is_none() {
-                return Err(bad(format!("relations[{i}]"), "names an object that does not exist".into()));
+                return Err(bad(
+                    format!("relations[{i}]"),
+                    "names an object that does not exist".into(),
+                ));
             }
         }
         for (i, e) in self.expressions.iter().enumerate() {
-            if self.object(e.target).is_none() || e.anchors.iter().any(|&a| self.object(a).is_none()) {
-                return Err(bad(format!("expressions[{i}]"), "names an object that does not exist".into()));
+            if self.object(e.target).is_none()
+                || e.anchors.iter().any(|&a| self.object(a).is_none())
+            {
+                return Err(bad(
+                    format!("expressions[{i}]"),
+                    "names an object that does not exist".into(),
+                ));
             }
         }
         Ok(())
@@ -159,15 +180,23 @@ pub fn write_id_png(path: &Path, width: u32, height: u32, ids: &[u32]) -> Result
             })
         })
         .collect::<Result<_, _>>()?;
-    let img = image::ImageBuffer::<image::Luma<u16>, Vec<u16>>::from_raw(width, height, data).ok_or_else(|| {
-        EvalError::Invalid { what: path.display().to_string(), message: "id map size does not match image".into() }
-    })?;
-    img.save(path).map_err(|e| EvalError::Image { path: path.display().to_string(), message: e.to_string() })
+    let img = image::ImageBuffer::<image::Luma<u16>, Vec<u16>>::from_raw(width, height, data)
+        .ok_or_else(|| EvalError::Invalid {
+            what: path.display().to_string(),
+            message: "id map size does not match image".into(),
+        })?;
+    img.save(path).map_err(|e| EvalError::Image {
+        path: path.display().to_string(),
+        message: e.to_string(),
+    })
 }
 
 /// Read a 16-bit (or 8-bit) grayscale PNG id map.
 pub fn read_id_png(path: &Path) -> Result<(u32, u32, Vec<u32>), EvalError> {
-    let img = image::open(path).map_err(|e| EvalError::Image { path: path.display().to_string(), message: e.to_string() })?;
+    let img = image::open(path).map_err(|e| EvalError::Image {
+        path: path.display().to_string(),
+        message: e.to_string(),
+    })?;
     let g = img.to_luma16();
     let (w, h) = g.dimensions();
     Ok((w, h, g.into_raw().into_iter().map(u32::from).collect()))
@@ -199,7 +228,11 @@ impl FrameMasks {
                 });
             }
             size = Some((w, h));
-            let limit = if l == 0 { gt.parts.len() } else { gt.objects.len() } as u32;
+            let limit = if l == 0 {
+                gt.parts.len()
+            } else {
+                gt.objects.len()
+            } as u32;
             if let Some((i, v)) = ids.iter().enumerate().find(|(_, v)| **v > limit) {
                 return Err(EvalError::Malformed {
                     file: p.display().to_string(),
@@ -210,6 +243,11 @@ impl FrameMasks {
             levels.push(ids);
         }
         let (width, height) = size.unwrap_or((0, 0));
-        Ok(FrameMasks { image: image.into(), width, height, levels })
+        Ok(FrameMasks {
+            image: image.into(),
+            width,
+            height,
+            levels,
+        })
     }
 }

@@ -117,22 +117,56 @@ pub const PALETTE: &[(&str, [f64; 3])] = &[
 ];
 
 fn colour(name: &str) -> [f64; 3] {
-    PALETTE.iter().find(|(n, _)| *n == name).map(|(_, c)| *c).unwrap_or([0.5; 3])
+    PALETTE
+        .iter()
+        .find(|(n, _)| *n == name)
+        .map(|(_, c)| *c)
+        .unwrap_or([0.5; 3])
 }
 
 /// (colours, materials, gloss) a category may take.
 fn looks(category: &str) -> (&'static [&'static str], &'static [&'static str], f64) {
     match category {
         "table" => (&["brown", "white", "black", "beige"], &["wood"], 0.2),
-        "chair" => (&["brown", "black", "white", "red", "blue"], &["wood", "plastic", "metal"], 0.2),
+        "chair" => (
+            &["brown", "black", "white", "red", "blue"],
+            &["wood", "plastic", "metal"],
+            0.2,
+        ),
         "shelf" => (&["brown", "white", "beige"], &["wood"], 0.1),
         "cabinet" => (&["white", "grey", "brown", "blue"], &["wood", "metal"], 0.3),
-        "sofa" => (&["grey", "blue", "green", "beige", "red"], &["fabric", "leather"], 0.05),
-        "mug" => (&["red", "white", "blue", "yellow", "black", "green"], &["ceramic"], 0.6),
-        "cup" => (&["white", "orange", "pink", "green", "blue"], &["plastic", "paper", "glass"], 0.4),
-        "book" => (&["red", "blue", "green", "yellow", "purple", "black", "orange"], &["paper"], 0.05),
-        "bottle" => (&["green", "blue", "white", "brown"], &["glass", "plastic"], 0.8),
-        "bowl" => (&["white", "blue", "red", "brown"], &["ceramic", "wood"], 0.5),
+        "sofa" => (
+            &["grey", "blue", "green", "beige", "red"],
+            &["fabric", "leather"],
+            0.05,
+        ),
+        "mug" => (
+            &["red", "white", "blue", "yellow", "black", "green"],
+            &["ceramic"],
+            0.6,
+        ),
+        "cup" => (
+            &["white", "orange", "pink", "green", "blue"],
+            &["plastic", "paper", "glass"],
+            0.4,
+        ),
+        "book" => (
+            &[
+                "red", "blue", "green", "yellow", "purple", "black", "orange",
+            ],
+            &["paper"],
+            0.05,
+        ),
+        "bottle" => (
+            &["green", "blue", "white", "brown"],
+            &["glass", "plastic"],
+            0.8,
+        ),
+        "bowl" => (
+            &["white", "blue", "red", "brown"],
+            &["ceramic", "wood"],
+            0.5,
+        ),
         "lamp" => (&["white", "black", "yellow"], &["metal"], 0.5),
         "plant" => (&["green"], &["ceramic"], 0.2),
         "box" => (&["brown", "beige", "white"], &["cardboard"], 0.0),
@@ -171,15 +205,30 @@ pub fn plural(category: &str) -> String {
 }
 
 fn part(name: &str, shape: Shape, rgb: [f64; 3], texture: Texture, gloss: f64) -> Part {
-    Part { name: name.into(), shape, rgb, texture, gloss }
+    Part {
+        name: name.into(),
+        shape,
+        rgb,
+        texture,
+        gloss,
+    }
 }
 
 fn bx(x0: f64, y0: f64, z0: f64, x1: f64, y1: f64, z1: f64) -> Shape {
-    Shape::Box { min: DVec3::new(x0, y0, z0), max: DVec3::new(x1, y1, z1) }
+    Shape::Box {
+        min: DVec3::new(x0, y0, z0),
+        max: DVec3::new(x1, y1, z1),
+    }
 }
 
 fn cyl(r: f64, z0: f64, z1: f64) -> Shape {
-    Shape::Cylinder { cx: 0.0, cy: 0.0, radius: r, z0, z1 }
+    Shape::Cylinder {
+        cx: 0.0,
+        cy: 0.0,
+        radius: r,
+        z0,
+        z1,
+    }
 }
 
 fn darker(c: [f64; 3], k: f64) -> [f64; 3] {
@@ -202,19 +251,43 @@ struct Surface {
 
 /// Build one object of `category` in its local frame; `scale` jitters its size, `upright`
 /// picks the standing pose of a book.
-fn build(category: &str, rgb: [f64; 3], gloss: f64, scale: f64, upright: bool, rng: &mut ChaCha8Rng) -> SceneObject {
-    let wood = Texture::Stripes { axis: 0, period: 0.05, alt: darker(rgb, 0.7) };
+fn build(
+    category: &str,
+    rgb: [f64; 3],
+    gloss: f64,
+    scale: f64,
+    upright: bool,
+    rng: &mut ChaCha8Rng,
+) -> SceneObject {
+    let wood = Texture::Stripes {
+        axis: 0,
+        period: 0.05,
+        alt: darker(rgb, 0.7),
+    };
     let s = scale;
     let (kind, parts, has_front, under) = match category {
         "table" => {
             let (d, w, h) = (0.8 * s, 1.3 * s, 0.75);
-            let mut p = vec![part("top", bx(-d / 2.0, -w / 2.0, h - 0.04, d / 2.0, w / 2.0, h), rgb, wood, gloss)];
+            let mut p = vec![part(
+                "top",
+                bx(-d / 2.0, -w / 2.0, h - 0.04, d / 2.0, w / 2.0, h),
+                rgb,
+                wood,
+                gloss,
+            )];
             for (sx, sy) in [(-1.0, -1.0), (1.0, -1.0), (1.0, 1.0), (-1.0, 1.0)] {
                 let cx = sx * (d / 2.0 - 0.06);
                 let cy = sy * (w / 2.0 - 0.06);
                 p.push(part(
                     "leg",
-                    bx(cx - 0.025, cy - 0.025, 0.0, cx + 0.025, cy + 0.025, h - 0.04),
+                    bx(
+                        cx - 0.025,
+                        cy - 0.025,
+                        0.0,
+                        cx + 0.025,
+                        cy + 0.025,
+                        h - 0.04,
+                    ),
                     darker(rgb, 0.8),
                     Texture::Solid,
                     gloss,
@@ -225,19 +298,38 @@ fn build(category: &str, rgb: [f64; 3], gloss: f64, scale: f64, upright: bool, r
         "chair" => {
             let a = 0.22 * s;
             let seat_z = 0.45;
-            let mut p = vec![part("seat", bx(-a, -a, seat_z - 0.04, a, a, seat_z), rgb, Texture::Solid, gloss)];
+            let mut p = vec![part(
+                "seat",
+                bx(-a, -a, seat_z - 0.04, a, a, seat_z),
+                rgb,
+                Texture::Solid,
+                gloss,
+            )];
             for (sx, sy) in [(-1.0, -1.0), (1.0, -1.0), (1.0, 1.0), (-1.0, 1.0)] {
                 let cx = sx * (a - 0.03);
                 let cy = sy * (a - 0.03);
                 p.push(part(
                     "leg",
-                    bx(cx - 0.018, cy - 0.018, 0.0, cx + 0.018, cy + 0.018, seat_z - 0.04),
+                    bx(
+                        cx - 0.018,
+                        cy - 0.018,
+                        0.0,
+                        cx + 0.018,
+                        cy + 0.018,
+                        seat_z - 0.04,
+                    ),
                     darker(rgb, 0.7),
                     Texture::Solid,
                     gloss,
                 ));
             }
-            p.push(part("backrest", bx(-a, -a, seat_z, -a + 0.035, a, 0.92 * s.min(1.0)), rgb, Texture::Solid, gloss));
+            p.push(part(
+                "backrest",
+                bx(-a, -a, seat_z, -a + 0.035, a, 0.92 * s.min(1.0)),
+                rgb,
+                Texture::Solid,
+                gloss,
+            ));
             (ObjectKind::Furniture, p, true, 0.0)
         }
         "shelf" => {
@@ -245,28 +337,73 @@ fn build(category: &str, rgb: [f64; 3], gloss: f64, scale: f64, upright: bool, r
             let h = 1.7;
             let th = 0.025;
             let mut p = vec![
-                part("side", bx(-d / 2.0, -w / 2.0, 0.0, d / 2.0, -w / 2.0 + th, h), rgb, wood, gloss),
-                part("side", bx(-d / 2.0, w / 2.0 - th, 0.0, d / 2.0, w / 2.0, h), rgb, wood, gloss),
+                part(
+                    "side",
+                    bx(-d / 2.0, -w / 2.0, 0.0, d / 2.0, -w / 2.0 + th, h),
+                    rgb,
+                    wood,
+                    gloss,
+                ),
+                part(
+                    "side",
+                    bx(-d / 2.0, w / 2.0 - th, 0.0, d / 2.0, w / 2.0, h),
+                    rgb,
+                    wood,
+                    gloss,
+                ),
                 part(
                     "back",
-                    bx(-d / 2.0, -w / 2.0 + th, 0.0, -d / 2.0 + 0.015, w / 2.0 - th, h),
+                    bx(
+                        -d / 2.0,
+                        -w / 2.0 + th,
+                        0.0,
+                        -d / 2.0 + 0.015,
+                        w / 2.0 - th,
+                        h,
+                    ),
                     darker(rgb, 0.85),
                     Texture::Solid,
                     gloss,
                 ),
             ];
             for z in shelf_boards(h) {
-                p.push(part("board", bx(-d / 2.0 + 0.015, -w / 2.0 + th, z, d / 2.0, w / 2.0 - th, z + th), rgb, wood, gloss));
+                p.push(part(
+                    "board",
+                    bx(
+                        -d / 2.0 + 0.015,
+                        -w / 2.0 + th,
+                        z,
+                        d / 2.0,
+                        w / 2.0 - th,
+                        z + th,
+                    ),
+                    rgb,
+                    wood,
+                    gloss,
+                ));
             }
             (ObjectKind::Furniture, p, true, 0.0)
         }
         "cabinet" => {
             let (d, w, h) = (0.5, 0.8 * s, 0.9);
             let p = vec![
-                part("body", bx(-d / 2.0, -w / 2.0, 0.0, d / 2.0, w / 2.0, h), rgb, Texture::Solid, gloss),
+                part(
+                    "body",
+                    bx(-d / 2.0, -w / 2.0, 0.0, d / 2.0, w / 2.0, h),
+                    rgb,
+                    Texture::Solid,
+                    gloss,
+                ),
                 part(
                     "handle",
-                    bx(d / 2.0, 0.2 * w, 0.6 * h, d / 2.0 + 0.025, 0.2 * w + 0.03, 0.8 * h),
+                    bx(
+                        d / 2.0,
+                        0.2 * w,
+                        0.6 * h,
+                        d / 2.0 + 0.025,
+                        0.2 * w + 0.03,
+                        0.8 * h,
+                    ),
                     [0.75, 0.75, 0.72],
                     Texture::Solid,
                     0.9,
@@ -276,13 +413,60 @@ fn build(category: &str, rgb: [f64; 3], gloss: f64, scale: f64, upright: bool, r
         }
         "sofa" => {
             let (d, w) = (0.9, 1.9 * s);
-            let fabric = Texture::Noise { period: 0.03, amp: 0.25 };
+            let fabric = Texture::Noise {
+                period: 0.03,
+                amp: 0.25,
+            };
             let p = vec![
-                part("base", bx(-d / 2.0, -w / 2.0, 0.0, d / 2.0, w / 2.0, 0.4), darker(rgb, 0.8), fabric, gloss),
-                part("cushion", bx(-d / 2.0 + 0.22, -w / 2.0 + 0.2, 0.4, d / 2.0, w / 2.0 - 0.2, 0.5), rgb, fabric, gloss),
-                part("backrest", bx(-d / 2.0, -w / 2.0, 0.4, -d / 2.0 + 0.22, w / 2.0, 0.85), rgb, fabric, gloss),
-                part("armrest", bx(-d / 2.0 + 0.22, -w / 2.0, 0.4, d / 2.0, -w / 2.0 + 0.2, 0.62), rgb, fabric, gloss),
-                part("armrest", bx(-d / 2.0 + 0.22, w / 2.0 - 0.2, 0.4, d / 2.0, w / 2.0, 0.62), rgb, fabric, gloss),
+                part(
+                    "base",
+                    bx(-d / 2.0, -w / 2.0, 0.0, d / 2.0, w / 2.0, 0.4),
+                    darker(rgb, 0.8),
+                    fabric,
+                    gloss,
+                ),
+                part(
+                    "cushion",
+                    bx(
+                        -d / 2.0 + 0.22,
+                        -w / 2.0 + 0.2,
+                        0.4,
+                        d / 2.0,
+                        w / 2.0 - 0.2,
+                        0.5,
+                    ),
+                    rgb,
+                    fabric,
+                    gloss,
+                ),
+                part(
+                    "backrest",
+                    bx(-d / 2.0, -w / 2.0, 0.4, -d / 2.0 + 0.22, w / 2.0, 0.85),
+                    rgb,
+                    fabric,
+                    gloss,
+                ),
+                part(
+                    "armrest",
+                    bx(
+                        -d / 2.0 + 0.22,
+                        -w / 2.0,
+                        0.4,
+                        d / 2.0,
+                        -w / 2.0 + 0.2,
+                        0.62,
+                    ),
+                    rgb,
+                    fabric,
+                    gloss,
+                ),
+                part(
+                    "armrest",
+                    bx(-d / 2.0 + 0.22, w / 2.0 - 0.2, 0.4, d / 2.0, w / 2.0, 0.62),
+                    rgb,
+                    fabric,
+                    gloss,
+                ),
             ];
             (ObjectKind::Furniture, p, true, 0.0)
         }
@@ -290,47 +474,123 @@ fn build(category: &str, rgb: [f64; 3], gloss: f64, scale: f64, upright: bool, r
             let (r, h) = (0.042 * s, 0.095 * s);
             let p = vec![
                 part("body", cyl(r, 0.0, h), rgb, Texture::Solid, gloss),
-                part("handle", bx(r - 0.004, -0.006, 0.25 * h, r + 0.03, 0.006, 0.8 * h), rgb, Texture::Solid, gloss),
+                part(
+                    "handle",
+                    bx(r - 0.004, -0.006, 0.25 * h, r + 0.03, 0.006, 0.8 * h),
+                    rgb,
+                    Texture::Solid,
+                    gloss,
+                ),
             ];
             (ObjectKind::Small, p, false, 0.0)
         }
-        "cup" => (ObjectKind::Small, vec![part("body", cyl(0.036 * s, 0.0, 0.11 * s), rgb, Texture::Solid, gloss)], false, 0.0),
+        "cup" => (
+            ObjectKind::Small,
+            vec![part(
+                "body",
+                cyl(0.036 * s, 0.0, 0.11 * s),
+                rgb,
+                Texture::Solid,
+                gloss,
+            )],
+            false,
+            0.0,
+        ),
         "book" => {
-            let pages = Texture::Stripes { axis: 2, period: 0.004, alt: [0.9, 0.9, 0.85] };
+            let pages = Texture::Stripes {
+                axis: 2,
+                period: 0.004,
+                alt: [0.9, 0.9, 0.85],
+            };
             let shape = if upright {
                 bx(-0.075 * s, -0.016 * s, 0.0, 0.075 * s, 0.016 * s, 0.22 * s)
             } else {
                 bx(-0.11 * s, -0.075 * s, 0.0, 0.11 * s, 0.075 * s, 0.032 * s)
             };
             let tex = if upright { Texture::Solid } else { pages };
-            (ObjectKind::Small, vec![part("cover", shape, rgb, tex, gloss)], false, 0.0)
+            (
+                ObjectKind::Small,
+                vec![part("cover", shape, rgb, tex, gloss)],
+                false,
+                0.0,
+            )
         }
         "bottle" => {
             let r = 0.034 * s;
             let p = vec![
                 part("body", cyl(r, 0.0, 0.2 * s), rgb, Texture::Solid, gloss),
-                part("neck", cyl(0.012 * s, 0.2 * s, 0.28 * s), darker(rgb, 0.8), Texture::Solid, gloss),
+                part(
+                    "neck",
+                    cyl(0.012 * s, 0.2 * s, 0.28 * s),
+                    darker(rgb, 0.8),
+                    Texture::Solid,
+                    gloss,
+                ),
             ];
             (ObjectKind::Small, p, false, 0.0)
         }
-        "bowl" => (ObjectKind::Small, vec![part("body", cyl(0.08 * s, 0.0, 0.06 * s), rgb, Texture::Solid, gloss)], false, 0.0),
+        "bowl" => (
+            ObjectKind::Small,
+            vec![part(
+                "body",
+                cyl(0.08 * s, 0.0, 0.06 * s),
+                rgb,
+                Texture::Solid,
+                gloss,
+            )],
+            false,
+            0.0,
+        ),
         "lamp" => {
             let p = vec![
-                part("base", cyl(0.07 * s, 0.0, 0.02), darker(rgb, 0.6), Texture::Solid, gloss),
-                part("pole", cyl(0.01, 0.02, 0.32 * s), [0.7, 0.7, 0.7], Texture::Solid, 0.9),
-                part("shade", cyl(0.11 * s, 0.3 * s, 0.48 * s), rgb, Texture::Noise { period: 0.02, amp: 0.1 }, 0.1),
+                part(
+                    "base",
+                    cyl(0.07 * s, 0.0, 0.02),
+                    darker(rgb, 0.6),
+                    Texture::Solid,
+                    gloss,
+                ),
+                part(
+                    "pole",
+                    cyl(0.01, 0.02, 0.32 * s),
+                    [0.7, 0.7, 0.7],
+                    Texture::Solid,
+                    0.9,
+                ),
+                part(
+                    "shade",
+                    cyl(0.11 * s, 0.3 * s, 0.48 * s),
+                    rgb,
+                    Texture::Noise {
+                        period: 0.02,
+                        amp: 0.1,
+                    },
+                    0.1,
+                ),
             ];
             (ObjectKind::Small, p, false, 0.0)
         }
         "plant" => {
             let pot_h = 0.16 * s;
             let p = vec![
-                part("pot", cyl(0.09 * s, 0.0, pot_h), [0.65, 0.35, 0.2], Texture::Solid, gloss),
+                part(
+                    "pot",
+                    cyl(0.09 * s, 0.0, pot_h),
+                    [0.65, 0.35, 0.2],
+                    Texture::Solid,
+                    gloss,
+                ),
                 part(
                     "leaves",
-                    Shape::Sphere { center: DVec3::new(0.0, 0.0, pot_h + 0.11 * s), radius: 0.14 * s },
+                    Shape::Sphere {
+                        center: DVec3::new(0.0, 0.0, pot_h + 0.11 * s),
+                        radius: 0.14 * s,
+                    },
                     rgb,
-                    Texture::Noise { period: 0.015, amp: 0.6 },
+                    Texture::Noise {
+                        period: 0.015,
+                        amp: 0.6,
+                    },
                     0.05,
                 ),
             ];
@@ -340,7 +600,16 @@ fn build(category: &str, rgb: [f64; 3], gloss: f64, scale: f64, upright: bool, r
             let ex = rng.random_range(0.1..0.17) * s;
             let ey = rng.random_range(0.1..0.17) * s;
             let h = rng.random_range(0.12..0.26) * s;
-            let p = vec![part("body", bx(-ex, -ey, 0.0, ex, ey, h), rgb, Texture::Noise { period: 0.05, amp: 0.15 }, gloss)];
+            let p = vec![part(
+                "body",
+                bx(-ex, -ey, 0.0, ex, ey, h),
+                rgb,
+                Texture::Noise {
+                    period: 0.05,
+                    amp: 0.15,
+                },
+                gloss,
+            )];
             (ObjectKind::Small, p, false, 0.0)
         }
         other => unreachable!("catalogue has no {other}"),
@@ -354,15 +623,30 @@ fn build(category: &str, rgb: [f64; 3], gloss: f64, scale: f64, upright: bool, r
 /// Heights of the boards of a shelf of height `h` (bottom plinth to top).
 fn shelf_boards(h: f64) -> Vec<f64> {
     let n = 4;
-    (0..=n).map(|k| 0.05 + (h - 0.075) * k as f64 / n as f64).collect()
+    (0..=n)
+        .map(|k| 0.05 + (h - 0.075) * k as f64 / n as f64)
+        .collect()
 }
 
 fn surfaces_of(o: &SceneObject, index: usize) -> Vec<Surface> {
     let (lo, hi) = (o.local_min, o.local_max);
     match o.category.as_str() {
         "table" | "cabinet" => {
-            let (x0, x1) = if o.category == "cabinet" { (lo.x, o.parts[0].shape.bounds().1.x) } else { (lo.x, hi.x) };
-            vec![Surface { parent: index, kind: SupportKind::On, z: hi.z, x0, x1, y0: lo.y, y1: hi.y, clearance: 1.0 }]
+            let (x0, x1) = if o.category == "cabinet" {
+                (lo.x, o.parts[0].shape.bounds().1.x)
+            } else {
+                (lo.x, hi.x)
+            };
+            vec![Surface {
+                parent: index,
+                kind: SupportKind::On,
+                z: hi.z,
+                x0,
+                x1,
+                y0: lo.y,
+                y1: hi.y,
+                clearance: 1.0,
+            }]
         }
         "shelf" => {
             let th = 0.025;
@@ -373,7 +657,11 @@ fn surfaces_of(o: &SceneObject, index: usize) -> Vec<Surface> {
                 let top = k + 1 == boards.len();
                 out.push(Surface {
                     parent: index,
-                    kind: if top { SupportKind::On } else { SupportKind::In },
+                    kind: if top {
+                        SupportKind::On
+                    } else {
+                        SupportKind::In
+                    },
                     z,
                     x0: lo.x + 0.015,
                     x1: hi.x,
@@ -415,7 +703,10 @@ impl Placer {
         } else {
             ""
         };
-        o.caption = format!("a {size}{cname} {material} {category} {}", shape_phrase(category, upright));
+        o.caption = format!(
+            "a {size}{cname} {material} {category} {}",
+            shape_phrase(category, upright)
+        );
         o
     }
 
@@ -482,12 +773,17 @@ impl Placer {
     }
 
     fn place_table(&mut self, mut o: SceneObject) -> Option<usize> {
-        for _ in 0..80 {
-            let x = self.rng.random_range(1.0..self.size.x - 1.0);
-            let y = self.rng.random_range(1.0..self.size.y - 1.0);
+        for _ in 0..200 {
+            let x = self.rng.random_range(0.9..self.size.x - 0.9);
+            let y = self.rng.random_range(0.9..self.size.y - 0.9);
             o.position = DVec3::new(x, y, 0.0);
-            o.yaw = if self.rng.random_bool(0.5) { 0.0 } else { FRAC_PI_2 };
-            if self.fits_floor(&o, 0.9, None) {
+            o.yaw = if self.rng.random_bool(0.5) {
+                0.0
+            } else {
+                FRAC_PI_2
+            };
+            // Room for a chair (0.44 m plus its gap) on most sides.
+            if self.fits_floor(&o, 0.65, None) {
                 o.support = Some((1, SupportKind::Floor));
                 return Some(self.push(o));
             }
@@ -537,16 +833,28 @@ impl Placer {
             let table = self.objects[t].clone();
             let h = o.local_max.z - o.local_min.z;
             if h < table.under_clearance - 0.05 {
-                let lp = DVec3::new(self.rng.random_range(-0.15..0.15), self.rng.random_range(-0.25..0.25), 0.0);
+                let lp = DVec3::new(
+                    self.rng.random_range(-0.15..0.15),
+                    self.rng.random_range(-0.25..0.25),
+                    0.0,
+                );
                 o.position = table.to_world(lp);
                 o.yaw = table.yaw + self.rng.random_range(-0.4..0.4);
                 // Clear of the legs: keep the box inside the leg rectangle.
                 let inner = crate::eval::geom::Obb {
                     center: table.to_world(DVec3::ZERO).to_array(),
-                    size: [2.0 * (table.local_max.x - 0.1), 2.0 * (table.local_max.y - 0.1), 10.0],
+                    size: [
+                        2.0 * (table.local_max.x - 0.1),
+                        2.0 * (table.local_max.y - 0.1),
+                        10.0,
+                    ],
                     yaw: table.yaw,
                 };
-                if o.obb().footprint().iter().all(|p| inner.footprint_contains(*p, 0.0)) {
+                if o.obb()
+                    .footprint()
+                    .iter()
+                    .all(|p| inner.footprint_contains(*p, 0.0))
+                {
                     o.support = Some((1, SupportKind::Floor));
                     self.push(o);
                     return true;
@@ -587,22 +895,36 @@ impl Placer {
             let si = candidates[self.rng.random_range(0..candidates.len())];
             let s = self.surfaces[si];
             let parent = self.objects[s.parent].clone();
-            let upright = category == "book" && parent.category == "shelf" && s.kind == SupportKind::In;
+            let upright =
+                category == "book" && parent.category == "shelf" && s.kind == SupportKind::In;
             let mut o = self.new_object(category, upright);
             let h = o.local_max.z - o.local_min.z;
             if h > s.clearance - 0.03 {
                 continue;
             }
-            let local_yaw = if upright { 0.0 } else { self.rng.random_range(-PI..PI) };
+            let local_yaw = if upright {
+                0.0
+            } else {
+                self.rng.random_range(-PI..PI)
+            };
             o.yaw = parent.yaw + local_yaw;
             // Bounding radius of the footprint about the object origin.
             let r = [o.local_min, o.local_max]
                 .iter()
-                .flat_map(|a| [DVec2::new(a.x, o.local_min.y), DVec2::new(a.x, o.local_max.y)])
+                .flat_map(|a| {
+                    [
+                        DVec2::new(a.x, o.local_min.y),
+                        DVec2::new(a.x, o.local_max.y),
+                    ]
+                })
                 .map(|p| p.length())
                 .fold(0.0, f64::max);
             let margin = if upright { 0.0 } else { r + 0.01 };
-            let (mx, my) = if upright { (o.local_max.x + 0.01, o.local_max.y + 0.005) } else { (margin, margin) };
+            let (mx, my) = if upright {
+                (o.local_max.x + 0.01, o.local_max.y + 0.005)
+            } else {
+                (margin, margin)
+            };
             if s.x1 - s.x0 < 2.0 * mx || s.y1 - s.y0 < 2.0 * my {
                 continue;
             }
@@ -636,25 +958,51 @@ fn structure(size: DVec3) -> Vec<SceneObject> {
         "floor",
         bx(0.0, 0.0, -0.05, w, d, 0.0),
         floor_rgb,
-        Texture::Checker { period: 0.5, alt: darker(floor_rgb, 0.8) },
+        Texture::Checker {
+            period: 0.5,
+            alt: darker(floor_rgb, 0.8),
+        },
         0.1,
     );
     let wall_rgb = [0.82, 0.8, 0.74];
-    let wall_tex = Texture::Noise { period: 0.2, amp: 0.08 };
+    let wall_tex = Texture::Noise {
+        period: 0.2,
+        amp: 0.08,
+    };
     let walls = [
         bx(-0.1, -0.1, -0.05, w + 0.1, 0.0, h),
         bx(w, 0.0, -0.05, w + 0.1, d, h),
         bx(-0.1, d, -0.05, w + 0.1, d + 0.1, h),
         bx(-0.1, 0.0, -0.05, 0.0, d, h),
     ];
-    let mut out = vec![SceneObject::new("floor", ObjectKind::Structure, vec![floor])];
+    let mut out = vec![SceneObject::new(
+        "floor",
+        ObjectKind::Structure,
+        vec![floor],
+    )];
     for s in walls {
-        out.push(SceneObject::new("wall", ObjectKind::Structure, vec![part("wall", s, wall_rgb, wall_tex, 0.0)]));
+        out.push(SceneObject::new(
+            "wall",
+            ObjectKind::Structure,
+            vec![part("wall", s, wall_rgb, wall_tex, 0.0)],
+        ));
     }
     for o in &mut out {
-        o.colour = if o.category == "floor" { "brown".into() } else { "beige".into() };
-        o.material = if o.category == "floor" { "wood".into() } else { "plaster".into() };
-        o.caption = if o.category == "floor" { "a wooden tiled floor".into() } else { "a plain plaster wall".into() };
+        o.colour = if o.category == "floor" {
+            "brown".into()
+        } else {
+            "beige".into()
+        };
+        o.material = if o.category == "floor" {
+            "wood".into()
+        } else {
+            "plaster".into()
+        };
+        o.caption = if o.category == "floor" {
+            "a wooden tiled floor".into()
+        } else {
+            "a plain plaster wall".into()
+        };
     }
     out
 }
@@ -662,7 +1010,12 @@ fn structure(size: DVec3) -> Vec<SceneObject> {
 /// Generate the room for `preset` and `seed`.
 pub fn generate(preset: &Preset, seed: u64) -> SynthScene {
     let size = DVec3::from_array(preset.room);
-    let mut p = Placer { rng: ChaCha8Rng::seed_from_u64(seed), size, objects: Vec::new(), surfaces: Vec::new() };
+    let mut p = Placer {
+        rng: ChaCha8Rng::seed_from_u64(seed),
+        size,
+        objects: Vec::new(),
+        surfaces: Vec::new(),
+    };
     for o in structure(size) {
         p.push(o);
     }
@@ -699,7 +1052,10 @@ pub fn generate(preset: &Preset, seed: u64) -> SynthScene {
                 }
                 o.local_min *= 3.0;
                 o.local_max *= 3.0;
-                o.caption = format!("a tall {} {} floor lamp with a round shade", o.colour, o.material);
+                o.caption = format!(
+                    "a tall {} {} floor lamp with a round shade",
+                    o.colour, o.material
+                );
             }
             let under = if *cat == "box" && under_used < tables.len() {
                 under_used += 1;
@@ -730,7 +1086,13 @@ fn scale_shape(s: &mut Shape, k: f64) {
             *min *= k;
             *max *= k;
         }
-        Shape::Cylinder { cx, cy, radius, z0, z1 } => {
+        Shape::Cylinder {
+            cx,
+            cy,
+            radius,
+            z0,
+            z1,
+        } => {
             *cx *= k;
             *cy *= k;
             *radius *= k;
@@ -777,8 +1139,17 @@ mod tests {
             let s = generate(&Preset::by_name("cluttered").unwrap(), seed);
             for o in s.objects.iter().filter(|o| o.kind != ObjectKind::Structure) {
                 let (lo, hi) = o.obb().aabb();
-                assert!(lo[0] >= -1e-9 && lo[1] >= -1e-9 && lo[2] >= -1e-9, "{} {:?}", o.category, lo);
-                assert!(hi[0] <= s.size.x + 1e-9 && hi[1] <= s.size.y + 1e-9 && hi[2] <= s.size.z, "{}", o.category);
+                assert!(
+                    lo[0] >= -1e-9 && lo[1] >= -1e-9 && lo[2] >= -1e-9,
+                    "{} {:?}",
+                    o.category,
+                    lo
+                );
+                assert!(
+                    hi[0] <= s.size.x + 1e-9 && hi[1] <= s.size.y + 1e-9 && hi[2] <= s.size.z,
+                    "{}",
+                    o.category
+                );
             }
         }
     }

@@ -50,7 +50,13 @@ pub struct SynthOptions {
 
 impl SynthOptions {
     pub fn new(preset: &str, seed: u64, out: impl Into<PathBuf>) -> Result<Self, EvalError> {
-        Ok(SynthOptions { preset: Preset::by_name(preset)?, seed, out: out.into(), threads: 0, points_per_m2: 250.0 })
+        Ok(SynthOptions {
+            preset: Preset::by_name(preset)?,
+            seed,
+            out: out.into(),
+            threads: 0,
+            points_per_m2: 250.0,
+        })
     }
 }
 
@@ -80,11 +86,15 @@ pub struct SurfacePoint {
 /// 1500 per object), deterministic per seed. Samples hidden inside other solids (a leg's foot
 /// on the floor) are kept; visibility is decided per view where it matters.
 pub fn sample_surface_points(scene: &SynthScene, per_m2: f64, seed: u64) -> Vec<SurfacePoint> {
-    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x5EED_0F_5A3F_ACE5);
+    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x5EED_0F5A_3FAC_E500);
     let mut out = Vec::new();
     for (oi, o) in scene.objects.iter().enumerate() {
         let area = o.area();
-        let cap = if o.kind == ObjectKind::Structure { 1500 } else { 800 };
+        let cap = if o.kind == ObjectKind::Structure {
+            1500
+        } else {
+            800
+        };
         let n = ((area * per_m2).round() as usize).clamp(40, cap);
         let cum: Vec<f64> = o
             .parts
@@ -98,7 +108,12 @@ pub fn sample_surface_points(scene: &SynthScene, per_m2: f64, seed: u64) -> Vec<
             let r = rand::Rng::random::<f64>(&mut rng) * area;
             let pi = cum.iter().position(|&c| r < c).unwrap_or(o.parts.len() - 1);
             let (p, nrm) = o.parts[pi].shape.sample_surface(&mut rng);
-            out.push(SurfacePoint { object: oi, part: pi, xyz: o.to_world(p), normal: o.dir_to_world(nrm) });
+            out.push(SurfacePoint {
+                object: oi,
+                part: pi,
+                xyz: o.to_world(p),
+                normal: o.dir_to_world(nrm),
+            });
         }
     }
     out
@@ -106,7 +121,13 @@ pub fn sample_surface_points(scene: &SynthScene, per_m2: f64, seed: u64) -> Vec<
 
 /// True when `p` (on a surface with normal `n`) is seen unoccluded by `view`; returns its
 /// pixel coordinates.
-pub fn visible_in(scene: &SynthScene, accel: &scene::Accel, view: &View, p: DVec3, n: DVec3) -> Option<(f64, f64)> {
+pub fn visible_in(
+    scene: &SynthScene,
+    accel: &scene::Accel,
+    view: &View,
+    p: DVec3,
+    n: DVec3,
+) -> Option<(f64, f64)> {
     let eye = view.pose.center();
     if n.dot(eye - p) <= 0.0 {
         return None;
@@ -130,7 +151,11 @@ pub fn visible_in(scene: &SynthScene, accel: &scene::Accel, view: &View, p: DVec
 
 /// Id maps at the three levels (part, object, group) for a rendered frame.
 pub fn frame_masks(frame: &Frame, roots: &[u32], image: &str) -> FrameMasks {
-    let group: Vec<u32> = frame.object.iter().map(|&o| if o == 0 { 0 } else { roots[(o - 1) as usize] }).collect();
+    let group: Vec<u32> = frame
+        .object
+        .iter()
+        .map(|&o| if o == 0 { 0 } else { roots[(o - 1) as usize] })
+        .collect();
     FrameMasks {
         image: image.into(),
         width: frame.width,
@@ -156,9 +181,16 @@ fn run_parallel<T: Send>(
                         break;
                     }
                     match f(i) {
-                        Ok(v) => results.lock().expect("no worker panics while holding the lock")[i] = Some(v),
+                        Ok(v) => {
+                            results
+                                .lock()
+                                .expect("no worker panics while holding the lock")[i] = Some(v)
+                        }
                         Err(e) => {
-                            first_err.lock().expect("no worker panics while holding the lock").get_or_insert(e);
+                            first_err
+                                .lock()
+                                .expect("no worker panics while holding the lock")
+                                .get_or_insert(e);
                             break;
                         }
                     }
@@ -169,7 +201,12 @@ fn run_parallel<T: Send>(
     if let Some(e) = first_err.into_inner().expect("workers finished") {
         return Err(e);
     }
-    Ok(results.into_inner().expect("workers finished").into_iter().map(|v| v.expect("every index ran")).collect())
+    Ok(results
+        .into_inner()
+        .expect("workers finished")
+        .into_iter()
+        .map(|v| v.expect("every index ran"))
+        .collect())
 }
 
 fn mkdir(p: &Path) -> Result<(), EvalError> {
@@ -177,7 +214,12 @@ fn mkdir(p: &Path) -> Result<(), EvalError> {
 }
 
 /// Build the GT record from a scene, its views and per-view visible-object counts.
-pub fn ground_truth(scene: &SynthScene, views: &[View], visible: Vec<Vec<Visible>>, samples: &[SurfacePoint]) -> GroundTruth {
+pub fn ground_truth(
+    scene: &SynthScene,
+    views: &[View],
+    visible: Vec<Vec<Visible>>,
+    samples: &[SurfacePoint],
+) -> GroundTruth {
     let roots = relations::group_roots(scene);
     let offsets = scene.part_offsets();
     let mut categories: Vec<String> = Vec::new();
@@ -198,7 +240,11 @@ pub fn ground_truth(scene: &SynthScene, views: &[View], visible: Vec<Vec<Visible
         .map(|(i, o)| {
             let ids: Vec<u32> = (0..o.parts.len() as u32).map(|k| offsets[i] + k).collect();
             for (k, p) in o.parts.iter().enumerate() {
-                parts.push(GtPart { id: offsets[i] + k as u32, object: o.id, name: p.name.clone() });
+                parts.push(GtPart {
+                    id: offsets[i] + k as u32,
+                    object: o.id,
+                    name: p.name.clone(),
+                });
             }
             GtObject {
                 id: o.id,
@@ -227,7 +273,14 @@ pub fn ground_truth(scene: &SynthScene, views: &[View], visible: Vec<Vec<Visible
         parts,
         relations: relations::relations(scene),
         expressions: relations::expressions(scene),
-        views: views.iter().zip(visible).map(|(v, vis)| GtView { name: v.name.clone(), visible: vis }).collect(),
+        views: views
+            .iter()
+            .zip(visible)
+            .map(|(v, vis)| GtView {
+                name: v.name.clone(),
+                visible: vis,
+            })
+            .collect(),
     }
 }
 
@@ -242,11 +295,16 @@ pub fn synthesize(opts: &SynthOptions) -> Result<SynthOutput, EvalError> {
     if p.width == 0 || p.height == 0 || p.views == 0 {
         return Err(EvalError::Invalid {
             what: "synth options".into(),
-            message: format!("width {}, height {} and views {} must all be positive", p.width, p.height, p.views),
+            message: format!(
+                "width {}, height {} and views {} must all be positive",
+                p.width, p.height, p.views
+            ),
         });
     }
     let threads = if opts.threads == 0 {
-        std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1)
+        std::thread::available_parallelism()
+            .map(|n| n.get())
+            .unwrap_or(1)
     } else {
         opts.threads
     };
@@ -255,7 +313,13 @@ pub fn synthesize(opts: &SynthOptions) -> Result<SynthOutput, EvalError> {
     let accel = scene.accel();
     let roots = relations::group_roots(&scene);
     let out = &opts.out;
-    for d in ["images", "depth", "masks/part", "masks/object", "masks/group"] {
+    for d in [
+        "images",
+        "depth",
+        "masks/part",
+        "masks/object",
+        "masks/group",
+    ] {
         mkdir(&out.join(d))?;
     }
 
@@ -264,10 +328,28 @@ pub fn synthesize(opts: &SynthOptions) -> Result<SynthOutput, EvalError> {
         let v = &views[i];
         let frame = render::render(&scene, &accel, v);
         let img_path = out.join("images").join(&v.name);
-        image::save_buffer(&img_path, &frame.rgb, frame.width, frame.height, image::ColorType::Rgb8)
-            .map_err(|e| EvalError::Image { path: img_path.display().to_string(), message: e.to_string() })?;
-        let depth_mm: Vec<u32> = frame.depth.iter().map(|&z| (z * 1000.0).round().min(65535.0) as u32).collect();
-        gt::write_id_png(&out.join("depth").join(&v.name), frame.width, frame.height, &depth_mm)?;
+        image::save_buffer(
+            &img_path,
+            &frame.rgb,
+            frame.width,
+            frame.height,
+            image::ColorType::Rgb8,
+        )
+        .map_err(|e| EvalError::Image {
+            path: img_path.display().to_string(),
+            message: e.to_string(),
+        })?;
+        let depth_mm: Vec<u32> = frame
+            .depth
+            .iter()
+            .map(|&z| (z * 1000.0).round().min(65535.0) as u32)
+            .collect();
+        gt::write_id_png(
+            &out.join("depth").join(&v.name),
+            frame.width,
+            frame.height,
+            &depth_mm,
+        )?;
         frame_masks(&frame, &roots, &v.name).write(out)?;
         let mut counts = vec![0u32; scene.objects.len() + 1];
         for &o in &frame.object {
@@ -278,31 +360,47 @@ pub fn synthesize(opts: &SynthOptions) -> Result<SynthOutput, EvalError> {
             .enumerate()
             .skip(1)
             .filter(|(_, c)| **c > 0)
-            .map(|(id, &c)| Visible { object: id as u32, pixels: c })
+            .map(|(id, &c)| Visible {
+                object: id as u32,
+                pixels: c,
+            })
             .collect::<Vec<_>>())
     })?;
     let render_seconds = t_render.elapsed().as_secs_f64();
 
     let samples = sample_surface_points(&scene, opts.points_per_m2, opts.seed);
-    let tracked: Vec<Option<TrackedPoint>> = run_parallel(samples.len().div_ceil(512), threads, |chunk| {
-        let lo = chunk * 512;
-        let hi = (lo + 512).min(samples.len());
-        Ok(samples[lo..hi]
-            .iter()
-            .map(|s| {
-                let track: Vec<(usize, f64, f64)> = views
-                    .iter()
-                    .enumerate()
-                    .filter_map(|(vi, v)| visible_in(&scene, &accel, v, s.xyz, s.normal).map(|(x, y)| (vi, x, y)))
-                    .collect();
-                let hit = Hit { t: 0.0, object: s.object, part: s.part, point: s.xyz, normal: s.normal };
-                (track.len() >= 2).then(|| TrackedPoint { xyz: s.xyz.to_array(), rgb: srgb(scene.albedo(&hit)), track })
-            })
-            .collect::<Vec<_>>())
-    })?
-    .into_iter()
-    .flatten()
-    .collect();
+    let tracked: Vec<Option<TrackedPoint>> =
+        run_parallel(samples.len().div_ceil(512), threads, |chunk| {
+            let lo = chunk * 512;
+            let hi = (lo + 512).min(samples.len());
+            Ok(samples[lo..hi]
+                .iter()
+                .map(|s| {
+                    let track: Vec<(usize, f64, f64)> = views
+                        .iter()
+                        .enumerate()
+                        .filter_map(|(vi, v)| {
+                            visible_in(&scene, &accel, v, s.xyz, s.normal).map(|(x, y)| (vi, x, y))
+                        })
+                        .collect();
+                    let hit = Hit {
+                        t: 0.0,
+                        object: s.object,
+                        part: s.part,
+                        point: s.xyz,
+                        normal: s.normal,
+                    };
+                    (track.len() >= 2).then(|| TrackedPoint {
+                        xyz: s.xyz.to_array(),
+                        rgb: srgb(scene.albedo(&hit)),
+                        track,
+                    })
+                })
+                .collect::<Vec<_>>())
+        })?
+        .into_iter()
+        .flatten()
+        .collect();
     let tracked: Vec<TrackedPoint> = tracked.into_iter().flatten().collect();
     write::write_colmap_text(out, &views, &tracked)?;
     write::write_transforms(out, &views, Some("depth"))?;
@@ -312,11 +410,21 @@ pub fn synthesize(opts: &SynthOptions) -> Result<SynthOutput, EvalError> {
         .iter()
         .map(|s| {
             let o = &scene.objects[s.object];
-            let hit = Hit { t: 0.0, object: s.object, part: s.part, point: s.xyz, normal: s.normal };
+            let hit = Hit {
+                t: 0.0,
+                object: s.object,
+                part: s.part,
+                point: s.xyz,
+                normal: s.normal,
+            };
             LabelledPoint {
                 xyz: s.xyz.as_vec3().to_array(),
                 rgb: srgb(scene.albedo(&hit)),
-                label: gt.categories.iter().position(|c| *c == o.category).unwrap_or(0) as u16,
+                label: gt
+                    .categories
+                    .iter()
+                    .position(|c| *c == o.category)
+                    .unwrap_or(0) as u16,
                 instance: o.id as u16,
             }
         })

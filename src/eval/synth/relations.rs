@@ -14,8 +14,8 @@
 //!   both rest at the same height, and a's centre, in b's frame (x front, y left), lies beyond
 //!   b's front / back / left / right face by at most 1.5 m and within b's extent on the other
 //!   horizontal axis. Left is b's own left (as seen by someone sitting on or facing out of b).
-//! - `between(t, a, b)`: t's footprint centre lies in the convex hull of a's and b's footprints,
-//!   outside both, and t's height range overlaps both of theirs.
+//! - `between(t, a, b)`: all three rest at the same height (the floor, or one table top), and
+//!   t's footprint centre lies in the convex hull of a's and b's footprints, outside both.
 //! - closest / farthest: Euclidean distance between box centres.
 //!
 //! Invariants: structure (floor, walls) takes part in no relation; every generated referring
@@ -36,7 +36,16 @@ pub struct Triple {
 }
 
 /// The binary predicates this module decides.
-pub const PREDICATES: &[&str] = &["on", "in", "under", "next to", "in front of", "behind", "left of", "right of"];
+pub const PREDICATES: &[&str] = &[
+    "on",
+    "in",
+    "under",
+    "next to",
+    "in front of",
+    "behind",
+    "left of",
+    "right of",
+];
 
 fn same_level(s: &SynthScene, a: u32, b: u32) -> bool {
     (s.object(a).z_range().0 - s.object(b).z_range().0).abs() < 0.01
@@ -59,8 +68,14 @@ pub fn holds(s: &SynthScene, predicate: &str, a: u32, b: u32) -> bool {
     let (oa, ob) = (s.object(a), s.object(b));
     let (ba, bb) = (oa.obb(), ob.obb());
     match predicate {
-        "on" => (ba.z_min() - bb.z_max()).abs() < 0.01 && bb.footprint_contains(centre_xy(s, a), 0.0),
-        "in" => ob.category == "shelf" && bb.contains_box(&ba, 0.01) && (ba.z_min() - bb.z_max()).abs() >= 0.01,
+        "on" => {
+            (ba.z_min() - bb.z_max()).abs() < 0.01 && bb.footprint_contains(centre_xy(s, a), 0.0)
+        }
+        "in" => {
+            ob.category == "shelf"
+                && bb.contains_box(&ba, 0.01)
+                && (ba.z_min() - bb.z_max()).abs() >= 0.01
+        }
         "under" => {
             ob.under_clearance > 0.0
                 && ba.z_max() <= ob.position.z + ob.under_clearance
@@ -101,13 +116,12 @@ pub fn between(s: &SynthScene, t: u32, a: u32, b: u32) -> bool {
     if t == a || t == b || a == b || !referable(s, t) || !referable(s, a) || !referable(s, b) {
         return false;
     }
-    let (bt, ba, bb) = (s.object(t).obb(), s.object(a).obb(), s.object(b).obb());
+    let (ba, bb) = (s.object(a).obb(), s.object(b).obb());
     let p = centre_xy(s, t);
     if ba.footprint_contains(p, 0.0) || bb.footprint_contains(p, 0.0) {
         return false;
     }
-    let overlaps = |x: &crate::eval::geom::Obb| bt.z_min() < x.z_max() && x.z_min() < bt.z_max();
-    if !overlaps(&ba) || !overlaps(&bb) {
+    if !same_level(s, t, a) || !same_level(s, t, b) {
         return false;
     }
     let mut pts = ba.footprint();
@@ -122,7 +136,12 @@ fn distance(s: &SynthScene, a: u32, b: u32) -> f64 {
 /// Every binary relation that holds, over ordered pairs of non-structure objects (`next to`
 /// once per unordered pair).
 pub fn relations(s: &SynthScene) -> Vec<Triple> {
-    let ids: Vec<u32> = s.objects.iter().filter(|o| o.kind != ObjectKind::Structure).map(|o| o.id).collect();
+    let ids: Vec<u32> = s
+        .objects
+        .iter()
+        .filter(|o| o.kind != ObjectKind::Structure)
+        .map(|o| o.id)
+        .collect();
     let mut out = Vec::new();
     for &a in &ids {
         for &b in &ids {
@@ -131,7 +150,11 @@ pub fn relations(s: &SynthScene) -> Vec<Triple> {
                     continue;
                 }
                 if holds(s, p, a, b) {
-                    out.push(Triple { subject: a, predicate: (*p).into(), object: b });
+                    out.push(Triple {
+                        subject: a,
+                        predicate: (*p).into(),
+                        object: b,
+                    });
                 }
             }
         }
@@ -190,7 +213,11 @@ pub struct Expression {
 }
 
 fn ids_of(s: &SynthScene, category: &str) -> Vec<u32> {
-    s.objects.iter().filter(|o| o.kind != ObjectKind::Structure && o.category == category).map(|o| o.id).collect()
+    s.objects
+        .iter()
+        .filter(|o| o.kind != ObjectKind::Structure && o.category == category)
+        .map(|o| o.id)
+        .collect()
 }
 
 /// Every object that satisfies the expression's description, judged from geometry only.
@@ -198,21 +225,34 @@ pub fn resolve(s: &SynthScene, e: &Expression) -> Vec<u32> {
     let targets = ids_of(s, &e.target_category);
     let anchors: Vec<Vec<u32>> = e.anchor_categories.iter().map(|c| ids_of(s, c)).collect();
     match e.reference_type {
-        ReferenceType::Support | ReferenceType::Allocentric => {
-            targets.into_iter().filter(|&t| anchors[0].iter().any(|&a| holds(s, &e.relation, t, a))).collect()
-        }
+        ReferenceType::Support | ReferenceType::Allocentric => targets
+            .into_iter()
+            .filter(|&t| anchors[0].iter().any(|&a| holds(s, &e.relation, t, a)))
+            .collect(),
         ReferenceType::Between => targets
             .into_iter()
-            .filter(|&t| anchors[0].iter().any(|&a| anchors[1].iter().any(|&b| between(s, t, a, b))))
+            .filter(|&t| {
+                anchors[0]
+                    .iter()
+                    .any(|&a| anchors[1].iter().any(|&b| between(s, t, a, b)))
+            })
             .collect(),
         ReferenceType::Superlative => {
             // One answer per anchor instance; the description is ambiguous with several anchors.
             let mut out: Vec<u32> = Vec::new();
             for &a in &anchors[0] {
-                let pick = targets.iter().copied().filter(|&t| t != a).min_by(|&x, &y| {
-                    let (dx, dy) = (distance(s, x, a), distance(s, y, a));
-                    if e.relation == "closest" { dx.total_cmp(&dy) } else { dy.total_cmp(&dx) }
-                });
+                let pick = targets
+                    .iter()
+                    .copied()
+                    .filter(|&t| t != a)
+                    .min_by(|&x, &y| {
+                        let (dx, dy) = (distance(s, x, a), distance(s, y, a));
+                        if e.relation == "closest" {
+                            dx.total_cmp(&dy)
+                        } else {
+                            dy.total_cmp(&dx)
+                        }
+                    });
                 if let Some(p) = pick
                     && !out.contains(&p)
                 {
@@ -236,7 +276,11 @@ fn phrase(relation: &str) -> &str {
 /// distractor; superlatives need a unique anchor and a 20 % distance margin.
 pub fn expressions(s: &SynthScene) -> Vec<Expression> {
     let mut out: Vec<Expression> = Vec::new();
-    let objs: Vec<&super::scene::SceneObject> = s.objects.iter().filter(|o| o.kind != ObjectKind::Structure).collect();
+    let objs: Vec<&super::scene::SceneObject> = s
+        .objects
+        .iter()
+        .filter(|o| o.kind != ObjectKind::Structure)
+        .collect();
     let push = |mut e: Expression, out: &mut Vec<Expression>| {
         if out.iter().any(|x| x.utterance == e.utterance) {
             return;
@@ -260,7 +304,10 @@ pub fn expressions(s: &SynthScene) -> Vec<Expression> {
             relation: relation.into(),
             target: t.id,
             target_category: t.category.clone(),
-            anchor_categories: anchors.iter().map(|&a| s.object(a).category.clone()).collect(),
+            anchor_categories: anchors
+                .iter()
+                .map(|&a| s.object(a).category.clone())
+                .collect(),
             anchors,
             distractors: distractors.clone(),
             hard,
@@ -284,15 +331,24 @@ pub fn expressions(s: &SynthScene) -> Vec<Expression> {
         }
         for (i, a) in objs.iter().enumerate() {
             for b in &objs[i + 1..] {
-                if a.category == t.category || b.category == t.category || !between(s, t.id, a.id, b.id) {
+                if a.category == t.category
+                    || b.category == t.category
+                    || !between(s, t.id, a.id, b.id)
+                {
                     continue;
                 }
                 let u = if a.category == b.category {
                     format!("the {} between the two {}", t.category, plural(&a.category))
                 } else {
-                    format!("the {} between the {} and the {}", t.category, a.category, b.category)
+                    format!(
+                        "the {} between the {} and the {}",
+                        t.category, a.category, b.category
+                    )
                 };
-                push(base(ReferenceType::Between, "between", u, vec![a.id, b.id]), &mut out);
+                push(
+                    base(ReferenceType::Between, "between", u, vec![a.id, b.id]),
+                    &mut out,
+                );
             }
         }
         for a in &objs {
@@ -303,12 +359,18 @@ pub fn expressions(s: &SynthScene) -> Vec<Expression> {
             d.sort_by(|x, y| x.0.total_cmp(&y.0));
             if d[0].1 == t.id && d[0].0 <= 0.8 * d[1].0 {
                 let u = format!("the {} closest to the {}", t.category, a.category);
-                push(base(ReferenceType::Superlative, "closest", u, vec![a.id]), &mut out);
+                push(
+                    base(ReferenceType::Superlative, "closest", u, vec![a.id]),
+                    &mut out,
+                );
             }
             let n = d.len();
             if d[n - 1].1 == t.id && d[n - 2].0 <= 0.8 * d[n - 1].0 {
                 let u = format!("the {} farthest from the {}", t.category, a.category);
-                push(base(ReferenceType::Superlative, "farthest", u, vec![a.id]), &mut out);
+                push(
+                    base(ReferenceType::Superlative, "farthest", u, vec![a.id]),
+                    &mut out,
+                );
             }
         }
     }

@@ -59,13 +59,20 @@ pub fn look_at(eye: DVec3, target: DVec3) -> Pose {
     // Rows of the world-to-camera rotation are the camera axes in world coordinates.
     let rot = DMat3::from_cols(r, d, f).transpose();
     let q = DQuat::from_mat3(&rot).normalize();
-    Pose { rotation: q, translation: -(q * eye) }
+    Pose {
+        rotation: q,
+        translation: -(q * eye),
+    }
 }
 
 /// The world ray through pixel centre `(x + 0.5, y + 0.5)`: origin and a direction scaled so
 /// that its camera-space z is 1 (so the hit parameter equals the depth).
 pub fn pixel_ray(intr: &Intrinsics, pose: &Pose, x: f64, y: f64) -> (DVec3, DVec3) {
-    let dc = DVec3::new((x + 0.5 - intr.cx) / intr.fx, (y + 0.5 - intr.cy) / intr.fy, 1.0);
+    let dc = DVec3::new(
+        (x + 0.5 - intr.cx) / intr.fx,
+        (y + 0.5 - intr.cy) / intr.fy,
+        1.0,
+    );
     let inv = pose.rotation.inverse();
     (pose.center(), inv * dc)
 }
@@ -98,8 +105,8 @@ pub fn render(scene: &SynthScene, accel: &Accel, view: &View) -> Frame {
                 }
                 None => [0.92, 0.93, 0.95],
             };
-            for k in 0..3 {
-                f.rgb[3 * i + k] = (c[k].clamp(0.0, 1.0).powf(1.0 / 2.2) * 255.0).round() as u8;
+            for (dst, v) in f.rgb[3 * i..3 * i + 3].iter_mut().zip(c) {
+                *dst = (v.clamp(0.0, 1.0).powf(1.0 / 2.2) * 255.0).round() as u8;
             }
         }
     }
@@ -116,7 +123,11 @@ fn shade(scene: &SynthScene, accel: &Accel, hit: &super::scene::Hit, eye: DVec3)
     let l = to_light / dist2.sqrt();
     let v = (eye - hit.point).normalize();
     let lit = !scene.occluded(accel, p, to_light, 1e-6, 1.0 - 1e-6);
-    let diffuse = if lit { n.dot(l).max(0.0) * 2.2 / (1.0 + 0.25 * dist2) } else { 0.0 };
+    let diffuse = if lit {
+        n.dot(l).max(0.0) * 2.2 / (1.0 + 0.25 * dist2)
+    } else {
+        0.0
+    };
     let fill = 0.25 * n.dot(v).abs();
     let spec = if lit && gloss > 0.0 {
         let hv = (l + v).normalize();
@@ -137,14 +148,18 @@ pub fn camera_path(scene: &SynthScene, n: usize, width: u32, height: u32, seed: 
     let (rx, ry) = (0.5 * scene.size.x - 0.45, 0.5 * scene.size.y - 0.45);
     let n_orbit = (2 * n).div_ceil(3);
     let free = |eye: DVec3| {
-        scene.objects.iter().all(|o| o.kind == ObjectKind::Structure || !o.obb().contains(eye, 0.2))
+        scene
+            .objects
+            .iter()
+            .all(|o| o.kind == ObjectKind::Structure || !o.obb().contains(eye, 0.2))
     };
     let mut views = Vec::with_capacity(n);
     for k in 0..n {
         let mut pose = None;
         for attempt in 0..40 {
             let (eye, target) = if k < n_orbit {
-                let th = std::f64::consts::TAU * k as f64 / n_orbit as f64 + rng.random_range(-0.05..0.05);
+                let th = std::f64::consts::TAU * k as f64 / n_orbit as f64
+                    + rng.random_range(-0.05..0.05);
                 let h = 1.9 + 0.4 * ((k % 3) as f64 / 2.0) + 0.02 * attempt as f64;
                 let dir = DVec3::new(th.cos() * rx, th.sin() * ry, 0.0);
                 (c + dir + DVec3::Z * h, c - 0.3 * dir + DVec3::Z * 0.45)
@@ -164,8 +179,13 @@ pub fn camera_path(scene: &SynthScene, n: usize, width: u32, height: u32, seed: 
             }
         }
         // Fall back to looking down from the room centre under the lamp (always free).
-        let pose = pose.unwrap_or_else(|| look_at(c + DVec3::Z * 2.5, c + DVec3::new(0.01, 0.0, 0.0)));
-        views.push(View { name: format!("frame_{k:05}.png"), intrinsics: intr, pose });
+        let pose =
+            pose.unwrap_or_else(|| look_at(c + DVec3::Z * 2.5, c + DVec3::new(0.01, 0.0, 0.0)));
+        views.push(View {
+            name: format!("frame_{k:05}.png"),
+            intrinsics: intr,
+            pose,
+        });
     }
     views
 }

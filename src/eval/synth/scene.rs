@@ -27,20 +27,42 @@ pub enum ObjectKind {
 pub enum Texture {
     Solid,
     /// Checkerboard of `period` metres between the base colour and `alt`.
-    Checker { period: f64, alt: [f64; 3] },
+    Checker {
+        period: f64,
+        alt: [f64; 3],
+    },
     /// Stripes along local axis `axis` (wood grain, book pages).
-    Stripes { axis: usize, period: f64, alt: [f64; 3] },
+    Stripes {
+        axis: usize,
+        period: f64,
+        alt: [f64; 3],
+    },
     /// Hashed value noise of relative amplitude `amp` on a `period` grid (fabric, plaster).
-    Noise { period: f64, amp: f64 },
+    Noise {
+        period: f64,
+        amp: f64,
+    },
 }
 
 /// A primitive in the object frame.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum Shape {
-    Box { min: DVec3, max: DVec3 },
+    Box {
+        min: DVec3,
+        max: DVec3,
+    },
     /// Axis along +z through `(cx, cy)`, closed by two caps.
-    Cylinder { cx: f64, cy: f64, radius: f64, z0: f64, z1: f64 },
-    Sphere { center: DVec3, radius: f64 },
+    Cylinder {
+        cx: f64,
+        cy: f64,
+        radius: f64,
+        z0: f64,
+        z1: f64,
+    },
+    Sphere {
+        center: DVec3,
+        radius: f64,
+    },
 }
 
 impl Shape {
@@ -84,7 +106,13 @@ impl Shape {
                 n[axis0] = sign0;
                 Some((t0, n))
             }
-            Shape::Cylinder { cx, cy, radius, z0, z1 } => {
+            Shape::Cylinder {
+                cx,
+                cy,
+                radius,
+                z0,
+                z1,
+            } => {
                 let mut best: Option<(f64, DVec3)> = None;
                 let ox = o.x - cx;
                 let oy = o.y - cy;
@@ -113,7 +141,11 @@ impl Shape {
                 if d.z.abs() > 1e-300 {
                     for (zc, nz) in [(z0, -1.0), (z1, 1.0)] {
                         let t = (zc - o.z) / d.z;
-                        if t > t_min && t < t_max && best.is_none_or(|(bt, _)| t < bt) && nz * d.z < 0.0 {
+                        if t > t_min
+                            && t < t_max
+                            && best.is_none_or(|(bt, _)| t < bt)
+                            && nz * d.z < 0.0
+                        {
                             let x = ox + t * d.x;
                             let y = oy + t * d.y;
                             if x * x + y * y <= radius * radius {
@@ -147,10 +179,19 @@ impl Shape {
     pub fn bounds(&self) -> (DVec3, DVec3) {
         match *self {
             Shape::Box { min, max } => (min, max),
-            Shape::Cylinder { cx, cy, radius, z0, z1 } => {
-                (DVec3::new(cx - radius, cy - radius, z0), DVec3::new(cx + radius, cy + radius, z1))
+            Shape::Cylinder {
+                cx,
+                cy,
+                radius,
+                z0,
+                z1,
+            } => (
+                DVec3::new(cx - radius, cy - radius, z0),
+                DVec3::new(cx + radius, cy + radius, z1),
+            ),
+            Shape::Sphere { center, radius } => {
+                (center - DVec3::splat(radius), center + DVec3::splat(radius))
             }
-            Shape::Sphere { center, radius } => (center - DVec3::splat(radius), center + DVec3::splat(radius)),
         }
     }
 
@@ -172,7 +213,14 @@ impl Shape {
         match *self {
             Shape::Box { min, max } => {
                 let e = max - min;
-                let faces = [e.y * e.z, e.y * e.z, e.x * e.z, e.x * e.z, e.x * e.y, e.x * e.y];
+                let faces = [
+                    e.y * e.z,
+                    e.y * e.z,
+                    e.x * e.z,
+                    e.x * e.z,
+                    e.x * e.y,
+                    e.x * e.y,
+                ];
                 let total: f64 = faces.iter().sum();
                 let mut r = rng.random::<f64>() * total;
                 let mut f = 5;
@@ -199,7 +247,13 @@ impl Shape {
                 }
                 (p, n)
             }
-            Shape::Cylinder { cx, cy, radius, z0, z1 } => {
+            Shape::Cylinder {
+                cx,
+                cy,
+                radius,
+                z0,
+                z1,
+            } => {
                 let side = (z1 - z0) * radius;
                 let cap = 0.5 * radius * radius;
                 let r = rng.random::<f64>() * (side + 2.0 * cap);
@@ -332,7 +386,11 @@ impl SceneObject {
         let c = 0.5 * (self.local_min + self.local_max);
         let wc = self.to_world(c);
         let s = self.local_max - self.local_min;
-        Obb { center: wc.to_array(), size: s.to_array(), yaw: self.yaw }
+        Obb {
+            center: wc.to_array(),
+            size: s.to_array(),
+            yaw: self.yaw,
+        }
     }
 
     /// Front direction in the ground plane (local +x in world).
@@ -343,7 +401,10 @@ impl SceneObject {
 
     /// World z of the top and the bottom.
     pub fn z_range(&self) -> (f64, f64) {
-        (self.position.z + self.local_min.z, self.position.z + self.local_max.z)
+        (
+            self.position.z + self.local_min.z,
+            self.position.z + self.local_max.z,
+        )
     }
 
     /// Total surface area over parts.
@@ -395,7 +456,10 @@ impl SynthScene {
             .iter()
             .map(|o| {
                 let (lo, hi) = o.obb().aabb();
-                (DVec3::from_array(lo) - DVec3::splat(1e-6), DVec3::from_array(hi) + DVec3::splat(1e-6))
+                (
+                    DVec3::from_array(lo) - DVec3::splat(1e-6),
+                    DVec3::from_array(hi) + DVec3::splat(1e-6),
+                )
             })
             .collect();
         Accel { bounds }
@@ -420,7 +484,13 @@ impl SynthScene {
                     if nw.dot(d) > 0.0 {
                         nw = -nw;
                     }
-                    best = Some(Hit { t, object: i, part: j, point: o + d * t, normal: nw });
+                    best = Some(Hit {
+                        t,
+                        object: i,
+                        part: j,
+                        point: o + d * t,
+                        normal: nw,
+                    });
                 }
             }
         }
@@ -437,7 +507,11 @@ impl SynthScene {
             }
             let lo_ = obj.to_local(o);
             let ld = obj.dir_to_local(d);
-            if obj.parts.iter().any(|p| p.shape.intersect(lo_, ld, t_min, t_max).is_some()) {
+            if obj
+                .parts
+                .iter()
+                .any(|p| p.shape.intersect(lo_, ld, t_min, t_max).is_some())
+            {
                 return true;
             }
         }
@@ -469,7 +543,9 @@ impl SynthScene {
         match part.texture {
             Texture::Solid => part.rgb,
             Texture::Checker { period, alt } => {
-                let k = (l.x / period).floor() as i64 + (l.y / period).floor() as i64 + (l.z / period).floor() as i64;
+                let k = (l.x / period).floor() as i64
+                    + (l.y / period).floor() as i64
+                    + (l.z / period).floor() as i64;
                 if k.rem_euclid(2) == 0 { part.rgb } else { alt }
             }
             Texture::Stripes { axis, period, alt } => {
@@ -543,28 +619,57 @@ mod tests {
 
     #[test]
     fn box_intersect_hits_near_face() {
-        let s = Shape::Box { min: DVec3::new(-1.0, -1.0, -1.0), max: DVec3::new(1.0, 1.0, 1.0) };
-        let (t, n) = s.intersect(DVec3::new(-5.0, 0.2, 0.3), DVec3::X, 0.0, 100.0).unwrap();
+        let s = Shape::Box {
+            min: DVec3::new(-1.0, -1.0, -1.0),
+            max: DVec3::new(1.0, 1.0, 1.0),
+        };
+        let (t, n) = s
+            .intersect(DVec3::new(-5.0, 0.2, 0.3), DVec3::X, 0.0, 100.0)
+            .unwrap();
         assert!((t - 4.0).abs() < 1e-12);
         assert_eq!(n, DVec3::new(-1.0, 0.0, 0.0));
-        assert!(s.intersect(DVec3::new(-5.0, 2.0, 0.0), DVec3::X, 0.0, 100.0).is_none());
-        assert!(s.intersect(DVec3::new(-5.0, 0.0, 0.0), DVec3::X, 0.0, 3.0).is_none());
+        assert!(
+            s.intersect(DVec3::new(-5.0, 2.0, 0.0), DVec3::X, 0.0, 100.0)
+                .is_none()
+        );
+        assert!(
+            s.intersect(DVec3::new(-5.0, 0.0, 0.0), DVec3::X, 0.0, 3.0)
+                .is_none()
+        );
     }
 
     #[test]
     fn cylinder_intersect_matches_side_and_cap() {
-        let s = Shape::Cylinder { cx: 0.0, cy: 0.0, radius: 0.5, z0: 0.0, z1: 2.0 };
-        let (t, n) = s.intersect(DVec3::new(-3.0, 0.0, 1.0), DVec3::X, 0.0, 100.0).unwrap();
+        let s = Shape::Cylinder {
+            cx: 0.0,
+            cy: 0.0,
+            radius: 0.5,
+            z0: 0.0,
+            z1: 2.0,
+        };
+        let (t, n) = s
+            .intersect(DVec3::new(-3.0, 0.0, 1.0), DVec3::X, 0.0, 100.0)
+            .unwrap();
         assert!((t - 2.5).abs() < 1e-12 && (n.x + 1.0).abs() < 1e-12);
-        let (t, n) = s.intersect(DVec3::new(0.1, 0.1, 5.0), -DVec3::Z, 0.0, 100.0).unwrap();
+        let (t, n) = s
+            .intersect(DVec3::new(0.1, 0.1, 5.0), -DVec3::Z, 0.0, 100.0)
+            .unwrap();
         assert!((t - 3.0).abs() < 1e-12 && n == DVec3::Z);
-        assert!(s.intersect(DVec3::new(0.6, 0.0, 5.0), -DVec3::Z, 0.0, 100.0).is_none());
+        assert!(
+            s.intersect(DVec3::new(0.6, 0.0, 5.0), -DVec3::Z, 0.0, 100.0)
+                .is_none()
+        );
     }
 
     #[test]
     fn sphere_intersect_matches_distance() {
-        let s = Shape::Sphere { center: DVec3::new(0.0, 0.0, 1.0), radius: 0.25 };
-        let (t, n) = s.intersect(DVec3::new(0.0, -2.0, 1.0), DVec3::Y * 2.0, 0.0, 100.0).unwrap();
+        let s = Shape::Sphere {
+            center: DVec3::new(0.0, 0.0, 1.0),
+            radius: 0.25,
+        };
+        let (t, n) = s
+            .intersect(DVec3::new(0.0, -2.0, 1.0), DVec3::Y * 2.0, 0.0, 100.0)
+            .unwrap();
         // d has length 2, so t is in units of 2 m.
         assert!((t - 1.75 / 2.0).abs() < 1e-12 && (n.y + 1.0).abs() < 1e-12);
     }
@@ -573,16 +678,30 @@ mod tests {
     fn sample_surface_points_lie_on_shape() {
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
         let shapes = [
-            Shape::Box { min: DVec3::new(0.0, 1.0, 2.0), max: DVec3::new(0.5, 1.2, 2.9) },
-            Shape::Cylinder { cx: 0.3, cy: -0.2, radius: 0.1, z0: 0.0, z1: 0.4 },
-            Shape::Sphere { center: DVec3::new(1.0, 1.0, 1.0), radius: 0.3 },
+            Shape::Box {
+                min: DVec3::new(0.0, 1.0, 2.0),
+                max: DVec3::new(0.5, 1.2, 2.9),
+            },
+            Shape::Cylinder {
+                cx: 0.3,
+                cy: -0.2,
+                radius: 0.1,
+                z0: 0.0,
+                z1: 0.4,
+            },
+            Shape::Sphere {
+                center: DVec3::new(1.0, 1.0, 1.0),
+                radius: 0.3,
+            },
         ];
         for s in shapes {
             for _ in 0..200 {
                 let (p, n) = s.sample_surface(&mut rng);
                 // A ray from just outside along −n must hit the shape at that point.
                 let o = p + n * 0.01;
-                let (t, _) = s.intersect(o, -n, 0.0, 1.0).expect("ray back onto the surface hits");
+                let (t, _) = s
+                    .intersect(o, -n, 0.0, 1.0)
+                    .expect("ray back onto the surface hits");
                 assert!((t - 0.01).abs() < 1e-6, "{s:?} {p} {n} {t}");
             }
         }
@@ -595,7 +714,10 @@ mod tests {
             ObjectKind::Small,
             vec![Part {
                 name: "body".into(),
-                shape: Shape::Box { min: DVec3::new(-0.1, -0.2, 0.0), max: DVec3::new(0.1, 0.2, 0.3) },
+                shape: Shape::Box {
+                    min: DVec3::new(-0.1, -0.2, 0.0),
+                    max: DVec3::new(0.1, 0.2, 0.3),
+                },
                 rgb: [0.5; 3],
                 texture: Texture::Solid,
                 gloss: 0.0,

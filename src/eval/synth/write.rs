@@ -31,13 +31,20 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), EvalError> {
 }
 
 /// `sparse/0/{cameras,images,points3D}.txt` under `dir`; all views share camera 1.
-pub fn write_colmap_text(dir: &Path, views: &[View], points: &[TrackedPoint]) -> Result<(), EvalError> {
+pub fn write_colmap_text(
+    dir: &Path,
+    views: &[View],
+    points: &[TrackedPoint],
+) -> Result<(), EvalError> {
     let sparse = dir.join("sparse").join("0");
     std::fs::create_dir_all(&sparse).map_err(|e| EvalError::io(&sparse, e))?;
-    let intr = views.first().map(|v| v.intrinsics).ok_or_else(|| EvalError::Invalid {
-        what: "views".into(),
-        message: "a COLMAP model needs at least one view".into(),
-    })?;
+    let intr = views
+        .first()
+        .map(|v| v.intrinsics)
+        .ok_or_else(|| EvalError::Invalid {
+            what: "views".into(),
+            message: "a COLMAP model needs at least one view".into(),
+        })?;
     if let Some(v) = views.iter().find(|v| v.intrinsics != intr) {
         return Err(EvalError::Invalid {
             what: format!("view {}", v.name),
@@ -46,8 +53,12 @@ pub fn write_colmap_text(dir: &Path, views: &[View], points: &[TrackedPoint]) ->
     }
     let mut cams = String::from("# Camera list with one line of data per camera:\n");
     cams.push_str("#   CAMERA_ID, MODEL, WIDTH, HEIGHT, PARAMS[]\n# Number of cameras: 1\n");
-    writeln!(cams, "1 PINHOLE {} {} {} {} {} {}", intr.width, intr.height, intr.fx, intr.fy, intr.cx, intr.cy)
-        .expect("write to String");
+    writeln!(
+        cams,
+        "1 PINHOLE {} {} {} {} {} {}",
+        intr.width, intr.height, intr.fx, intr.fy, intr.cx, intr.cy
+    )
+    .expect("write to String");
     write_atomic(&sparse.join("cameras.txt"), cams.as_bytes())?;
 
     // Per image, the 2D observations in order; remember each point's (image, index) pairs.
@@ -65,14 +76,38 @@ pub fn write_colmap_text(dir: &Path, views: &[View], points: &[TrackedPoint]) ->
     let mut imgs = String::from("# Image list with two lines of data per image:\n");
     imgs.push_str("#   IMAGE_ID, QW, QX, QY, QZ, TX, TY, TZ, CAMERA_ID, NAME\n");
     imgs.push_str("#   POINTS2D[] as (X, Y, POINT3D_ID)\n");
-    let mean = if views.is_empty() { 0.0 } else { n_obs as f64 / views.len() as f64 };
-    writeln!(imgs, "# Number of images: {}, mean observations per image: {mean}", views.len()).expect("write to String");
+    let mean = if views.is_empty() {
+        0.0
+    } else {
+        n_obs as f64 / views.len() as f64
+    };
+    writeln!(
+        imgs,
+        "# Number of images: {}, mean observations per image: {mean}",
+        views.len()
+    )
+    .expect("write to String");
     for (i, v) in views.iter().enumerate() {
         let q = v.pose.rotation;
         let t = v.pose.translation;
-        writeln!(imgs, "{} {} {} {} {} {} {} {} 1 {}", i + 1, q.w, q.x, q.y, q.z, t.x, t.y, t.z, v.name)
-            .expect("write to String");
-        let line: Vec<String> = obs[i].iter().map(|(x, y, id)| format!("{x} {y} {id}")).collect();
+        writeln!(
+            imgs,
+            "{} {} {} {} {} {} {} {} 1 {}",
+            i + 1,
+            q.w,
+            q.x,
+            q.y,
+            q.z,
+            t.x,
+            t.y,
+            t.z,
+            v.name
+        )
+        .expect("write to String");
+        let line: Vec<String> = obs[i]
+            .iter()
+            .map(|(x, y, id)| format!("{x} {y} {id}"))
+            .collect();
         imgs.push_str(&line.join(" "));
         imgs.push('\n');
     }
@@ -80,11 +115,30 @@ pub fn write_colmap_text(dir: &Path, views: &[View], points: &[TrackedPoint]) ->
 
     let mut pts = String::from("# 3D point list with one line of data per point:\n");
     pts.push_str("#   POINT3D_ID, X, Y, Z, R, G, B, ERROR, TRACK[] as (IMAGE_ID, POINT2D_IDX)\n");
-    let mean_track = if points.is_empty() { 0.0 } else { n_obs as f64 / points.len() as f64 };
-    writeln!(pts, "# Number of points: {}, mean track length: {mean_track}", points.len()).expect("write to String");
+    let mean_track = if points.is_empty() {
+        0.0
+    } else {
+        n_obs as f64 / points.len() as f64
+    };
+    writeln!(
+        pts,
+        "# Number of points: {}, mean track length: {mean_track}",
+        points.len()
+    )
+    .expect("write to String");
     for (pi, p) in points.iter().enumerate() {
-        write!(pts, "{} {} {} {} {} {} {} 0", pi + 1, p.xyz[0], p.xyz[1], p.xyz[2], p.rgb[0], p.rgb[1], p.rgb[2])
-            .expect("write to String");
+        write!(
+            pts,
+            "{} {} {} {} {} {} {} 0",
+            pi + 1,
+            p.xyz[0],
+            p.xyz[1],
+            p.xyz[2],
+            p.rgb[0],
+            p.rgb[1],
+            p.rgb[2]
+        )
+        .expect("write to String");
         for &(vi, idx) in &tracks[pi] {
             write!(pts, " {} {}", vi + 1, idx).expect("write to String");
         }
@@ -99,17 +153,29 @@ pub fn opengl_c2w(view: &View) -> [[f64; 4]; 4] {
     // Columns of r_wc are the OpenCV camera axes in world space; flip y and z for OpenGL.
     let (x, y, z) = (r_wc.x_axis, -r_wc.y_axis, -r_wc.z_axis);
     let c: DVec3 = view.pose.center();
-    [[x.x, y.x, z.x, c.x], [x.y, y.y, z.y, c.y], [x.z, y.z, z.z, c.z], [0.0, 0.0, 0.0, 1.0]]
+    [
+        [x.x, y.x, z.x, c.x],
+        [x.y, y.y, z.y, c.y],
+        [x.z, y.z, z.z, c.z],
+        [0.0, 0.0, 0.0, 1.0],
+    ]
 }
 
 /// `transforms.json` (nerfstudio): shared pinhole intrinsics and one frame per view with
 /// `file_path` `images/<name>` and, when `depth_dir` is given, `depth_file_path` (16-bit PNG,
 /// millimetres).
-pub fn write_transforms(dir: &Path, views: &[View], depth_dir: Option<&str>) -> Result<(), EvalError> {
-    let intr = views.first().map(|v| v.intrinsics).ok_or_else(|| EvalError::Invalid {
-        what: "views".into(),
-        message: "transforms.json needs at least one view".into(),
-    })?;
+pub fn write_transforms(
+    dir: &Path,
+    views: &[View],
+    depth_dir: Option<&str>,
+) -> Result<(), EvalError> {
+    let intr = views
+        .first()
+        .map(|v| v.intrinsics)
+        .ok_or_else(|| EvalError::Invalid {
+            what: "views".into(),
+            message: "transforms.json needs at least one view".into(),
+        })?;
     let frames: Vec<serde_json::Value> = views
         .iter()
         .map(|v| {
@@ -174,7 +240,11 @@ mod tests {
     fn opengl_c2w_maps_forward_to_minus_z() {
         let eye = DVec3::new(1.0, 2.0, 3.0);
         let target = DVec3::new(2.0, 2.0, 3.0);
-        let v = View { name: "a.png".into(), intrinsics: intrinsics(8, 6, 60.0), pose: look_at(eye, target) };
+        let v = View {
+            name: "a.png".into(),
+            intrinsics: intrinsics(8, 6, 60.0),
+            pose: look_at(eye, target),
+        };
         let m = opengl_c2w(&v);
         // Column 2 is the camera's +z (backwards) in world: −(forward) = (−1, 0, 0).
         assert!((m[0][2] + 1.0).abs() < 1e-9 && m[1][2].abs() < 1e-9 && m[2][2].abs() < 1e-9);
@@ -186,7 +256,11 @@ mod tests {
     #[test]
     fn write_colmap_text_rejects_mixed_cameras() {
         let dir = tempfile::tempdir().unwrap();
-        let a = View { name: "a.png".into(), intrinsics: intrinsics(8, 6, 60.0), pose: look_at(DVec3::ZERO, DVec3::X) };
+        let a = View {
+            name: "a.png".into(),
+            intrinsics: intrinsics(8, 6, 60.0),
+            pose: look_at(DVec3::ZERO, DVec3::X),
+        };
         let mut b = a.clone();
         b.intrinsics = intrinsics(8, 6, 50.0);
         assert!(write_colmap_text(dir.path(), &[a.clone(), b], &[]).is_err());
