@@ -40,6 +40,8 @@ pub enum BenchCommand {
     Ingest(crate::jobs::bench::IngestBenchArgs),
     /// Splat engine: forward/backward ms, training it/s, PSNR.
     Splat(crate::splat::cli::BenchArgs),
+    /// 2D perception: images/s for mask generation + CLIP, and the pre/post-processing overhead.
+    Perceive(crate::perceive::cli::BenchArgs),
 }
 
 pub fn run(cli: Cli) -> CliResult {
@@ -52,5 +54,6 @@ pub fn run(cli: Cli) -> CliResult {
         Command::Synth(a) => crate::eval::cli::synth(a),
         Command::Bench(BenchCommand::Ingest(a)) => crate::jobs::bench::ingest(a),
         Command::Bench(BenchCommand::Splat(a)) => crate::splat::cli::bench(a),
+        Command::Bench(BenchCommand::Perceive(a)) => crate::perceive::cli::bench(a),
     }
 }
