@@ -570,7 +570,10 @@ impl App {
                     ended = ev.state.is_terminal();
                     yield ev;
                 }
-                if ended || store.get_job(&id).await?.state.is_terminal() && store.job_events(&id, last).await?.is_empty() {
+                // Every way a job ends appends a terminal event, so the events alone say when to
+                // stop (the state column changes a moment before its event is written). A job
+                // deleted with its scene ends the stream too.
+                if ended || matches!(store.get_job(&id).await, Err(StoreError::NotFound { .. })) {
                     break;
                 }
                 if rx.changed().await.is_err() {
