@@ -8,9 +8,17 @@ use std::path::PathBuf;
 pub enum Distortion {
     None,
     /// COLMAP SIMPLE_RADIAL / RADIAL: k1 (k2 = 0 for SIMPLE_RADIAL).
-    Radial { k1: f64, k2: f64 },
+    Radial {
+        k1: f64,
+        k2: f64,
+    },
     /// OpenCV / COLMAP OPENCV: k1 k2 p1 p2 (nerfstudio `k1 k2 p1 p2`).
-    OpenCv { k1: f64, k2: f64, p1: f64, p2: f64 },
+    OpenCv {
+        k1: f64,
+        k2: f64,
+        p1: f64,
+        p2: f64,
+    },
 }
 
 impl Distortion {
@@ -18,7 +26,9 @@ impl Distortion {
         match *self {
             Distortion::None => true,
             Distortion::Radial { k1, k2 } => k1 == 0.0 && k2 == 0.0,
-            Distortion::OpenCv { k1, k2, p1, p2 } => k1 == 0.0 && k2 == 0.0 && p1 == 0.0 && p2 == 0.0,
+            Distortion::OpenCv { k1, k2, p1, p2 } => {
+                k1 == 0.0 && k2 == 0.0 && p1 == 0.0 && p2 == 0.0
+            }
         }
     }
 }
@@ -104,7 +114,11 @@ pub struct LoadOptions {
 pub enum SceneError {
     /// The content of a file is malformed; `location` is a line, byte offset, field or frame.
     #[error("{file}: {location}: {message}")]
-    Malformed { file: String, location: String, message: String },
+    Malformed {
+        file: String,
+        location: String,
+        message: String,
+    },
     /// A required file or folder is missing.
     #[error("{file}: missing: {message}")]
     Missing { file: String, message: String },
@@ -113,7 +127,11 @@ pub enum SceneError {
     Invalid { file: String, message: String },
     /// An I/O failure on our side (disk full, permissions): not the user's fault.
     #[error("i/o error on {file}: {source}")]
-    Io { file: String, #[source] source: std::io::Error },
+    Io {
+        file: String,
+        #[source]
+        source: std::io::Error,
+    },
 }
 
 impl SceneError {
@@ -121,8 +139,16 @@ impl SceneError {
     pub fn is_user_error(&self) -> bool {
         !matches!(self, SceneError::Io { .. })
     }
-    pub fn malformed(file: impl Into<String>, location: impl Into<String>, message: impl Into<String>) -> Self {
-        SceneError::Malformed { file: file.into(), location: location.into(), message: message.into() }
+    pub fn malformed(
+        file: impl Into<String>,
+        location: impl Into<String>,
+        message: impl Into<String>,
+    ) -> Self {
+        SceneError::Malformed {
+            file: file.into(),
+            location: location.into(),
+            message: message.into(),
+        }
     }
 }
 
