@@ -14,6 +14,7 @@
 use std::path::Path;
 
 use crate::eval::EvalError;
+use crate::scene::ply::Ty;
 
 /// A labelled point cloud.
 #[derive(Debug, Clone, PartialEq)]
@@ -22,64 +23,6 @@ pub struct LabelledCloud {
     pub labels: Vec<u32>,
     pub instances: Option<Vec<u32>>,
     pub colors: Option<Vec<[u8; 3]>>,
-}
-
-#[derive(Debug, Clone, Copy, PartialEq)]
-enum Ty {
-    I8,
-    U8,
-    I16,
-    U16,
-    I32,
-    U32,
-    F32,
-    F64,
-}
-
-impl Ty {
-    fn parse(s: &str) -> Option<Ty> {
-        Some(match s {
-            "char" | "int8" => Ty::I8,
-            "uchar" | "uint8" => Ty::U8,
-            "short" | "int16" => Ty::I16,
-            "ushort" | "uint16" => Ty::U16,
-            "int" | "int32" => Ty::I32,
-            "uint" | "uint32" => Ty::U32,
-            "float" | "float32" => Ty::F32,
-            "double" | "float64" => Ty::F64,
-            _ => return None,
-        })
-    }
-    fn size(self) -> usize {
-        match self {
-            Ty::I8 | Ty::U8 => 1,
-            Ty::I16 | Ty::U16 => 2,
-            Ty::I32 | Ty::U32 | Ty::F32 => 4,
-            Ty::F64 => 8,
-        }
-    }
-    fn read(self, b: &[u8], le: bool) -> f64 {
-        macro_rules! get {
-            ($t:ty, $n:expr) => {{
-                let a: [u8; $n] = b[..$n].try_into().expect("slice has the type's size");
-                (if le {
-                    <$t>::from_le_bytes(a)
-                } else {
-                    <$t>::from_be_bytes(a)
-                }) as f64
-            }};
-        }
-        match self {
-            Ty::I8 => b[0] as i8 as f64,
-            Ty::U8 => b[0] as f64,
-            Ty::I16 => get!(i16, 2),
-            Ty::U16 => get!(u16, 2),
-            Ty::I32 => get!(i32, 4),
-            Ty::U32 => get!(u32, 4),
-            Ty::F32 => get!(f32, 4),
-            Ty::F64 => get!(f64, 8),
-        }
-    }
 }
 
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -258,7 +201,7 @@ pub fn parse_label_ply(bytes: &[u8], file: &str) -> Result<LabelledCloud, EvalEr
             None => {
                 let mut off = v * stride;
                 for (k, (_, t)) in props.iter().enumerate() {
-                    values[k] = t.read(&body[off..], format == Format::Le);
+                    values[k] = t.read_f64(&body[off..], format == Format::Be);
                     off += t.size();
                 }
             }

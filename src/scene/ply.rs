@@ -24,8 +24,9 @@ use super::types::{GaussianCloud, SceneError};
 /// Longest header accepted (bytes up to and including `end_header`).
 pub const MAX_HEADER_BYTES: usize = 1 << 20;
 
+/// A PLY scalar property type (also used by the label-PLY reader in `eval`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
-enum Ty {
+pub(crate) enum Ty {
     I8,
     U8,
     I16,
@@ -37,7 +38,7 @@ enum Ty {
 }
 
 impl Ty {
-    fn parse(s: &str) -> Option<Ty> {
+    pub(crate) fn parse(s: &str) -> Option<Ty> {
         Some(match s {
             "char" | "int8" => Ty::I8,
             "uchar" | "uint8" => Ty::U8,
@@ -50,7 +51,7 @@ impl Ty {
             _ => return None,
         })
     }
-    fn size(self) -> usize {
+    pub(crate) fn size(self) -> usize {
         match self {
             Ty::I8 | Ty::U8 => 1,
             Ty::I16 | Ty::U16 => 2,
@@ -397,6 +398,17 @@ enum Val {
     F32(f32),
     F64(f64),
     Int(i64),
+}
+
+impl Ty {
+    /// Reads one binary value of this type from the start of `b` as f64.
+    pub(crate) fn read_f64(self, b: &[u8], big_endian: bool) -> f64 {
+        match decode(b, self, big_endian) {
+            Val::F32(v) => v as f64,
+            Val::F64(v) => v,
+            Val::Int(v) => v as f64,
+        }
+    }
 }
 
 impl Val {
