@@ -396,7 +396,7 @@ pub fn bench(args: BenchArgs) -> CliResult {
             .join("fox");
         let iterations = args
             .fox_iterations
-            .unwrap_or(if args.quick { 100 } else { 3000 });
+            .unwrap_or(if args.quick { 20 } else { 3000 });
         let ds = load_dataset(&root)?;
         let cfg = TrainConfig {
             iterations,
