@@ -32,7 +32,7 @@ fn fox_quarter_resolution_reaches_24db_held_out() {
         ..Default::default()
     };
     let out = reconstruct(&ctx, &ds, &cfg, &mut |p| {
-        if p.iteration % 500 == 0 {
+        if p.iteration.is_multiple_of(500) {
             eprintln!(
                 "it {} loss {:.4} gaussians {}",
                 p.iteration, p.loss, p.n_gaussians
