@@ -106,6 +106,12 @@ pub struct BenchArgs {
     /// List adapters and exit.
     #[arg(long)]
     pub list_adapters: bool,
+    /// Gaussian counts for the render measurements (default 100000,1000000; quick: 100000).
+    #[arg(long, value_delimiter = ',')]
+    pub sizes: Option<Vec<usize>>,
+    /// Timed repetitions per size (default 5; quick: 2).
+    #[arg(long)]
+    pub reps: Option<usize>,
 }
 
 type BoxError = Box<dyn std::error::Error + Send + Sync>;
@@ -379,13 +385,17 @@ pub fn bench(args: BenchArgs) -> CliResult {
     let ctx = GpuContext::new(args.adapter)?;
     let adapter = ctx.adapter_name();
     eprintln!("adapter: {adapter}");
-    let sizes: &[usize] = if args.quick {
-        &[100_000]
+    let sizes = args.sizes.clone().unwrap_or(if args.quick {
+        vec![100_000]
     } else {
-        &[100_000, 1_000_000]
-    };
-    for &n in sizes {
-        bench_render(&ctx, n, if args.quick { 2 } else { 5 })?;
+        vec![100_000, 1_000_000]
+    });
+    let reps = args.reps.unwrap_or(if args.quick { 2 } else { 5 }).max(1);
+    for n in sizes {
+        if n == 0 {
+            return Err("--sizes: counts must be positive".into());
+        }
+        bench_render(&ctx, n, reps)?;
     }
     if !args.no_fox {
         let root = std::env::var_os("GG_DATA_DIR")
