@@ -27,6 +27,7 @@ const _: () = assert!(std::mem::size_of::<AdamUniform>() == 416);
 
 /// Adam hyper-parameters (3DGS uses beta 0.9 / 0.999 and eps 1e-15).
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
 pub struct AdamConfig {
     pub beta1: f32,
     pub beta2: f32,

@@ -32,7 +32,7 @@ use crate::scene::{Dataset, GaussianCloud, Point3};
 
 /// Training options; `Default` gives the 3DGS paper's values.
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
-#[serde(default)]
+#[serde(default, deny_unknown_fields)]
 pub struct TrainConfig {
     pub iterations: u32,
     /// Images and intrinsics are scaled by 1/downscale (fox at 1/4: 4).
@@ -598,5 +598,15 @@ mod tests {
         let partial: TrainConfig = serde_json::from_str(r#"{"iterations": 7}"#).unwrap();
         assert_eq!(partial.iterations, 7);
         assert_eq!(partial.densify_grad_threshold, 0.0002);
+    }
+
+    #[test]
+    fn train_config_malformed_json_is_rejected_naming_the_field() {
+        let typo = serde_json::from_str::<TrainConfig>(r#"{"iteratons": 7}"#).unwrap_err();
+        assert!(typo.to_string().contains("iteratons"), "{typo}");
+        let wrong =
+            serde_json::from_str::<TrainConfig>("{\n\"iterations\": \"many\"}").unwrap_err();
+        assert_eq!(wrong.line(), 2);
+        assert!(serde_json::from_str::<TrainConfig>(r#"{"background": [1, 2]}"#).is_err());
     }
 }
