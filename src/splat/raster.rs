@@ -121,15 +121,13 @@ pub struct Renderer {
     frame: Option<Frame>,
 }
 
+/// What the backward pass needs from the last forward pass.
 struct Frame {
     cam: CameraUniform,
-    stats: FrameStats,
-    depth_sorted: SortedIn,
     tile_sorted: SortedIn,
     n_tiles: u32,
     width: u32,
     height: u32,
-    settings: RenderSettings,
 }
 
 fn camera_uniform(
@@ -500,13 +498,10 @@ impl Renderer {
         ctx.queue.submit([enc.finish()]);
         self.frame = Some(Frame {
             cam: cu,
-            stats,
-            depth_sorted,
             tile_sorted,
             n_tiles,
             width: cam.width,
             height: cam.height,
-            settings: opts.settings.clone(),
         });
         Ok(stats)
     }
@@ -557,7 +552,6 @@ impl Renderer {
             .write_buffer(&self.cam_u, 0, bytemuck::bytes_of(&cu));
         ctx.queue
             .write_buffer(need(&self.pix.dl), 0, bytemuck::cast_slice(dl_dimage));
-        let _ = (f.stats, f.depth_sorted, &f.settings);
         let s = &self.slots;
         let mut enc = ctx.device.create_command_encoder(&Default::default());
         enc.clear_buffer(need(&s.grad_a), 0, None);
@@ -615,17 +609,6 @@ impl Renderer {
         }
         ctx.queue.submit([enc.finish()]);
         Ok(())
-    }
-
-    /// Splat-space gradients of the last backward, per slot (for tests): (mean+conic.xy,
-    /// conic.z+opacity, colour) and the slot → Gaussian map.
-    #[doc(hidden)]
-    pub fn read_slot_meta(&self, ctx: &GpuContext) -> Result<Vec<u32>, SplatError> {
-        let f = self
-            .frame
-            .as_ref()
-            .ok_or_else(|| SplatError::invalid("frame", "no forward pass yet"))?;
-        ctx.read(need(&self.slots.meta), 0, 2 * f.stats.visible as usize)
     }
 }
 
