@@ -20,7 +20,7 @@ fn oracle_without_noise_reproduces_gt_masks_objects_and_relations() {
     let mut n_rel = 0;
     for v in &out.views {
         let m = FrameMasks::read(dir.path(), &v.name, &out.gt).unwrap();
-        let p = oracle.perceive(&m).unwrap();
+        let p = oracle.perceive_frame(&m).unwrap();
         assert_eq!(p.levels.len(), 3);
         // Level 1: every pixel's mask covers exactly the GT instance's pixels.
         let mut mask_of: HashMap<u32, i32> = HashMap::new();
@@ -98,7 +98,7 @@ fn oracle_features_rank_the_named_category_first() {
     let emb = TrigramEmbedder::new();
     let oracle = Oracle::new(&out.gt, &emb, OracleNoise::none(), 0).unwrap();
     let m = FrameMasks::read(dir.path(), &out.views[0].name, &out.gt).unwrap();
-    let p = oracle.perceive(&m).unwrap();
+    let p = oracle.perceive_frame(&m).unwrap();
     for o in &p.objects {
         let q = emb.embed_one(&o.category);
         // Among object-level masks, the best match for the category name is one of that category.
@@ -133,12 +133,12 @@ fn oracle_noise_acts_as_configured() {
     let m = FrameMasks::read(dir.path(), &out.views[1].name, &out.gt).unwrap();
     let clean = Oracle::new(&out.gt, &emb, OracleNoise::none(), 0)
         .unwrap()
-        .perceive(&m)
+        .perceive_frame(&m)
         .unwrap();
     let run = |noise: OracleNoise| {
         Oracle::new(&out.gt, &emb, noise, 1)
             .unwrap()
-            .perceive(&m)
+            .perceive_frame(&m)
             .unwrap()
     };
 
@@ -258,13 +258,13 @@ fn oracle_rejects_bad_inputs() {
     m.levels[1][0] = 60_000;
     assert!(
         oracle
-            .perceive(&m)
+            .perceive_frame(&m)
             .unwrap_err()
             .to_string()
             .contains("60000")
     );
     m.levels.pop();
-    assert!(oracle.perceive(&m).is_err());
+    assert!(oracle.perceive_frame(&m).is_err());
 }
 
 #[test]
@@ -359,7 +359,7 @@ fn metrics_score_gt_against_itself_and_known_perturbations() {
     let mut preds = Vec::new();
     for v in out.views.iter().take(3) {
         let m = FrameMasks::read(dir.path(), &v.name, gt).unwrap();
-        let p = eroded.perceive(&m).unwrap();
+        let p = eroded.perceive_frame(&m).unwrap();
         for o in &p.objects {
             let id = gt
                 .objects
@@ -440,5 +440,79 @@ fn metrics_score_gt_against_itself_and_known_perturbations() {
             assert_eq!(r[0], 0.0, "{p}");
         }
         assert_eq!(r[2], 1.0, "{p}");
+    }
+}
+
+#[test]
+fn oracle_serves_as_perception_source_for_a_dataset_folder() {
+    use gaussiangraph::perceive::PerceptionSource;
+    let (dir, out) = synth_tiny(12);
+    let emb = TrigramEmbedder::new();
+    let src = Oracle::from_dir(dir.path(), &emb, OracleNoise::none(), 0).unwrap();
+    let name = &out.views[3].name;
+    let via_trait = PerceptionSource::perceive(&src, name, &[]).unwrap();
+    let m = FrameMasks::read(dir.path(), name, &out.gt).unwrap();
+    assert_eq!(via_trait, src.perceive_frame(&m).unwrap());
+    assert_eq!(via_trait.image, *name);
+    let noisy = Oracle::from_dir(
+        dir.path(),
+        &emb,
+        OracleNoise {
+            drop_mask: 0.2,
+            ..OracleNoise::none()
+        },
+        0,
+    )
+    .unwrap();
+    assert_ne!(src.fingerprint(), noisy.fingerprint());
+    let e = PerceptionSource::perceive(&src, "frame_99999.png", &[]).unwrap_err();
+    assert!(e.to_string().contains("frame_99999.png"), "{e}");
+    assert!(matches!(
+        e,
+        gaussiangraph::perceive::PerceiveError::Io { .. }
+    ));
+    // Without a folder the oracle says how to build one that has it.
+    let bare = Oracle::new(&out.gt, &emb, OracleNoise::none(), 0).unwrap();
+    assert!(
+        bare.perceive_image(name)
+            .unwrap_err()
+            .to_string()
+            .contains("from_dir")
+    );
+}
+
+#[test]
+fn oracle_minilm_features_find_objects_by_meaning() {
+    let Some(enc) = eval_common::minilm() else {
+        return;
+    };
+    use gaussiangraph::perceive::TextEmbedder;
+    let (dir, out) = synth_tiny(13);
+    let oracle = Oracle::new(&out.gt, &enc, OracleNoise::none(), 0).unwrap();
+    // Gather one object-level feature per visible object over all views.
+    let mut feats: HashMap<String, (String, Vec<f32>)> = HashMap::new();
+    for v in &out.views {
+        let m = FrameMasks::read(dir.path(), &v.name, &out.gt).unwrap();
+        let p = oracle.perceive_frame(&m).unwrap();
+        for o in &p.objects {
+            feats
+                .entry(o.caption.clone())
+                .or_insert_with(|| (o.category.clone(), p.masks[o.mask as usize].feature.clone()));
+        }
+    }
+    assert!(feats.len() >= 5, "{} objects seen", feats.len());
+    for (query, want) in [
+        ("something to drink from", "mug"),
+        ("something to sit on", "chair"),
+    ] {
+        let q = enc.embed(&[query]).unwrap().remove(0);
+        let (best_cat, best) = feats
+            .values()
+            .map(|(c, f)| (c.as_str(), cosine(&q, f)))
+            .max_by(|a, b| a.1.total_cmp(&b.1))
+            .unwrap();
+        assert_eq!(best_cat, want, "{query:?} → {best_cat} ({best})");
+        // Not by string match: the query shares no word with the category name.
+        assert!(!query.contains(want));
     }
 }

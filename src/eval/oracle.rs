@@ -23,6 +23,7 @@
 //! in `levels` index `masks` and every mask has at least one pixel.
 
 use std::collections::{BTreeMap, BTreeSet, HashMap};
+use std::path::{Path, PathBuf};
 
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -30,7 +31,9 @@ use rand_chacha::ChaCha8Rng;
 use crate::eval::EvalError;
 use crate::eval::synth::gt::{FrameMasks, GroundTruth};
 use crate::eval::synth::scene::ObjectKind;
-use crate::perceive::{ImagePerception, MaskInfo, ObjectInfo, Relation, TextEmbedder};
+use crate::perceive::{
+    ImagePerception, MaskInfo, ObjectInfo, PerceiveError, PerceptionSource, Relation, TextEmbedder,
+};
 
 /// How far the oracle departs from the truth. Probabilities are per mask or per relation;
 /// the spurious rates are expected counts per image.
@@ -115,8 +118,12 @@ impl Default for OracleNoise {
 }
 
 /// The oracle for one ground-truth scene, with the embeddings of every object, part and group.
-pub struct Oracle<'a> {
-    gt: &'a GroundTruth,
+/// Built with [`Oracle::from_dir`] it also reads each image's masks itself and serves as a
+/// [`PerceptionSource`] for the perception pipeline.
+pub struct Oracle {
+    gt: GroundTruth,
+    dir: Option<PathBuf>,
+    dim: usize,
     noise: OracleNoise,
     seed: u64,
     object_feat: Vec<Vec<f32>>,
@@ -144,9 +151,10 @@ pub fn object_text(category: &str, caption: &str) -> String {
     format!("{category}: {caption}")
 }
 
-impl<'a> Oracle<'a> {
+impl Oracle {
+    /// The oracle for `gt` (cloned); frames are passed to [`Oracle::perceive_frame`].
     pub fn new(
-        gt: &'a GroundTruth,
+        gt: &GroundTruth,
         embedder: &dyn TextEmbedder,
         noise: OracleNoise,
         seed: u64,
@@ -205,13 +213,42 @@ impl<'a> Oracle<'a> {
             Ok(out.into_iter().map(normalise).collect())
         };
         Ok(Oracle {
-            gt,
+            gt: gt.clone(),
+            dir: None,
+            dim: embedder.dim(),
             noise,
             seed,
             object_feat: embed(&obj_texts)?,
             part_feat: embed(&part_texts)?,
             group_feat: embed(&group_texts)?,
         })
+    }
+
+    /// The oracle for the synthetic dataset in `dir` (its `gt.json` and `masks/`).
+    pub fn from_dir(
+        dir: &Path,
+        embedder: &dyn TextEmbedder,
+        noise: OracleNoise,
+        seed: u64,
+    ) -> Result<Self, EvalError> {
+        let gt = GroundTruth::read(dir)?;
+        let mut o = Oracle::new(&gt, embedder, noise, seed)?;
+        o.dir = Some(dir.to_path_buf());
+        Ok(o)
+    }
+
+    pub fn ground_truth(&self) -> &GroundTruth {
+        &self.gt
+    }
+
+    /// Read the masks of `image` from the dataset folder and perceive it.
+    pub fn perceive_image(&self, image: &str) -> Result<ImagePerception, EvalError> {
+        let dir = self.dir.as_deref().ok_or_else(|| EvalError::Invalid {
+            what: "oracle".into(),
+            message: "built without a dataset folder; use Oracle::from_dir".into(),
+        })?;
+        let frame = FrameMasks::read(dir, image, &self.gt)?;
+        self.perceive_frame(&frame)
     }
 
     fn feature(&self, level: usize, id: u32) -> &[f32] {
@@ -224,7 +261,7 @@ impl<'a> Oracle<'a> {
     }
 
     /// Perception of one image from its GT id maps.
-    pub fn perceive(&self, frame: &FrameMasks) -> Result<ImagePerception, EvalError> {
+    pub fn perceive_frame(&self, frame: &FrameMasks) -> Result<ImagePerception, EvalError> {
         let (w, h) = (frame.width as usize, frame.height as usize);
         if frame.levels.len() != 3 || frame.levels.iter().any(|l| l.len() != w * h) {
             return Err(EvalError::Invalid {
@@ -495,6 +532,46 @@ impl<'a> Oracle<'a> {
                 });
             }
         }
+    }
+}
+
+impl PerceptionSource for Oracle {
+    /// Changes with the scene, the noise, the seed and the embedding dimension.
+    fn fingerprint(&self) -> String {
+        format!(
+            "gt-oracle/v1 scene={}/{} objects={} seed={} dim={} noise={}",
+            self.gt.preset,
+            self.gt.seed,
+            self.gt.objects.len(),
+            self.seed,
+            self.dim,
+            serde_json::to_string(&self.noise).expect("noise serialises")
+        )
+    }
+
+    /// The image bytes are not needed: the oracle reads the GT masks of `image_name`.
+    fn perceive(
+        &self,
+        image_name: &str,
+        _encoded: &[u8],
+    ) -> Result<ImagePerception, PerceiveError> {
+        self.perceive_image(image_name).map_err(|e| match e {
+            EvalError::Io { path, source } => PerceiveError::Io { file: path, source },
+            EvalError::Malformed {
+                file,
+                location,
+                message,
+            } => PerceiveError::Malformed {
+                file,
+                location,
+                message,
+            },
+            EvalError::Embed(inner) => inner,
+            other => PerceiveError::Model {
+                model: "gt-oracle".into(),
+                message: other.to_string(),
+            },
+        })
     }
 }
 

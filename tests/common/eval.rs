@@ -66,3 +66,28 @@ pub fn synth_tiny(seed: u64) -> (tempfile::TempDir, gaussiangraph::eval::synth::
     let out = gaussiangraph::eval::synth::synthesize(&opts).expect("synthesis succeeds");
     (dir, out)
 }
+
+/// The real MiniLM encoder from `GG_MODEL_DIR` (ONNX Runtime via `ORT_DYLIB_PATH`), or `None`
+/// after a loud skip message (a panic under `CI=true`).
+pub fn minilm() -> Option<gaussiangraph::perceive::text::TextEncoder> {
+    let skip = |why: String| {
+        let msg = format!(
+            "{why} — run scripts/setup_models.sh and source ~/.cache/gaussiangraph/models/env.sh"
+        );
+        if std::env::var("CI").is_ok_and(|v| v == "true" || v == "1") {
+            panic!("CI: MiniLM prerequisite missing: {msg}");
+        }
+        eprintln!("\n!!!!! SKIPPING MiniLM oracle test: {msg} !!!!!\n");
+        None
+    };
+    if !std::env::var_os("ORT_DYLIB_PATH").is_some_and(|p| std::path::Path::new(&p).is_file()) {
+        return skip("ORT_DYLIB_PATH does not name the onnxruntime library".into());
+    }
+    let Some(dir) = std::env::var_os("GG_MODEL_DIR").map(std::path::PathBuf::from) else {
+        return skip("GG_MODEL_DIR is not set".into());
+    };
+    match gaussiangraph::perceive::text::TextEncoder::from_model_dir(&dir) {
+        Ok(e) => Some(e),
+        Err(e) => skip(format!("MiniLM does not load from {}: {e}", dir.display())),
+    }
+}

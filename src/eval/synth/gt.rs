@@ -193,7 +193,8 @@ pub fn write_id_png(path: &Path, width: u32, height: u32, ids: &[u32]) -> Result
 
 /// Read a 16-bit (or 8-bit) grayscale PNG id map.
 pub fn read_id_png(path: &Path) -> Result<(u32, u32, Vec<u32>), EvalError> {
-    let img = image::open(path).map_err(|e| EvalError::Image {
+    let bytes = std::fs::read(path).map_err(|e| EvalError::io(path, e))?;
+    let img = image::load_from_memory(&bytes).map_err(|e| EvalError::Image {
         path: path.display().to_string(),
         message: e.to_string(),
     })?;
