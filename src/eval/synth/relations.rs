@@ -376,3 +376,186 @@ pub fn expressions(s: &SynthScene) -> Vec<Expression> {
     }
     out
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::eval::synth::scene::{Part, SceneObject, Shape, Texture};
+    use glam::DVec3;
+
+    fn obj(
+        cat: &str,
+        kind: ObjectKind,
+        min: [f64; 3],
+        max: [f64; 3],
+        at: [f64; 3],
+        yaw: f64,
+    ) -> SceneObject {
+        let p = Part {
+            name: "body".into(),
+            shape: Shape::Box {
+                min: DVec3::from_array(min),
+                max: DVec3::from_array(max),
+            },
+            rgb: [0.5; 3],
+            texture: Texture::Solid,
+            gloss: 0.0,
+        };
+        let mut o = SceneObject::new(cat, kind, vec![p]);
+        o.position = DVec3::from_array(at);
+        o.yaw = yaw;
+        o
+    }
+
+    /// Floor; a table (top 0.71–0.75, clear below) at (2, 2); a mug on it; a box under it; a
+    /// chair west of the table facing it (+x); a second chair far away; a cabinet north of the
+    /// chair and a crate on the floor between the two.
+    fn scene() -> SynthScene {
+        let mut floor = obj(
+            "floor",
+            ObjectKind::Structure,
+            [0.0, 0.0, -0.05],
+            [5.0, 5.0, 0.0],
+            [0.0; 3],
+            0.0,
+        );
+        floor.support = None;
+        let mut table = obj(
+            "table",
+            ObjectKind::Furniture,
+            [-0.4, -0.6, 0.0],
+            [0.4, 0.6, 0.75],
+            [2.0, 2.0, 0.0],
+            0.0,
+        );
+        table.under_clearance = 0.71;
+        table.support = Some((1, SupportKind::Floor));
+        let mut mug = obj(
+            "mug",
+            ObjectKind::Small,
+            [-0.04, -0.04, 0.0],
+            [0.04, 0.04, 0.1],
+            [2.1, 2.0, 0.75],
+            0.0,
+        );
+        mug.support = Some((2, SupportKind::On));
+        let mut bx = obj(
+            "box",
+            ObjectKind::Small,
+            [-0.1, -0.1, 0.0],
+            [0.1, 0.1, 0.3],
+            [2.0, 2.0, 0.0],
+            0.0,
+        );
+        bx.support = Some((1, SupportKind::Floor));
+        let mut chair = obj(
+            "chair",
+            ObjectKind::Furniture,
+            [-0.22, -0.22, 0.0],
+            [0.22, 0.22, 0.9],
+            [1.3, 2.0, 0.0],
+            0.0,
+        );
+        chair.has_front = true;
+        chair.support = Some((1, SupportKind::Floor));
+        let mut chair2 = obj(
+            "chair",
+            ObjectKind::Furniture,
+            [-0.22, -0.22, 0.0],
+            [0.22, 0.22, 0.9],
+            [4.5, 4.5, 0.0],
+            0.0,
+        );
+        chair2.has_front = true;
+        chair2.support = Some((1, SupportKind::Floor));
+        let mut cabinet = obj(
+            "cabinet",
+            ObjectKind::Furniture,
+            [-0.25, -0.4, 0.0],
+            [0.25, 0.4, 0.9],
+            [1.3, 4.0, 0.0],
+            0.0,
+        );
+        cabinet.support = Some((1, SupportKind::Floor));
+        let mut crate_ = obj(
+            "crate",
+            ObjectKind::Small,
+            [-0.1, -0.1, 0.0],
+            [0.1, 0.1, 0.2],
+            [1.3, 3.0, 0.0],
+            0.0,
+        );
+        crate_.support = Some((1, SupportKind::Floor));
+        let mut objects = vec![floor, table, mug, bx, chair, chair2, cabinet, crate_];
+        for (i, o) in objects.iter_mut().enumerate() {
+            o.id = i as u32 + 1;
+        }
+        SynthScene {
+            preset: "t".into(),
+            seed: 0,
+            size: DVec3::new(5.0, 5.0, 2.5),
+            objects,
+            light: DVec3::new(2.5, 2.5, 2.4),
+        }
+    }
+
+    #[test]
+    fn holds_matches_hand_built_scene() {
+        let s = scene();
+        let (table, mug, bx, chair, chair2, cabinet, crate_) = (2, 3, 4, 5, 6, 7, 8);
+        assert!(holds(&s, "on", mug, table));
+        assert!(!holds(&s, "on", table, mug));
+        assert!(!holds(&s, "on", bx, table), "the box is under, not on");
+        assert!(holds(&s, "under", bx, table));
+        assert!(!holds(&s, "under", mug, table));
+        // Chair edge at x = 1.52, table edge at 1.6: a gap of 8 cm.
+        assert!(holds(&s, "next to", chair, table));
+        assert!(!holds(&s, "next to", chair2, table));
+        // The chair faces +x, towards the table: the table is in front of it.
+        assert!(holds(&s, "in front of", table, chair));
+        assert!(!holds(&s, "behind", table, chair));
+        // The crate at y = 3 is on the chair's left (+y when facing +x) beyond its side.
+        assert!(holds(&s, "left of", crate_, chair));
+        assert!(!holds(&s, "right of", crate_, chair));
+        assert!(between(&s, crate_, chair, cabinet));
+        assert!(!between(&s, mug, chair, cabinet), "different height");
+        // Structure takes part in nothing.
+        assert!(!holds(&s, "on", table, 1));
+    }
+
+    #[test]
+    fn group_roots_follow_supports() {
+        let s = scene();
+        let r = group_roots(&s);
+        assert_eq!(r[2], 2, "the mug's group is the table");
+        assert_eq!(r[3], 4, "the box on the floor is its own group");
+        assert_eq!(r[0], 1);
+    }
+
+    #[test]
+    fn resolve_superlative_picks_nearest_per_anchor() {
+        let s = scene();
+        // Two chairs, one cabinet: "the chair closest to the cabinet" is the first chair.
+        let e = Expression {
+            id: 0,
+            utterance: "the chair closest to the cabinet".into(),
+            reference_type: ReferenceType::Superlative,
+            relation: "closest".into(),
+            target: 5,
+            target_category: "chair".into(),
+            anchors: vec![7],
+            anchor_categories: vec!["cabinet".into()],
+            distractors: vec![6],
+            hard: false,
+        };
+        assert_eq!(resolve(&s, &e), vec![5]);
+        // With two chairs as anchors, each picks its own nearest target; both pick the only
+        // cabinet, so the answer is still unique.
+        let e2 = Expression {
+            target_category: "cabinet".into(),
+            anchor_categories: vec!["chair".into()],
+            ..e
+        };
+        assert_eq!(resolve(&s, &e2), vec![7]);
+    }
+}
