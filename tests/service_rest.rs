@@ -506,7 +506,10 @@ async fn upload_and_image_limits_answer_413_and_store_nothing() {
         s.limits.max_upload_bytes = 64 * 1024;
     })
     .await;
-    let (s, body) = upload_tar(&d, fox_tar("colmap"), "").await;
+    // Just over the limit: small enough that the client has sent it all before the daemon
+    // answers 413 and closes (a 25 MB body would race the close and see a broken pipe).
+    let over = common::tar_of(&[("transforms.json", vec![b' '; 80 * 1024])]);
+    let (s, body) = upload_tar(&d, over, "").await;
     assert_eq!(s, 413, "{body}");
     assert!(
         body["error"]["message"]
