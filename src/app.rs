@@ -39,6 +39,9 @@ pub enum AppError {
     Conflict { message: String },
     #[error("missing or invalid bearer token")]
     Unauthorized,
+    /// A resource the request needs is missing on this machine (e.g. no GPU adapter).
+    #[error("{message}")]
+    Unavailable { message: String },
     #[error("internal error")]
     Internal { message: String },
 }
@@ -65,6 +68,7 @@ impl AppError {
             AppError::QueueFull { .. } => "queue_full",
             AppError::Conflict { .. } => "conflict",
             AppError::Unauthorized => "unauthenticated",
+            AppError::Unavailable { .. } => "unavailable",
             AppError::Internal { .. } => "internal",
         }
     }
@@ -281,7 +285,53 @@ pub struct App {
     pub store: Store,
     pub registry: Registry,
     pub submitted: Arc<tokio::sync::Notify>,
+    render: Arc<RenderState>,
 }
+
+/// The request path's GPU device (opened on the first render) and the last scene's Gaussians,
+/// kept while the file is unchanged so repeated renders of one scene skip parsing the PLY.
+#[derive(Default)]
+struct RenderState {
+    gpu: std::sync::Mutex<Option<Arc<crate::splat::GpuContext>>>,
+    cloud: std::sync::Mutex<Option<CachedCloud>>,
+}
+
+struct CachedCloud {
+    path: PathBuf,
+    len: u64,
+    modified: Option<std::time::SystemTime>,
+    cloud: Arc<crate::scene::GaussianCloud>,
+}
+
+/// A camera for [`App::render`]: a scene view, or a look-at camera.
+#[derive(Debug, Clone, PartialEq)]
+pub enum RenderCamera {
+    View {
+        index: usize,
+        downscale: u32,
+    },
+    LookAt {
+        eye: [f64; 3],
+        target: [f64; 3],
+        up: [f64; 3],
+        fov_deg: f64,
+        width: u32,
+        height: u32,
+    },
+}
+
+/// What [`App::render`] draws.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RenderRequest {
+    pub camera: RenderCamera,
+    /// Only the Gaussians of this cluster id.
+    pub cluster: Option<u32>,
+    pub antialias: bool,
+    pub background: [f32; 3],
+}
+
+/// Largest rendered side in pixels.
+pub const MAX_RENDER_SIDE: u32 = 8192;
 
 impl App {
     pub fn new(settings: Arc<Settings>, store: Store, registry: Registry) -> App {
@@ -290,6 +340,7 @@ impl App {
             store,
             registry,
             submitted: Arc::new(tokio::sync::Notify::new()),
+            render: Arc::new(RenderState::default()),
         }
     }
 
@@ -475,6 +526,118 @@ impl App {
             });
         }
         Ok(p)
+    }
+
+    /// Renders the scene's Gaussians for a camera and returns a PNG (RGBA, alpha = coverage).
+    pub async fn render(&self, scene_id: &str, req: RenderRequest) -> AppResult<Vec<u8>> {
+        let path = self.gaussians_path(scene_id).await?;
+        let camera = match req.camera {
+            RenderCamera::View { index, downscale } => {
+                if downscale == 0 {
+                    return Err(AppError::bad(
+                        "invalid_camera",
+                        "downscale: must be at least 1",
+                    ));
+                }
+                let views = self.store.scene_views(scene_id).await?;
+                let view = views.get(index).ok_or_else(|| {
+                    AppError::bad(
+                        "invalid_camera",
+                        format!(
+                            "view: {index} is out of range (the scene has {} views)",
+                            views.len()
+                        ),
+                    )
+                })?;
+                crate::splat::Camera::from_view(view, downscale)
+            }
+            RenderCamera::LookAt {
+                eye,
+                target,
+                up,
+                fov_deg,
+                width,
+                height,
+            } => {
+                for (k, v) in [("width", width), ("height", height)] {
+                    if v == 0 || v > MAX_RENDER_SIDE {
+                        return Err(AppError::bad(
+                            "invalid_camera",
+                            format!("{k}: {v} is outside 1..={MAX_RENDER_SIDE}"),
+                        ));
+                    }
+                }
+                crate::splat::Camera::look_at(
+                    glam::DVec3::from_array(eye),
+                    glam::DVec3::from_array(target),
+                    glam::DVec3::from_array(up),
+                    fov_deg,
+                    width,
+                    height,
+                )
+                .map_err(|e| AppError::bad("invalid_camera", e.to_string()))?
+            }
+        };
+        if camera.width > MAX_RENDER_SIDE || camera.height > MAX_RENDER_SIDE {
+            return Err(AppError::bad(
+                "invalid_camera",
+                format!(
+                    "the view renders at {}×{}, above {MAX_RENDER_SIDE}; use a larger downscale",
+                    camera.width, camera.height
+                ),
+            ));
+        }
+        let state = self.render.clone();
+        tokio::task::spawn_blocking(move || -> AppResult<Vec<u8>> {
+            let cloud = state.cloud_at(&path)?;
+            if let Some(c) = req.cluster
+                && !cloud.cluster_ids.contains(&c)
+            {
+                return Err(AppError::bad(
+                    "invalid_cluster",
+                    if cloud.cluster_ids.is_empty() {
+                        format!("cluster: {c}: the scene's Gaussians are not clustered")
+                    } else {
+                        format!("cluster: no Gaussian has cluster id {c}")
+                    },
+                ));
+            }
+            // One render at a time: each holds a frame's buffers on the device.
+            let mut gpu = state.gpu.lock().expect("render gpu");
+            if gpu.is_none() {
+                if crate::jobs::adapter_count() == 0 {
+                    return Err(AppError::Unavailable {
+                        message: "rendering needs a GPU adapter and this machine has none".into(),
+                    });
+                }
+                *gpu = Some(Arc::new(
+                    crate::splat::GpuContext::new(None).map_err(AppError::internal)?,
+                ));
+            }
+            let ctx = gpu.as_ref().expect("opened").clone();
+            let opts = crate::splat::render::CloudRenderOptions {
+                subset: req
+                    .cluster
+                    .map(crate::splat::render::Subset::Cluster)
+                    .unwrap_or_default(),
+                background: req.background,
+                antialias: req.antialias,
+                max_sh_degree: None,
+            };
+            let img =
+                crate::splat::render::render_cloud(&ctx, &cloud, &camera, &opts).map_err(|e| {
+                    match e {
+                        crate::splat::SplatError::TooLarge { .. }
+                        | crate::splat::SplatError::InvalidCamera(_) => {
+                            AppError::bad("invalid_camera", e.to_string())
+                        }
+                        other => AppError::internal(other),
+                    }
+                })?;
+            img.png().map_err(AppError::internal)
+        })
+        .await
+        .map_err(AppError::internal)?
     }
 
     pub async fn list_scenes(&self) -> AppResult<Vec<SceneRecord>> {
@@ -695,6 +858,32 @@ fn camera_summaries(d: &Dataset) -> Vec<CameraSummary> {
             .n_views += 1;
     }
     groups.into_values().collect()
+}
+
+impl RenderState {
+    /// The Gaussians in `path`, parsed once per version of the file.
+    fn cloud_at(&self, path: &Path) -> AppResult<Arc<crate::scene::GaussianCloud>> {
+        let meta = std::fs::metadata(path).map_err(AppError::internal)?;
+        let (len, modified) = (meta.len(), meta.modified().ok());
+        let mut slot = self.cloud.lock().expect("render cloud");
+        if let Some(c) = slot.as_ref()
+            && c.path == path
+            && c.len == len
+            && c.modified == modified
+        {
+            return Ok(c.cloud.clone());
+        }
+        let bytes = std::fs::read(path).map_err(AppError::internal)?;
+        let cloud =
+            Arc::new(crate::scene::read_ply(&bytes, "gaussians.ply").map_err(AppError::internal)?);
+        *slot = Some(CachedCloud {
+            path: path.to_path_buf(),
+            len,
+            modified,
+            cloud: cloud.clone(),
+        });
+        Ok(cloud)
+    }
 }
 
 #[cfg(test)]

@@ -22,6 +22,11 @@ pub struct Settings {
     pub auth: AuthSettings,
     pub limits: LimitSettings,
     pub log: LogSettings,
+    /// The `perceive` job's models and thresholds (see `crate::perceive::PerceiveConfig`).
+    pub perceive: crate::perceive::PerceiveConfig,
+    /// Defaults of the `reconstruct` job (a `crate::splat::train::TrainConfig`); a job's params
+    /// override them key by key.
+    pub reconstruct: crate::splat::train::TrainConfig,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -102,6 +107,8 @@ impl Default for Settings {
             auth: AuthSettings::default(),
             limits: LimitSettings::default(),
             log: LogSettings::default(),
+            perceive: crate::perceive::PerceiveConfig::default(),
+            reconstruct: crate::splat::train::TrainConfig::default(),
         }
     }
 }
@@ -271,6 +278,33 @@ impl Settings {
         }
         if !matches!(self.log.format.as_str(), "text" | "json") {
             return bad("log.format", "must be \"text\" or \"json\"");
+        }
+        if let Err(e) = self.perceive.validate() {
+            return Err(ConfigError::Invalid(match e {
+                crate::perceive::PerceiveError::Malformed {
+                    location, message, ..
+                } => format!("perceive.{location}: {message}"),
+                other => format!("perceive: {other}"),
+            }));
+        }
+        let r = &self.reconstruct;
+        if r.iterations == 0 {
+            return bad("reconstruct.iterations", "must be at least 1");
+        }
+        if r.downscale == 0 {
+            return bad("reconstruct.downscale", "must be at least 1");
+        }
+        if r.sh_degree > 3 {
+            return bad("reconstruct.sh_degree", "must be 0..=3");
+        }
+        if r.feature_dim > 16 {
+            return bad("reconstruct.feature_dim", "must be 0..=16");
+        }
+        if r.checkpoint_dir.is_some() {
+            return bad(
+                "reconstruct.checkpoint_dir",
+                "is set by the daemon (scenes/<id>/splat/checkpoints); leave it out",
+            );
         }
         Ok(())
     }

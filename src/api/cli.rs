@@ -79,6 +79,43 @@ pub enum SceneCommand {
         #[command(flatten)]
         client: ClientArgs,
     },
+    /// Render the scene's Gaussians to a PNG (`--view I`, or `--eye x,y,z --target x,y,z`).
+    Render {
+        id: String,
+        #[arg(long, default_value = "render.png")]
+        out: PathBuf,
+        #[arg(long)]
+        view: Option<usize>,
+        #[arg(long)]
+        downscale: Option<u32>,
+        #[arg(long)]
+        eye: Option<String>,
+        #[arg(long)]
+        target: Option<String>,
+        #[arg(long)]
+        up: Option<String>,
+        #[arg(long)]
+        fov_deg: Option<f64>,
+        #[arg(long)]
+        width: Option<u32>,
+        #[arg(long)]
+        height: Option<u32>,
+        /// Draw only this cluster.
+        #[arg(long)]
+        cluster: Option<u32>,
+        #[arg(long)]
+        antialias: bool,
+        #[command(flatten)]
+        client: ClientArgs,
+    },
+    /// Download the scene's Gaussians as an Inria .ply.
+    Gaussians {
+        id: String,
+        #[arg(long, default_value = "gaussians.ply")]
+        out: PathBuf,
+        #[command(flatten)]
+        client: ClientArgs,
+    },
 }
 
 #[derive(Debug, clap::Subcommand)]
@@ -181,6 +218,22 @@ impl Client {
             Some(t) => r.bearer_auth(t),
             None => r,
         }
+    }
+
+    /// The raw body of a successful response; an error body becomes the error's message.
+    pub async fn bytes(
+        &self,
+        r: reqwest::RequestBuilder,
+    ) -> Result<Vec<u8>, Box<dyn std::error::Error + Send + Sync>> {
+        let resp = r.send().await?;
+        let status = resp.status();
+        let body = resp.bytes().await?;
+        if !status.is_success() {
+            let v: serde_json::Value = serde_json::from_slice(&body).unwrap_or_default();
+            let msg = v["error"]["message"].as_str().unwrap_or("request failed");
+            return Err(format!("{status}: {msg}").into());
+        }
+        Ok(body.to_vec())
     }
 
     async fn json(
@@ -421,8 +474,67 @@ pub fn scene(c: SceneCommand) -> CliResult {
                 eprintln!("deleted {id}");
                 Ok(())
             }
+            SceneCommand::Render {
+                id,
+                out,
+                view,
+                downscale,
+                eye,
+                target,
+                up,
+                fov_deg,
+                width,
+                height,
+                cluster,
+                antialias,
+                client,
+            } => {
+                let mut q: Vec<(&str, String)> = Vec::new();
+                let mut add = |k, v: Option<String>| {
+                    if let Some(v) = v {
+                        q.push((k, v));
+                    }
+                };
+                add("view", view.map(|v| v.to_string()));
+                add("downscale", downscale.map(|v| v.to_string()));
+                add("eye", eye);
+                add("target", target);
+                add("up", up);
+                add("fov_deg", fov_deg.map(|v| v.to_string()));
+                add("width", width.map(|v| v.to_string()));
+                add("height", height.map(|v| v.to_string()));
+                add("cluster", cluster.map(|v| v.to_string()));
+                add("antialias", antialias.then(|| "true".to_string()));
+                let cl = Client::new(&client.server, client.token);
+                let png = cl
+                    .bytes(
+                        cl.req(reqwest::Method::GET, &format!("/v1/scenes/{id}/render"))
+                            .query(&q),
+                    )
+                    .await?;
+                write_file(&out, &png)?;
+                eprintln!("wrote {} ({} bytes)", out.display(), png.len());
+                Ok(())
+            }
+            SceneCommand::Gaussians { id, out, client } => {
+                let cl = Client::new(&client.server, client.token);
+                let ply = cl
+                    .bytes(cl.req(reqwest::Method::GET, &format!("/v1/scenes/{id}/gaussians")))
+                    .await?;
+                write_file(&out, &ply)?;
+                eprintln!("wrote {} ({} bytes)", out.display(), ply.len());
+                Ok(())
+            }
         }
     })
+}
+
+/// Writes via a temporary name and a rename.
+fn write_file(path: &Path, bytes: &[u8]) -> CliResult {
+    let tmp = path.with_extension("part");
+    std::fs::write(&tmp, bytes).map_err(|e| format!("{}: {e}", tmp.display()))?;
+    std::fs::rename(&tmp, path).map_err(|e| format!("{}: {e}", path.display()))?;
+    Ok(())
 }
 
 async fn watch_job(cl: &Client, id: &str) -> CliResult {

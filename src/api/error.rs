@@ -15,6 +15,7 @@ pub fn http_status(e: &AppError) -> StatusCode {
         AppError::QueueFull { .. } => StatusCode::TOO_MANY_REQUESTS,
         AppError::Conflict { .. } => StatusCode::CONFLICT,
         AppError::Unauthorized => StatusCode::UNAUTHORIZED,
+        AppError::Unavailable { .. } => StatusCode::SERVICE_UNAVAILABLE,
         AppError::Internal { .. } => StatusCode::INTERNAL_SERVER_ERROR,
     }
 }
@@ -32,6 +33,7 @@ pub fn grpc_status(e: &AppError) -> tonic::Status {
         AppError::QueueFull { .. } => tonic::Status::resource_exhausted(msg),
         AppError::Conflict { .. } => tonic::Status::failed_precondition(msg),
         AppError::Unauthorized => tonic::Status::unauthenticated(msg),
+        AppError::Unavailable { .. } => tonic::Status::unavailable(msg),
         AppError::Internal { .. } => tonic::Status::internal(msg),
     }
 }

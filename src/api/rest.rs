@@ -40,6 +40,106 @@ pub struct UploadQuery {
     pub ingest: Option<bool>,
 }
 
+/// Query parameters of `GET /v1/scenes/{id}/render`: either `view` (a scene camera, with
+/// `downscale`) or `eye` and `target` (a look-at camera with `up`, `fov_deg`, `width`,
+/// `height`); vectors are `x,y,z`.
+#[derive(Debug, Deserialize, utoipa::IntoParams)]
+#[serde(deny_unknown_fields)]
+pub struct RenderQuery {
+    pub view: Option<usize>,
+    /// Image scale 1/N for `view` (default 1).
+    pub downscale: Option<u32>,
+    pub eye: Option<String>,
+    pub target: Option<String>,
+    /// Default `0,1,0` (as the CLI `render`).
+    pub up: Option<String>,
+    /// Vertical field of view in degrees (default 60).
+    pub fov_deg: Option<f64>,
+    /// Default 800.
+    pub width: Option<u32>,
+    /// Default 600.
+    pub height: Option<u32>,
+    /// Draw only the Gaussians of this cluster id.
+    pub cluster: Option<u32>,
+    #[serde(default)]
+    pub antialias: bool,
+    /// Background colour `r,g,b` in 0..1 (default black).
+    pub background: Option<String>,
+}
+
+impl RenderQuery {
+    fn request(&self) -> Result<crate::app::RenderRequest, AppError> {
+        use crate::app::{RenderCamera, RenderRequest};
+        let vec3 = |key: &str, v: &str| -> Result<[f64; 3], AppError> {
+            crate::splat::cli::parse_vec3(v)
+                .map(|d| d.to_array())
+                .map_err(|e| AppError::bad("invalid_camera", format!("{key}: {e}")))
+        };
+        let look_at = [
+            ("eye", self.eye.is_some()),
+            ("target", self.target.is_some()),
+            ("up", self.up.is_some()),
+            ("fov_deg", self.fov_deg.is_some()),
+            ("width", self.width.is_some()),
+            ("height", self.height.is_some()),
+        ];
+        let camera = match (self.view, &self.eye, &self.target) {
+            (Some(_), _, _) if look_at.iter().any(|(_, set)| *set) => {
+                let k = look_at.iter().find(|(_, set)| *set).expect("one set").0;
+                return Err(AppError::bad(
+                    "invalid_camera",
+                    format!("{k}: give either view (a scene camera) or eye/target, not both"),
+                ));
+            }
+            (Some(index), _, _) => RenderCamera::View {
+                index,
+                downscale: self.downscale.unwrap_or(1),
+            },
+            (None, Some(eye), Some(target)) => {
+                if self.downscale.is_some() {
+                    return Err(AppError::bad(
+                        "invalid_camera",
+                        "downscale: only applies with view; give width/height instead",
+                    ));
+                }
+                RenderCamera::LookAt {
+                    eye: vec3("eye", eye)?,
+                    target: vec3("target", target)?,
+                    up: vec3("up", self.up.as_deref().unwrap_or("0,1,0"))?,
+                    fov_deg: self.fov_deg.unwrap_or(60.0),
+                    width: self.width.unwrap_or(800),
+                    height: self.height.unwrap_or(600),
+                }
+            }
+            (None, None, _) | (None, _, None) => {
+                return Err(AppError::bad(
+                    "invalid_camera",
+                    "give view=I (a scene camera) or eye=x,y,z&target=x,y,z",
+                ));
+            }
+        };
+        let background = match &self.background {
+            None => [0.0; 3],
+            Some(b) => {
+                let v = vec3("background", b)?;
+                if v.iter().any(|c| !(0.0..=1.0).contains(c)) {
+                    return Err(AppError::bad(
+                        "invalid_camera",
+                        "background: each component must be in 0..1",
+                    ));
+                }
+                v.map(|c| c as f32)
+            }
+        };
+        Ok(RenderRequest {
+            camera,
+            cluster: self.cluster,
+            antialias: self.antialias,
+            background,
+        })
+    }
+}
+
 /// Body of `POST /v1/scenes/{id}/jobs`.
 #[derive(Debug, Deserialize, utoipa::ToSchema)]
 #[serde(deny_unknown_fields)]
@@ -73,6 +173,7 @@ pub struct JobList {
         delete_scene,
         put_gaussians,
         get_gaussians,
+        render_scene,
         submit_job,
         list_scene_jobs,
         get_job,
@@ -111,6 +212,7 @@ pub fn router(state: RestState) -> Router {
             "/v1/scenes/{id}/jobs",
             post(submit_job).get(list_scene_jobs),
         )
+        .route("/v1/scenes/{id}/render", get(render_scene))
         .route("/v1/jobs/{id}", get(get_job).delete(cancel_job))
         .route("/v1/jobs/{id}/events", get(job_events))
         .route("/metrics", get(metrics))
@@ -383,6 +485,21 @@ async fn get_gaussians(
         .map_err(AppError::internal)?;
     let body = Body::from_stream(tokio_util::io::ReaderStream::new(file));
     Ok(([(header::CONTENT_TYPE, "application/octet-stream")], body).into_response())
+}
+
+/// A PNG of the scene's Gaussians seen from a scene camera or a look-at camera.
+#[utoipa::path(get, path = "/v1/scenes/{id}/render", params(("id" = String, Path), RenderQuery),
+    responses((status = 200, content_type = "image/png"), (status = 400, body = ErrorBody),
+              (status = 404, body = ErrorBody), (status = 503, body = ErrorBody)))]
+async fn render_scene(
+    State(st): State<RestState>,
+    Path(id): Path<String>,
+    query: Result<Query<RenderQuery>, axum::extract::rejection::QueryRejection>,
+) -> Result<Response, ApiError> {
+    let Query(q) = query.map_err(|e| AppError::bad("invalid_query", e.body_text()))?;
+    let req = q.request()?;
+    let png = st.app.render(&id, req).await?;
+    Ok(([(header::CONTENT_TYPE, "image/png")], png).into_response())
 }
 
 #[utoipa::path(post, path = "/v1/scenes/{id}/jobs", params(("id" = String, Path)), request_body = SubmitJobBody,

@@ -38,6 +38,7 @@ use crate::perceive::{
 /// How far the oracle departs from the truth. Probabilities are per mask or per relation;
 /// the spurious rates are expected counts per image.
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
 pub struct OracleNoise {
     /// Probability that a mask is dropped (at the object level its object is dropped too).
     pub drop_mask: f64,

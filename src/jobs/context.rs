@@ -34,6 +34,15 @@ pub(crate) struct Flags {
     pub lost: AtomicBool,
 }
 
+/// A worker's GPU device: opened on the first job that asks for it, then kept for the jobs
+/// after (pipeline compilation and allocation are paid once per worker).
+#[derive(Clone, Default)]
+pub(crate) struct GpuSlot {
+    /// Adapter index this worker uses (`None`: wgpu's default choice).
+    pub adapter: Option<usize>,
+    pub device: Arc<Mutex<Option<Arc<crate::splat::GpuContext>>>>,
+}
+
 /// Handed to [`JobKind::run`](super::JobKind::run).
 pub struct JobContext {
     pub job: JobRecord,
@@ -43,6 +52,7 @@ pub struct JobContext {
     pub(crate) mailbox: Arc<Mutex<Option<Progress>>>,
     pub(crate) wake: Arc<tokio::sync::Notify>,
     pub(crate) rt: tokio::runtime::Handle,
+    pub(crate) gpu: GpuSlot,
 }
 
 impl JobContext {
@@ -81,6 +91,28 @@ impl JobContext {
     /// Runs an async store call from the worker thread.
     pub fn block_on<F: std::future::Future>(&self, f: F) -> F::Output {
         self.rt.block_on(f)
+    }
+
+    /// This worker's GPU device, opened on first use. No adapter at all is a user-visible
+    /// failure (retrying cannot help); a device that fails to open otherwise is transient.
+    pub fn gpu(&self) -> Result<Arc<crate::splat::GpuContext>, JobError> {
+        let mut slot = self.gpu.device.lock().expect("gpu slot");
+        if let Some(d) = slot.as_ref() {
+            return Ok(d.clone());
+        }
+        if super::adapter_count() == 0 {
+            return Err(JobError::User(format!(
+                "job {} needs a GPU adapter and this machine has none (install a Vulkan driver, e.g. Mesa's lavapipe)",
+                self.job.kind
+            )));
+        }
+        let d = Arc::new(
+            crate::splat::GpuContext::new(self.gpu.adapter)
+                .map_err(|e| JobError::Transient(format!("opening the GPU device: {e}")))?,
+        );
+        tracing::info!(adapter = %d.adapter_name(), "GPU device opened");
+        *slot = Some(d.clone());
+        Ok(d)
     }
 
     /// The folder holding this job's scene.

@@ -16,11 +16,15 @@
 pub mod bench;
 mod context;
 mod ingest;
+pub mod perceive;
 mod pool;
+pub mod reconstruct;
 
 pub use context::{JobContext, JobError};
-pub use ingest::{IngestJob, compute_bounds as ingest_bounds};
+pub use ingest::{IngestJob, compute_bounds as ingest_bounds, pyramid_path};
+pub use perceive::PerceiveJob;
 pub use pool::{WorkerPool, adapter_count};
+pub use reconstruct::ReconstructJob;
 
 use std::time::Duration;
 
@@ -46,7 +50,11 @@ pub struct Registry {
 impl Registry {
     /// Every job kind this build knows.
     pub fn standard() -> Registry {
-        Registry::new(vec![std::sync::Arc::new(IngestJob)])
+        Registry::new(vec![
+            std::sync::Arc::new(IngestJob),
+            std::sync::Arc::new(ReconstructJob),
+            std::sync::Arc::new(PerceiveJob::default()),
+        ])
     }
 
     pub fn new(kinds: Vec<std::sync::Arc<dyn JobKind>>) -> Registry {
@@ -92,6 +100,8 @@ mod tests {
     fn registry_knows_ingest() {
         let r = Registry::standard();
         assert!(r.get("ingest").is_some());
+        assert!(r.get("reconstruct").is_some());
+        assert!(r.get("perceive").is_some());
         assert!(r.get("nope").is_none());
     }
 }

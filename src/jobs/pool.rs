@@ -8,7 +8,7 @@ use tokio::sync::{Notify, mpsc, oneshot};
 use tokio_util::sync::CancellationToken;
 use tracing::Instrument;
 
-use super::context::Flags;
+use super::context::{Flags, GpuSlot};
 use super::{JobContext, JobError, JobKind, PROGRESS_FLUSH, Registry, backoff_ms};
 use crate::config::Settings;
 use crate::store::{Heartbeat, JobRecord, Outcome, Store};
@@ -51,6 +51,7 @@ impl WorkerPool {
         let mut tasks = Vec::new();
         let mut threads = Vec::new();
         let mut names = Vec::new();
+        let adapters = adapter_count();
         for i in 0..n {
             let name = format!("worker-{i}-{}", &instance[..8]);
             let (tx, mut rx) = mpsc::channel::<Assignment>(1);
@@ -84,6 +85,10 @@ impl WorkerPool {
                 shutdown: shutdown.clone(),
                 submitted: submitted.clone(),
                 thread: tx,
+                gpu: GpuSlot {
+                    adapter: (adapters > 0).then_some(i % adapters.max(1)),
+                    device: Default::default(),
+                },
             };
             tasks.push(tokio::spawn(w.run()));
             names.push(name);
@@ -129,6 +134,7 @@ struct Worker {
     shutdown: CancellationToken,
     submitted: Arc<Notify>,
     thread: mpsc::Sender<Assignment>,
+    gpu: GpuSlot,
 }
 
 impl Worker {
@@ -197,6 +203,7 @@ impl Worker {
             mailbox: mailbox.clone(),
             wake: wake.clone(),
             rt: tokio::runtime::Handle::current(),
+            gpu: self.gpu.clone(),
         };
         let (reply_tx, mut reply_rx) = oneshot::channel();
         if self

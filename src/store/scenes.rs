@@ -223,6 +223,30 @@ impl Store {
         Ok(())
     }
 
+    /// Replaces every blob row of `kind` for the scene with `blobs` (the files are already in
+    /// place), in one transaction.
+    pub async fn replace_blobs(&self, id: &str, kind: &str, blobs: &[BlobRow]) -> Result<()> {
+        let mut tx = self.pool().begin().await?;
+        let exists = sqlx::query("SELECT 1 FROM scenes WHERE id = ?")
+            .bind(id)
+            .fetch_optional(&mut *tx)
+            .await?;
+        if exists.is_none() {
+            return Err(StoreError::NotFound {
+                what: "scene",
+                id: id.into(),
+            });
+        }
+        sqlx::query("DELETE FROM blobs WHERE scene_id = ? AND kind = ?")
+            .bind(id)
+            .bind(kind)
+            .execute(&mut *tx)
+            .await?;
+        insert_blobs(&mut tx, id, blobs).await?;
+        tx.commit().await?;
+        Ok(())
+    }
+
     /// Records a scene's Gaussians file (already renamed into place) and its count.
     pub async fn set_gaussians(
         &self,

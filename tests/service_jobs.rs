@@ -1,0 +1,446 @@
+//! The `reconstruct` and `perceive` jobs and the render endpoint end to end: a real daemon
+//! (SQLite in a temp dir, servers on 127.0.0.1:0, a real wgpu device — lavapipe here), the
+//! synthetic `tiny` scene uploaded as a tar, a real HTTP client.
+//!
+//! GPU tests skip loudly when no adapter exists (and fail under `CI=true`); the oracle test
+//! needs the real MiniLM text encoder (`scripts/setup_models.sh`).
+
+mod common;
+#[path = "common/eval.rs"]
+mod eval_common;
+#[path = "common/perceive.rs"]
+mod perceive_common;
+
+use std::path::Path;
+
+use common::{TestDaemon, test_settings, upload_tar};
+use gaussiangraph::api::server::Daemon;
+use gaussiangraph::config::Settings;
+use gaussiangraph::jobs::Registry;
+
+/// A GPU adapter exists, or a loud skip (a panic in CI).
+fn have_gpu() -> bool {
+    if gaussiangraph::jobs::adapter_count() > 0 {
+        return true;
+    }
+    if perceive_common::in_ci() {
+        panic!("CI=true and no GPU adapter: install mesa-vulkan-drivers (lavapipe)");
+    }
+    eprintln!(
+        "\n!!!!! SKIPPING GPU job test: no wgpu adapter (install mesa-vulkan-drivers) !!!!!\n"
+    );
+    false
+}
+
+/// The synthetic tiny scene (8 views of 96×72, COLMAP + transforms + ground truth) as a tar.
+fn tiny_tar(seed: u64) -> (tempfile::TempDir, Vec<u8>) {
+    let (dir, _) = eval_common::synth_tiny(seed);
+    let mut b = tar::Builder::new(Vec::new());
+    b.append_dir_all(".", dir.path()).unwrap();
+    let tar = b.into_inner().unwrap();
+    (dir, tar)
+}
+
+async fn upload_tiny(d: &TestDaemon, seed: u64) -> (tempfile::TempDir, String) {
+    let (dir, tar) = tiny_tar(seed);
+    let (status, body) = upload_tar(d, tar, "?ingest=false").await;
+    assert_eq!(status, 201, "{body}");
+    (dir, body["scene"]["id"].as_str().unwrap().to_string())
+}
+
+async fn submit(
+    http: &reqwest::Client,
+    base: &str,
+    scene: &str,
+    kind: &str,
+    params: serde_json::Value,
+) -> (u16, serde_json::Value) {
+    let resp = http
+        .post(format!("{base}/v1/scenes/{scene}/jobs"))
+        .json(&serde_json::json!({ "kind": kind, "params": params }))
+        .send()
+        .await
+        .unwrap();
+    let status = resp.status().as_u16();
+    (status, resp.json().await.unwrap())
+}
+
+async fn get_json(http: &reqwest::Client, url: String) -> serde_json::Value {
+    http.get(url).send().await.unwrap().json().await.unwrap()
+}
+
+/// Runs a job to its end; returns (final job record, events seen).
+async fn run_job(
+    d: &TestDaemon,
+    scene: &str,
+    kind: &str,
+    params: serde_json::Value,
+) -> (serde_json::Value, Vec<serde_json::Value>) {
+    let (status, job) = submit(&d.http, &d.base, scene, kind, params).await;
+    assert_eq!(status, 201, "{job}");
+    let id = job["id"].as_str().unwrap().to_string();
+    let events = d.events(&id).await;
+    (
+        get_json(&d.http, d.url(&format!("/v1/jobs/{id}"))).await,
+        events,
+    )
+}
+
+fn psnr_rgb(a: &image::RgbaImage, b: &image::RgbImage) -> f64 {
+    assert_eq!(a.dimensions(), b.dimensions());
+    let mut se = 0.0;
+    let mut n = 0.0;
+    for (pa, pb) in a.pixels().zip(b.pixels()) {
+        for k in 0..3 {
+            let d = (pa[k] as f64 - pb[k] as f64) / 255.0;
+            se += d * d;
+            n += 1.0;
+        }
+    }
+    -10.0 * (se / n).log10()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn reconstruct_job_trains_stores_gaussians_and_renders_them() {
+    if !have_gpu() {
+        return;
+    }
+    let d = TestDaemon::start(|_| {}).await;
+    let (synth, scene) = upload_tiny(&d, 3).await;
+
+    // Bad params: 400 naming the key, nothing queued.
+    for (params, key) in [
+        (serde_json::json!({"iteratons": 5}), "params.iteratons"),
+        (serde_json::json!({"iterations": "x"}), "params.iterations"),
+        (
+            serde_json::json!({"checkpoint_dir": "/tmp"}),
+            "params.checkpoint_dir",
+        ),
+    ] {
+        let (status, body) = submit(&d.http, &d.base, &scene, "reconstruct", params).await;
+        assert_eq!(status, 400, "{body}");
+        assert!(
+            body["error"]["message"].as_str().unwrap().contains(key),
+            "{body}"
+        );
+    }
+    // No Gaussians yet: render and download are 404.
+    let r = d
+        .http
+        .get(d.url(&format!("/v1/scenes/{scene}/render?view=0")))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 404);
+
+    let (job, events) = run_job(
+        &d,
+        &scene,
+        "reconstruct",
+        serde_json::json!({"iterations": 400, "sh_degree": 1, "eval_interval": 100}),
+    )
+    .await;
+    assert_eq!(job["state"], "succeeded", "{job}");
+    let m = &job["metrics"];
+    assert_eq!(m["iterations"], 400);
+    assert_eq!(m["test_views"], 1, "every 8th of 8 views is held out");
+    let test_psnr = m["test_psnr"].as_f64().unwrap();
+    assert!(test_psnr > 14.0, "held-out PSNR {test_psnr}");
+    // Progress events carry the training figures, and training improved the fit.
+    let psnrs: Vec<f64> = events
+        .iter()
+        .filter_map(|e| e["metrics"]["psnr"].as_f64())
+        .collect();
+    assert!(psnrs.len() >= 2, "progress events: {events:?}");
+    assert!(
+        psnrs.last().unwrap() > &(psnrs[0] + 3.0),
+        "training PSNR {psnrs:?}"
+    );
+    assert!(
+        events
+            .iter()
+            .any(|e| e["metrics"]["n_gaussians"].as_u64().is_some_and(|n| n > 0))
+    );
+
+    // The scene now has its Gaussians, downloadable as an Inria PLY.
+    let s = get_json(&d.http, d.url(&format!("/v1/scenes/{scene}"))).await;
+    let n = m["n_gaussians"].as_u64().unwrap();
+    assert_eq!(s["n_gaussians"], n, "{s}");
+    let ply = d
+        .http
+        .get(d.url(&format!("/v1/scenes/{scene}/gaussians")))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(ply.status(), 200);
+    let cloud = gaussiangraph::scene::read_ply(&ply.bytes().await.unwrap(), "download").unwrap();
+    assert_eq!(cloud.len() as u64, n);
+    // Checkpoints are removed once the Gaussians are stored.
+    assert!(
+        !d.data()
+            .join("scenes")
+            .join(&scene)
+            .join("splat")
+            .join(job["id"].as_str().unwrap())
+            .exists()
+    );
+
+    // A training view renders close to its photo.
+    let r = d
+        .http
+        .get(d.url(&format!("/v1/scenes/{scene}/render?view=1")))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 200);
+    assert_eq!(r.headers()["content-type"], "image/png");
+    let png = image::load_from_memory(&r.bytes().await.unwrap())
+        .unwrap()
+        .to_rgba8();
+    let photo = image::open(synth.path().join("images/frame_00001.png"))
+        .unwrap()
+        .to_rgb8();
+    let p = psnr_rgb(&png, &photo);
+    assert!(p > 16.0, "render of view 1 vs its photo: {p:.2} dB");
+    // Half size.
+    let r = d
+        .http
+        .get(d.url(&format!("/v1/scenes/{scene}/render?view=1&downscale=2")))
+        .send()
+        .await
+        .unwrap();
+    let half = image::load_from_memory(&r.bytes().await.unwrap()).unwrap();
+    assert_eq!((half.width(), half.height()), (48, 36));
+    // A look-at camera from the room's centre at eye height, at the asked size.
+    let r = d
+        .http
+        .get(d.url(&format!(
+            "/v1/scenes/{scene}/render?eye=2,1.75,1.5&target=0.5,0.5,0.8&up=0,0,1&fov_deg=70&width=64&height=40"
+        )))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 200);
+    let img = image::load_from_memory(&r.bytes().await.unwrap())
+        .unwrap()
+        .to_rgba8();
+    assert_eq!(img.dimensions(), (64, 40));
+    assert!(img.pixels().any(|p| p[3] > 0), "the room is in view");
+
+    // Bad render queries: 400 naming the parameter.
+    for (q, key) in [
+        ("view=99", "view"),
+        ("eye=1,2,3", "view=I"),
+        ("view=0&eye=1,2,3&target=0,0,0", "eye"),
+        ("eye=1,2&target=0,0,0", "eye"),
+        ("eye=1,1,1&target=1,1,1", "camera"),
+        ("eye=0,0,3&target=0,0,0&width=0", "width"),
+        ("view=0&downscale=0", "downscale"),
+        ("view=0&cluster=2", "cluster"),
+        ("view=0&bogus=1", "bogus"),
+        ("view=abc", "view"),
+    ] {
+        let r = d
+            .http
+            .get(d.url(&format!("/v1/scenes/{scene}/render?{q}")))
+            .send()
+            .await
+            .unwrap();
+        assert_eq!(r.status(), 400, "{q}");
+        let body: serde_json::Value = r.json().await.unwrap();
+        let msg = body["error"]["message"].as_str().unwrap();
+        assert!(msg.contains(key), "{q}: {msg}");
+    }
+    d.stop().await;
+}
+
+async fn start_in(dir: &Path, mutate: impl FnOnce(&mut Settings)) -> (Daemon, String) {
+    let mut s = test_settings(dir);
+    mutate(&mut s);
+    let daemon = Daemon::start_with(s, Registry::standard())
+        .await
+        .expect("daemon starts");
+    let base = format!("http://{}", daemon.http_addr);
+    (daemon, base)
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn reconstruct_job_resumes_from_its_checkpoint_after_a_restart() {
+    if !have_gpu() {
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let http = reqwest::Client::new();
+    let (first, base) = start_in(dir.path(), |_| {}).await;
+    let (_synth, tar) = tiny_tar(5);
+    let resp = http
+        .post(format!("{base}/v1/scenes?ingest=false"))
+        .header("content-type", "application/x-tar")
+        .body(tar)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(resp.status(), 201);
+    let scene = resp.json::<serde_json::Value>().await.unwrap()["scene"]["id"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    let (status, job) = submit(
+        &http,
+        &base,
+        &scene,
+        "reconstruct",
+        serde_json::json!({"iterations": 600, "sh_degree": 0, "checkpoint_interval": 50}),
+    )
+    .await;
+    assert_eq!(status, 201, "{job}");
+    let id = job["id"].as_str().unwrap().to_string();
+    let client = gaussiangraph::api::cli::Client::new(&base, None);
+    let last = client
+        .watch_until(&id, |e| {
+            e["metrics"]["iteration"].as_u64().unwrap_or(0) < 120
+        })
+        .await
+        .unwrap();
+    assert_eq!(last["state"], "running", "{last}");
+    // Graceful shutdown: the job writes a checkpoint and releases its lease.
+    first.shutdown().await;
+
+    let (second, base) = start_in(dir.path(), |_| {}).await;
+    let client = gaussiangraph::api::cli::Client::new(&base, None);
+    client.watch(&id, |_| {}).await.unwrap();
+    let job = get_json(&http, format!("{base}/v1/jobs/{id}")).await;
+    assert_eq!(job["state"], "succeeded", "{job}");
+    assert_eq!(job["completions"], 1);
+    let m = &job["metrics"];
+    assert_eq!(m["iterations"], 600);
+    let resumed = m["resumed_from"].as_u64().unwrap();
+    assert!(resumed >= 120, "resumed from iteration {resumed}");
+    second.shutdown().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn perceive_job_with_the_oracle_caches_per_image_and_reruns_for_free() {
+    let Some(model_dir) = perceive_common::model_dir() else {
+        return;
+    };
+    let d = TestDaemon::start(|s| {
+        s.perceive.text = Some(gaussiangraph::perceive::config::TextModelConfig {
+            model: model_dir.join("minilm/model.onnx"),
+            tokenizer: model_dir.join("minilm/tokenizer.json"),
+            max_len: 128,
+        });
+    })
+    .await;
+    let (_synth, scene) = upload_tiny(&d, 7).await;
+    let (job, events) = run_job(
+        &d,
+        &scene,
+        "perceive",
+        serde_json::json!({"source": "oracle"}),
+    )
+    .await;
+    assert_eq!(job["state"], "succeeded", "{job}");
+    let m = &job["metrics"];
+    assert_eq!(m["images"], 8);
+    assert_eq!(m["computed"], 8);
+    assert!(m["masks"].as_u64().unwrap() > 8, "{m}");
+    assert!(m["objects"].as_u64().unwrap() > 0, "{m}");
+    assert!(events.iter().any(|e| e["metrics"]["images_done"] == 8));
+
+    let scene_dir = d.data().join("scenes").join(&scene);
+    let index = gaussiangraph::jobs::perceive::PerceptionIndex::read(&scene_dir)
+        .unwrap()
+        .unwrap();
+    assert_eq!(index.images.len(), 8);
+    let first =
+        gaussiangraph::perceive::pipeline::load_cached(&scene_dir.join(&index.images[0].path))
+            .unwrap();
+    assert_eq!((first.width, first.height), (96, 72));
+    assert_eq!(first.levels[0].len(), 96 * 72);
+
+    // The same source again recomputes nothing; other noise is another source.
+    let (job, _) = run_job(
+        &d,
+        &scene,
+        "perceive",
+        serde_json::json!({"source": "oracle"}),
+    )
+    .await;
+    assert_eq!(job["metrics"]["computed"], 0, "{job}");
+    assert_eq!(job["metrics"]["cached"], 8);
+    let (job, _) = run_job(
+        &d,
+        &scene,
+        "perceive",
+        serde_json::json!({"source": "oracle", "noise": {"drop_mask": 0.3}, "seed": 2}),
+    )
+    .await;
+    assert_eq!(job["state"], "succeeded", "{job}");
+    assert_eq!(job["metrics"]["computed"], 8);
+    let s = get_json(&d.http, d.url(&format!("/v1/scenes/{scene}"))).await;
+    // Blobs: the upload's files plus 2 per image and the index.
+    assert!(s["blobs"].as_u64().unwrap() > 17, "{s}");
+    d.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn perceive_job_with_tiny_onnx_models_runs_the_model_pipeline() {
+    let Some(model_dir) = perceive_common::model_dir() else {
+        return;
+    };
+    let cfg = perceive_common::tiny_config(&model_dir);
+    let d = TestDaemon::start(move |s| s.perceive = cfg).await;
+    let (_synth, scene) = upload_tiny(&d, 8).await;
+    let (job, _) = run_job(&d, &scene, "perceive", serde_json::json!({})).await;
+    assert_eq!(job["state"], "succeeded", "{job}");
+    assert_eq!(job["metrics"]["images"], 8);
+    assert_eq!(job["metrics"]["source"], "models");
+    let index =
+        gaussiangraph::jobs::perceive::PerceptionIndex::read(&d.data().join("scenes").join(&scene))
+            .unwrap()
+            .unwrap();
+    assert!(
+        index.fingerprint.starts_with("onnx:"),
+        "{}",
+        index.fingerprint
+    );
+    d.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn perceive_job_refuses_what_it_cannot_do() {
+    let d = TestDaemon::start(|_| {}).await;
+    let (_synth, scene) = upload_tiny(&d, 9).await;
+    // Params errors at submission.
+    for (params, key) in [
+        (serde_json::json!({"source": "dreams"}), "params.source"),
+        (
+            serde_json::json!({"source": "import", "import_dir": "/etc"}),
+            "params.import_dir",
+        ),
+        (serde_json::json!({"noise": {}}), "params.noise"),
+    ] {
+        let (status, body) = submit(&d.http, &d.base, &scene, "perceive", params).await;
+        assert_eq!(status, 400, "{body}");
+        assert!(
+            body["error"]["message"].as_str().unwrap().contains(key),
+            "{body}"
+        );
+    }
+    // Accepted but impossible here: a clear failure, not a retry loop.
+    for (params, needle) in [
+        (serde_json::json!({}), "[perceive.sam]"),
+        (serde_json::json!({"source": "oracle"}), "[perceive.text]"),
+        (
+            serde_json::json!({"source": "import"}),
+            "language_features/",
+        ),
+    ] {
+        let (job, _) = run_job(&d, &scene, "perceive", params).await;
+        assert_eq!(job["state"], "failed", "{job}");
+        assert_eq!(job["attempts"], 1, "user errors are not retried: {job}");
+        assert!(job["error"].as_str().unwrap().contains(needle), "{job}");
+    }
+    d.stop().await;
+}
