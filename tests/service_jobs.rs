@@ -227,6 +227,61 @@ async fn reconstruct_job_trains_stores_gaussians_and_renders_them() {
     assert_eq!(img.dimensions(), (64, 40));
     assert!(img.pixels().any(|p| p[3] > 0), "the room is in view");
 
+    // The same over gRPC.
+    {
+        use gaussiangraph::api::grpc::pb;
+        let mut g = pb::scene_service_client::SceneServiceClient::connect(d.grpc.clone())
+            .await
+            .unwrap();
+        let r = g
+            .render_view(pb::RenderViewRequest {
+                scene_id: scene.clone(),
+                camera: Some(pb::render_view_request::Camera::View(pb::SceneCamera {
+                    index: 1,
+                    downscale: 2,
+                })),
+                ..Default::default()
+            })
+            .await
+            .unwrap()
+            .into_inner();
+        assert_eq!((r.width, r.height), (48, 36));
+        let grpc_png = image::load_from_memory(&r.png).unwrap();
+        assert_eq!(
+            grpc_png.to_rgba8(),
+            half.to_rgba8(),
+            "gRPC and REST render the same"
+        );
+        let err = g
+            .render_view(pb::RenderViewRequest {
+                scene_id: scene.clone(),
+                camera: Some(pb::render_view_request::Camera::LookAt(pb::LookAt {
+                    eye: Some(pb::Vec3 {
+                        x: 1.0,
+                        y: 1.0,
+                        z: 1.0,
+                    }),
+                    ..Default::default()
+                })),
+                ..Default::default()
+            })
+            .await
+            .unwrap_err();
+        assert_eq!(err.code(), tonic::Code::InvalidArgument);
+        assert!(err.message().contains("target"), "{}", err.message());
+        let err = g
+            .render_view(pb::RenderViewRequest {
+                scene_id: "nope".into(),
+                camera: Some(pb::render_view_request::Camera::View(
+                    pb::SceneCamera::default(),
+                )),
+                ..Default::default()
+            })
+            .await
+            .unwrap_err();
+        assert_eq!(err.code(), tonic::Code::NotFound);
+    }
+
     // Bad render queries: 400 naming the parameter.
     for (q, key) in [
         ("view=99", "view"),

@@ -221,6 +221,68 @@ impl pb::scene_service_server::SceneService for SceneSvc {
         Ok(Response::new(pb::DeleteSceneResponse { id }))
     }
 
+    async fn render_view(
+        &self,
+        req: Request<pb::RenderViewRequest>,
+    ) -> Result<Response<pb::RenderViewResponse>, Status> {
+        use crate::app::{RenderCamera, RenderRequest};
+        let r = req.into_inner();
+        let v3 = |v: &pb::Vec3| [v.x, v.y, v.z];
+        let camera = match r.camera {
+            Some(pb::render_view_request::Camera::View(v)) => RenderCamera::View {
+                index: v.index as usize,
+                downscale: v.downscale.max(1),
+            },
+            Some(pb::render_view_request::Camera::LookAt(l)) => {
+                let (Some(eye), Some(target)) = (&l.eye, &l.target) else {
+                    return Err(Status::invalid_argument(
+                        "look_at: eye and target are required",
+                    ));
+                };
+                RenderCamera::LookAt {
+                    eye: v3(eye),
+                    target: v3(target),
+                    up: l.up.as_ref().map(v3).unwrap_or([0.0, 1.0, 0.0]),
+                    fov_deg: if l.fov_deg == 0.0 { 60.0 } else { l.fov_deg },
+                    width: if l.width == 0 { 800 } else { l.width },
+                    height: if l.height == 0 { 600 } else { l.height },
+                }
+            }
+            None => return Err(Status::invalid_argument("camera: give view or look_at")),
+        };
+        let background = match &r.background {
+            None => [0.0; 3],
+            Some(b) => {
+                let c = v3(b);
+                if c.iter().any(|x| !(0.0..=1.0).contains(x)) {
+                    return Err(Status::invalid_argument(
+                        "background: each component must be in 0..1",
+                    ));
+                }
+                c.map(|x| x as f32)
+            }
+        };
+        let png = self
+            .app
+            .render(
+                &r.scene_id,
+                RenderRequest {
+                    camera,
+                    cluster: r.cluster,
+                    antialias: r.antialias,
+                    background,
+                },
+            )
+            .await
+            .map_err(st)?;
+        let (width, height) = image::ImageReader::new(std::io::Cursor::new(&png))
+            .with_guessed_format()
+            .ok()
+            .and_then(|i| i.into_dimensions().ok())
+            .unwrap_or((0, 0));
+        Ok(Response::new(pb::RenderViewResponse { png, width, height }))
+    }
+
     async fn upload_gaussians(
         &self,
         req: Request<Streaming<pb::UploadGaussiansRequest>>,
