@@ -1,1 +1,2 @@
 //! Placeholder for the `cluster` stage; its issue fills it in.
+pub mod features;

@@ -11,6 +11,9 @@
 //!   templating, radix sort and prefix sum, chunked per-Gaussian buffers, the forward/backward
 //!   renderer, and the optimiser.
 //! - [`loss`], [`densify`], [`checkpoint`], [`train`]: the 3DGS training algorithm.
+//! - [`features`], [`gradnorm`]: the instance-feature phase (trained from 2D masks with the
+//!   losses of `crate::cluster::features`) and the Control stage's per-Gaussian gradient-norm
+//!   statistic, accumulated on the GPU.
 //! - [`images`], [`render`]: loading training images; rendering one camera to RGBA8.
 //!
 //! Invariants: per-Gaussian state lives in chunks no larger than the adapter's storage-binding
@@ -23,6 +26,8 @@ pub mod checkpoint;
 pub mod cli;
 pub mod densify;
 pub mod device;
+pub mod features;
+pub mod gradnorm;
 pub mod images;
 pub mod layout;
 pub mod loss;
@@ -79,6 +84,9 @@ pub enum SplatError {
         #[source]
         source: std::io::Error,
     },
+    /// A view's masks could not be obtained or are malformed (the perception source's error).
+    #[error("masks of view {view}: {message}")]
+    Masks { view: String, message: String },
     /// Training was cancelled by the progress callback.
     #[error("cancelled at iteration {iteration}")]
     Cancelled { iteration: u32 },

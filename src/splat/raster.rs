@@ -246,6 +246,12 @@ impl Renderer {
         self.channels as usize
     }
 
+    /// Splat slots the current frame buffers hold: a Gaussian whose `slot_of` entry is below
+    /// this was drawn in the last frame (used by the gradient-norm statistic).
+    pub fn slot_capacity(&self) -> u32 {
+        self.slots.cap.min(u32::MAX as u64) as u32
+    }
+
     /// Splats per shared-memory batch in the raster kernels (adapter dependent).
     pub fn batch(&self) -> u32 {
         self.batch

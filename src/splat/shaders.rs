@@ -56,6 +56,11 @@ pub const ALL: &[(&str, &str, bool)] = &[
         true,
     ),
     (
+        "splat_grad_norm",
+        include_str!("../../shaders/splat_grad_norm.wgsl"),
+        true,
+    ),
+    (
         "sort_count",
         include_str!("../../shaders/sort_count.wgsl"),
         false,

@@ -7,6 +7,9 @@
 //! `reconstruct` job share: it loads the dataset's images, initialises from the sparse points
 //! (or random points in the cameras' bounds) and calls [`train`].
 //!
+//! With masks ([`super::features::train_with_masks`]) the same loop runs the instance-feature
+//! phase after the RGB phase (see [`super::features`]).
+//!
 //! Invariants: iteration `i` draws its view and background from an RNG seeded by
 //! `(seed, i)`, so a resumed run sees the same sequence as an uninterrupted one; the progress
 //! callback sees every iteration and stops the run by returning `false`.
@@ -21,6 +24,8 @@ use super::adam::{Adam, AdamConfig};
 use super::camera::Camera;
 use super::checkpoint::{self, Checkpoint};
 use super::densify::{self, DensifyParams, HostState};
+use super::features::{FeatureOutcome, InstanceConfig};
+use super::gradnorm::{self, GradNormAccumulator};
 use super::images::Image;
 use super::layout::{self, Group, group_of};
 use super::loss;
@@ -28,6 +33,7 @@ use super::raster::{RenderOptions, Renderer};
 use super::reference::RenderSettings;
 use super::scene::GpuScene;
 use super::{GpuContext, SplatError};
+use crate::cluster::features::{self as ifeat, MaskSource, ViewMasks};
 use crate::scene::{Dataset, GaussianCloud, Point3};
 
 /// Training options; `Default` gives the 3DGS paper's values.
@@ -78,6 +84,8 @@ pub struct TrainConfig {
     /// Cap on Gaussians per buffer chunk (tests); the binding limit always applies.
     pub max_chunk: Option<usize>,
     pub adam: AdamConfig,
+    /// The instance-feature phase, used when training is given masks.
+    pub instance: InstanceConfig,
 }
 
 impl Default for TrainConfig {
@@ -119,6 +127,7 @@ impl Default for TrainConfig {
             feature_dim: 0,
             max_chunk: None,
             adam: AdamConfig::default(),
+            instance: InstanceConfig::default(),
         }
     }
 }
@@ -143,7 +152,11 @@ pub enum Init {
 pub struct TrainProgress {
     pub iteration: u32,
     pub total: u32,
+    /// The loss this iteration optimised: the photometric loss, plus the instance loss in the
+    /// feature phase (the instance loss alone while geometry is frozen).
     pub loss: f64,
+    /// The instance loss, in the feature phase on a view with masks.
+    pub feature_loss: Option<f64>,
     /// PSNR of this iteration's training view.
     pub psnr: f64,
     pub n_gaussians: usize,
@@ -194,24 +207,40 @@ pub fn position_lr(cfg: &TrainConfig, step: u32, extent: f64) -> f32 {
     (lr * extent) as f32
 }
 
-fn learning_rates(cfg: &TrainConfig, step: u32, extent: f64) -> Vec<f32> {
+/// Which parameter groups an iteration trains (by default, all).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+struct Trainable {
+    geometry: bool,
+    features: bool,
+}
+
+fn learning_rates(cfg: &TrainConfig, step: u32, extent: f64, tr: Trainable) -> Vec<f32> {
     let pos = position_lr(cfg, step, extent);
     (0..layout::stride(cfg.feature_dim))
         .map(|c| match group_of(c) {
+            Group::Feature if !tr.features => 0.0,
+            Group::Feature => cfg.feature_lr,
+            _ if !tr.geometry => 0.0,
             Group::Position => pos,
             Group::Scale => cfg.scale_lr,
             Group::Rotation => cfg.rotation_lr,
             Group::Opacity => cfg.opacity_lr,
             Group::ShDc => cfg.sh_dc_lr,
             Group::ShRest => cfg.sh_rest_lr,
-            Group::Feature => cfg.feature_lr,
         })
         .collect()
 }
 
+/// Whether `init` brings its own feature values (a cloud with features).
+fn init_has_features(init: &Init) -> bool {
+    matches!(init, Init::Cloud(c) if c.feature_dim > 0)
+}
+
+/// `widen`: accept an RGB-only cloud for a run with features (the feature phase).
 fn initial_rows(
     init: &Init,
     feature_dim: usize,
+    widen: bool,
     rng: &mut ChaCha8Rng,
 ) -> Result<Vec<f32>, SplatError> {
     match init {
@@ -240,6 +269,17 @@ fn initial_rows(
                 .map(|_| std::array::from_fn(|_| rng.random_range(0.0..1.0)))
                 .collect();
             Ok(densify::rows_from_points(&xyz, &rgb, feature_dim, rng))
+        }
+        Init::Cloud(c) if c.feature_dim == 0 && feature_dim > 0 && widen => {
+            // An RGB-only cloud for the feature phase: zero feature columns (randomised by the
+            // caller).
+            let narrow = layout::rows_from_cloud(c);
+            let (p0, p) = (layout::stride(0), layout::stride(feature_dim));
+            let mut rows = vec![0.0; c.len() * p];
+            for (dst, src) in rows.chunks_exact_mut(p).zip(narrow.chunks_exact(p0)) {
+                dst[..p0].copy_from_slice(src);
+            }
+            Ok(rows)
         }
         Init::Cloud(c) => {
             if c.feature_dim != feature_dim {
@@ -291,6 +331,76 @@ pub fn train(
     init: Init,
     progress: &mut dyn FnMut(&TrainProgress) -> bool,
 ) -> Result<TrainOutcome, SplatError> {
+    train_impl(ctx, dataset, images, cfg, init, None, progress).map(|o| o.train)
+}
+
+/// Check the feature phase's configuration against the rest of the run.
+fn check_instance(cfg: &TrainConfig) -> Result<(), SplatError> {
+    let ic = &cfg.instance;
+    let bad = |m: String| Err(SplatError::invalid("instance", m));
+    if cfg.feature_dim == 0 {
+        return bad(format!(
+            "training with masks needs feature channels: set feature_dim (the paper uses {})",
+            super::features::DEFAULT_FEATURE_DIM
+        ));
+    }
+    if ic.feature_from >= cfg.iterations {
+        return bad(format!(
+            "feature_from {} leaves no feature iterations of {}",
+            ic.feature_from, cfg.iterations
+        ));
+    }
+    if !(ic.feature_init.is_finite() && ic.feature_init >= 0.0) {
+        return bad(format!("feature_init {} must be ≥ 0", ic.feature_init));
+    }
+    let l = &ic.loss;
+    if !(l.smooth_weight >= 0.0 && l.contrast_weight >= 0.0 && l.contrast_eps >= 0.0) {
+        return bad("loss weights and contrast_eps must be ≥ 0".into());
+    }
+    if ic.grad_norm_enabled() {
+        if ic.grad_norm_from < ic.feature_from || ic.grad_norm_until > cfg.iterations {
+            return bad(format!(
+                "the gradient-norm window ({}, {}] must lie inside the feature phase ({}, {}]",
+                ic.grad_norm_from, ic.grad_norm_until, ic.feature_from, cfg.iterations
+            ));
+        }
+        let densify_end = densify_end(cfg, true);
+        if ic.grad_norm_from + 1 < densify_end {
+            return bad(format!(
+                "the gradient-norm window starts at {} but densification runs until {densify_end} \
+                 (it would reorder the Gaussians): start the window later or stop densifying earlier",
+                ic.grad_norm_from + 1
+            ));
+        }
+    }
+    Ok(())
+}
+
+/// First iteration that no longer densifies: `densify_until`, or the start of the feature phase
+/// when that freezes the geometry.
+fn densify_end(cfg: &TrainConfig, with_masks: bool) -> u32 {
+    if with_masks && cfg.instance.freeze_geometry {
+        cfg.densify_until.min(cfg.instance.feature_from + 1)
+    } else {
+        cfg.densify_until
+    }
+}
+
+fn grad_state_path(dir: &std::path::Path) -> PathBuf {
+    dir.join("grad_norm_state.npy")
+}
+
+/// The training loop shared by [`train`] (no masks: RGB only) and
+/// [`super::features::train_with_masks`] (RGB, then the instance-feature phase).
+pub(crate) fn train_impl(
+    ctx: &GpuContext,
+    dataset: &Dataset,
+    images: &[Image],
+    cfg: &TrainConfig,
+    init: Init,
+    masks: Option<&dyn MaskSource>,
+    progress: &mut dyn FnMut(&TrainProgress) -> bool,
+) -> Result<FeatureOutcome, SplatError> {
     if images.len() != dataset.views.len() {
         return Err(SplatError::invalid(
             "images",
@@ -303,6 +413,11 @@ pub fn train(
             "feature_dim ≤ 16 and sh_degree ≤ 3 are required",
         ));
     }
+    let with_masks = masks.is_some();
+    if with_masks {
+        check_instance(cfg)?;
+    }
+    let ic = &cfg.instance;
     let cams: Vec<Camera> = dataset
         .views
         .iter()
@@ -357,7 +472,17 @@ pub fn train(
             )
         }
         None => {
-            let rows = initial_rows(&init, fd, &mut rng0)?;
+            let mut rows = initial_rows(&init, fd, with_masks, &mut rng0)?;
+            if with_masks && !init_has_features(&init) {
+                // Instance features start random (their own RNG, so the RGB phase is unchanged).
+                let mut frng = ChaCha8Rng::seed_from_u64(cfg.seed ^ 0x1F3A_5C77_0D2E_9B41);
+                let r = ic.feature_init;
+                for row in rows.chunks_exact_mut(layout::stride(fd)) {
+                    for v in &mut row[layout::FEAT..] {
+                        *v = if r > 0.0 { frng.random_range(-r..r) } else { 0.0 };
+                    }
+                }
+            }
             let z = vec![0.0; rows.len()];
             (
                 HostState {
@@ -382,9 +507,36 @@ pub fn train(
     let t0 = Instant::now();
     ctx.reset_peak();
     let mut last_eval: (Option<f64>, Option<f64>) = (None, None);
-    let save = |scene: &GpuScene, it: u32| -> Result<(), SplatError> {
+
+    // Feature phase state: the per-view masks (resampled once), the Control statistic.
+    let window = ic.grad_norm_enabled() && with_masks;
+    let (k1, k2) = (ic.grad_norm_from, ic.grad_norm_until);
+    let mut view_masks: Vec<Option<Option<ViewMasks>>> = vec![None; cams.len()];
+    let mut grad_acc: Option<GradNormAccumulator> = None;
+    if window && start > k1 {
+        let dir = cfg.checkpoint_dir.as_deref().expect("resumed from a checkpoint");
+        let st = gradnorm::load_state(&grad_state_path(dir))?;
+        if st.iterations != start.min(k2) - k1 {
+            return Err(SplatError::Checkpoint {
+                file: grad_state_path(dir).display().to_string(),
+                message: format!(
+                    "holds {} window iterations, the checkpoint at {start} implies {}",
+                    st.iterations,
+                    start.min(k2) - k1
+                ),
+            });
+        }
+        grad_acc = Some(GradNormAccumulator::restore(ctx, &scene, &st)?);
+    }
+    let save = |scene: &GpuScene,
+                acc: &Option<GradNormAccumulator>,
+                it: u32|
+     -> Result<(), SplatError> {
         if let Some(dir) = &cfg.checkpoint_dir {
             let (m, v) = scene.read_adam(ctx)?;
+            if let Some(a) = acc {
+                gradnorm::save_state(&grad_state_path(dir), &a.read(ctx)?)?;
+            }
             checkpoint::save(
                 dir,
                 &Checkpoint {
@@ -400,6 +552,10 @@ pub fn train(
     };
     let test_views: Vec<(Camera, &Image)> =
         test_idx.iter().map(|&i| (cams[i], &images[i])).collect();
+    let densify_stop = densify_end(cfg, with_masks);
+    let mut feature_iterations = 0u32;
+    let mut feature_losses: Vec<f64> = Vec::new();
+    let mut feature_t0: Option<Instant> = None;
     let mut it = start;
     while it < cfg.iterations {
         it += 1;
@@ -423,22 +579,85 @@ pub fn train(
             settings: settings.clone(),
             ..Default::default()
         };
+        let feature_phase = with_masks && it > ic.feature_from;
+        let frozen = feature_phase && ic.freeze_geometry;
+        if feature_phase && feature_t0.is_none() {
+            feature_t0 = Some(Instant::now());
+        }
         renderer.forward(ctx, &scene, &cam, &opts)?;
         let hw = (cam.width * cam.height) as usize;
-        let rgb: Vec<f32> = ctx.read(renderer.image_buffer().expect("rendered"), 0, 3 * hw)?;
+        let planes = if feature_phase { ch } else { 3 };
+        let out: Vec<f32> =
+            ctx.read(renderer.image_buffer().expect("rendered"), 0, planes * hw)?;
+        let rgb = &out[..3 * hw];
         let target = &images[vi].data;
-        let lo = loss::loss_and_grad(
-            &rgb,
-            target,
-            cam.width as usize,
-            cam.height as usize,
-            cfg.lambda_dssim,
-        );
-        let mut dl = lo.grad;
-        dl.resize(ch * hw, 0.0);
-        let densifying = it < cfg.densify_until;
+        let (mut dl, mut loss_value) = if frozen {
+            (vec![0.0; ch * hw], 0.0)
+        } else {
+            let lo = loss::loss_and_grad(
+                rgb,
+                target,
+                cam.width as usize,
+                cam.height as usize,
+                cfg.lambda_dssim,
+            );
+            let mut g = lo.grad;
+            g.resize(ch * hw, 0.0);
+            (g, lo.loss)
+        };
+        let mut feature_loss = None;
+        if feature_phase {
+            feature_iterations += 1;
+            if view_masks[vi].is_none() {
+                let src = masks.expect("feature phase has masks");
+                let vm = src
+                    .masks(vi)
+                    .and_then(|p| {
+                        p.map(|p| ViewMasks::from_perception(&p, cam.width, cam.height))
+                            .transpose()
+                    })
+                    .map_err(|e| SplatError::Masks {
+                        view: dataset.views[vi].name.clone(),
+                        message: e.to_string(),
+                    })?;
+                view_masks[vi] = Some(vm);
+            }
+            if let Some(Some(vm)) = &view_masks[vi] {
+                let mut lrng = ChaCha8Rng::seed_from_u64(
+                    cfg.seed ^ 0x5EED_1E7E ^ (it as u64).wrapping_mul(0xD1B5_4A32_D192_ED03),
+                );
+                let level = vm.pick_level(ic.mask_level, &mut lrng);
+                let fl = ifeat::instance_loss(
+                    &out[3 * hw..ch * hw],
+                    fd,
+                    &vm.levels[level],
+                    &vm.confidence,
+                    &ic.loss,
+                );
+                for (d, g) in dl[3 * hw..].iter_mut().zip(&fl.grad) {
+                    *d += g;
+                }
+                loss_value += fl.loss;
+                feature_loss = Some(fl.loss);
+                feature_losses.push(fl.loss);
+            }
+        }
+        let densifying = it < densify_stop;
         renderer.backward(ctx, &scene, &dl, densifying)?;
-        adam.step(ctx, &scene, &learning_rates(cfg, it, extent), it)?;
+        if window && it > k1 && it <= k2 {
+            let acc = grad_acc.get_or_insert_with(|| GradNormAccumulator::new(ctx, &scene));
+            acc.update(ctx, &scene, renderer.slot_capacity())?;
+        }
+        let trainable = Trainable {
+            geometry: !frozen,
+            features: !with_masks || feature_phase,
+        };
+        adam.step(
+            ctx,
+            &scene,
+            &learning_rates(cfg, it, extent, trainable),
+            it,
+        )?;
 
         if densifying && it > cfg.densify_from && it.is_multiple_of(cfg.densify_interval.max(1)) {
             let (m, v) = scene.read_adam(ctx)?;
@@ -494,8 +713,9 @@ pub fn train(
         let mut report = TrainProgress {
             iteration: it,
             total: cfg.iterations,
-            loss: lo.loss,
-            psnr: loss::psnr(&rgb, target),
+            loss: loss_value,
+            feature_loss,
+            psnr: loss::psnr(rgb, target),
             n_gaussians: scene.len(),
             bytes_per_gaussian: ctx.live_bytes() as f64 / scene.len().max(1) as f64,
             test_psnr: None,
@@ -515,42 +735,52 @@ pub fn train(
             last_eval = (Some(p), Some(s));
         }
         if cfg.checkpoint_interval > 0 && it.is_multiple_of(cfg.checkpoint_interval) {
-            save(&scene, it)?;
+            save(&scene, &grad_acc, it)?;
         }
         if !progress(&report) {
-            save(&scene, it)?;
+            save(&scene, &grad_acc, it)?;
             return Err(SplatError::Cancelled { iteration: it });
         }
     }
     let elapsed = t0.elapsed().as_secs_f64();
+    let feature_elapsed = feature_t0.map(|t| t.elapsed().as_secs_f64());
     let rows = scene.read_params(ctx)?;
     let n = scene.len();
-    Ok(TrainOutcome {
-        cloud: layout::cloud_from_rows(&rows, fd, cfg.sh_degree),
-        iterations: it,
-        resumed_from: start,
-        test_psnr: last_eval.0,
-        test_ssim: last_eval.1,
-        test_views: test_idx.len(),
-        n_gaussians: n,
-        elapsed_s: elapsed,
-        iterations_per_s: (it - start) as f64 / elapsed.max(1e-9),
-        bytes_per_gaussian: super::scene::bytes_per_gaussian(fd) as f64,
-        peak_gpu_bytes: ctx.peak_bytes(),
+    let grad_norm = match &grad_acc {
+        Some(a) => Some(a.read(ctx)?),
+        None => None,
+    };
+    let tail = feature_losses.len().div_ceil(10);
+    let final_feature_loss = (tail > 0).then(|| {
+        feature_losses[feature_losses.len() - tail..].iter().sum::<f64>() / tail as f64
+    });
+    Ok(FeatureOutcome {
+        train: TrainOutcome {
+            cloud: layout::cloud_from_rows(&rows, fd, cfg.sh_degree),
+            iterations: it,
+            resumed_from: start,
+            test_psnr: last_eval.0,
+            test_ssim: last_eval.1,
+            test_views: test_idx.len(),
+            n_gaussians: n,
+            elapsed_s: elapsed,
+            iterations_per_s: (it - start) as f64 / elapsed.max(1e-9),
+            bytes_per_gaussian: super::scene::bytes_per_gaussian(fd) as f64,
+            peak_gpu_bytes: ctx.peak_bytes(),
+        },
+        grad_norm,
+        feature_iterations,
+        final_feature_loss,
+        feature_iterations_per_s: feature_elapsed
+            .map(|e| feature_iterations as f64 / e.max(1e-9))
+            .unwrap_or(0.0),
     })
 }
 
-/// The shared entry point of the CLI `train` command and the `reconstruct` job: load the
-/// images at `cfg.downscale`, initialise from the dataset's sparse points (random points in
-/// the camera bounds when it has none) and train.
-pub fn reconstruct(
-    ctx: &GpuContext,
-    dataset: &Dataset,
-    cfg: &TrainConfig,
-    progress: &mut dyn FnMut(&TrainProgress) -> bool,
-) -> Result<TrainOutcome, SplatError> {
-    let images = super::images::load_dataset_images(dataset, cfg.downscale)?;
-    let init = if dataset.points.is_empty() {
+/// The initialisation [`reconstruct`] uses: the dataset's sparse points, or random points in
+/// the camera bounds when it has none.
+pub fn default_init(dataset: &Dataset, cfg: &TrainConfig) -> Init {
+    if dataset.points.is_empty() {
         let cams: Vec<Camera> = dataset
             .views
             .iter()
@@ -572,8 +802,20 @@ pub fn reconstruct(
         }
     } else {
         Init::Points(dataset.points.clone())
-    };
-    train(ctx, dataset, &images, cfg, init, progress)
+    }
+}
+
+/// The shared entry point of the CLI `train` command and the `reconstruct` job: load the
+/// images at `cfg.downscale`, initialise from the dataset's sparse points (random points in
+/// the camera bounds when it has none) and train.
+pub fn reconstruct(
+    ctx: &GpuContext,
+    dataset: &Dataset,
+    cfg: &TrainConfig,
+    progress: &mut dyn FnMut(&TrainProgress) -> bool,
+) -> Result<TrainOutcome, SplatError> {
+    let images = super::images::load_dataset_images(dataset, cfg.downscale)?;
+    train(ctx, dataset, &images, cfg, default_init(dataset, cfg), progress)
 }
 
 #[cfg(test)]
