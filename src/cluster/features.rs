@@ -12,9 +12,14 @@
 //!   count. The paper's eq. 3 is the unnormalised sum; dividing by `P` makes the value a
 //!   confidence-weighted per-pixel variance, independent of the training resolution.
 //! - contrastive `L_c = 1/(m(m+1)) Σ_i Σ_{j≠i} (C_i + C_j) / (2 (‖μ_i − μ_j‖² + ε))`, `m` the
-//!   number of masks present in the view. `ε` (config, default 1e-3) only guards the start of
-//!   training, when every mask mean is near the same point; the loss drives the squared mean
-//!   distances to O(1), where `ε` is negligible.
+//!   number of masks present in the view. The paper's eq. 4 has no `ε`; it is config
+//!   (`contrast_eps`) and defaults to 1, the constant of OpenGaussian's separation loss. A small
+//!   `ε` is unstable in practice: at the start every mask mean is near the same point, the
+//!   gradient is ~1/d³ and thousands of times larger than later, and Adam's second moment
+//!   (β2 = 0.999) then shrinks the feature steps for thousands of iterations. Measured on the
+//!   three-object test scene (`tests/splat_features.rs`, 600 iterations): ε = 1e-3 gives
+//!   per-Gaussian inter/intra-object distance 1.09 / 0.81, ε = 0.1 gives 2.22 / 0.80, ε = 1
+//!   gives 4.11 / 0.52.
 //!
 //! **OpenGaussian** ([`InstanceLoss::OpenGaussian`], no confidences):
 //! - cohesion `L_s = (1/m) Σ_i (1/n_i) Σ_{p∈B_i} ‖M(p) − μ_i‖²` (per-mask mean, then the mean
@@ -63,7 +68,8 @@ pub struct LossConfig {
     pub kind: InstanceLoss,
     pub smooth_weight: f64,
     pub contrast_weight: f64,
-    /// ε in the GaussianGraph contrastive denominator (OpenGaussian's is fixed at 1).
+    /// ε in the GaussianGraph contrastive denominator, `‖μ_i − μ_j‖² + ε` (OpenGaussian's is
+    /// fixed at 1). See the module doc for why the default is 1 and not "small".
     pub contrast_eps: f64,
 }
 
@@ -73,7 +79,7 @@ impl Default for LossConfig {
             kind: InstanceLoss::GaussianGraph,
             smooth_weight: 0.1,
             contrast_weight: 1.0,
-            contrast_eps: 1e-3,
+            contrast_eps: 1.0,
         }
     }
 }
@@ -447,10 +453,8 @@ mod tests {
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
         let dim = rng.random_range(1..5);
         let hw = rng.random_range(6..40);
-        let n_masks = rng.random_range(1..6);
-        let ids: Vec<i32> = (0..hw)
-            .map(|_| rng.random_range(-1..n_masks as i32))
-            .collect();
+        let n_masks: i32 = rng.random_range(1..6);
+        let ids: Vec<i32> = (0..hw).map(|_| rng.random_range(-1..n_masks)).collect();
         let conf: Vec<f32> = (0..n_masks).map(|_| rng.random_range(0.2..1.0)).collect();
         let f: Vec<f64> = (0..dim * hw).map(|_| rng.random_range(-1.0..1.0)).collect();
         (f, dim, ids, conf)
@@ -590,7 +594,9 @@ mod tests {
         let same = ViewMasks::from_perception(&p, 4, 2).unwrap();
         assert_eq!(same.levels, p.levels);
         let bad = perception(2, 1, vec![vec![0, 7]], 7);
-        let e = ViewMasks::from_perception(&bad, 2, 1).unwrap_err().to_string();
+        let e = ViewMasks::from_perception(&bad, 2, 1)
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("levels[0][1]") && e.contains('7'), "{e}");
         let short = perception(2, 2, vec![vec![0, 1]], 7);
         assert!(ViewMasks::from_perception(&short, 2, 2).is_err());

@@ -1,6 +1,8 @@
 //! Command-line entry points of the splat engine: `train`, `render`, `bench splat`.
 //!
-//! `train` and the service's `reconstruct` job both call [`super::train::reconstruct`].
+//! `train` and the service's `reconstruct` job both call [`super::train::reconstruct`];
+//! `train --masks SPEC` (the instance-feature phase) calls [`super::features::train_features`]
+//! and writes the Control statistic beside the PLY (`<stem>.grad_norm.npy`).
 //! `bench splat` prints one JSON row per measurement (see `crate::bench`).
 
 use std::path::PathBuf;
@@ -13,10 +15,12 @@ use super::camera::Camera;
 use super::raster::{RenderOptions, Renderer};
 use super::reference::RenderSettings;
 use super::scene::GpuScene;
-use super::train::{TrainConfig, TrainProgress};
+use super::train::{Init, TrainConfig, TrainProgress};
 use super::{GpuContext, layout};
 use crate::bench::{BenchRow, emit};
 use crate::cli::CliResult;
+use crate::cluster::features::{ConstantEmbedder, InstanceLoss, PerceptionMasks};
+use crate::perceive::PerceptionSource;
 
 /// `gaussiangraph train DATASET`
 #[derive(Debug, clap::Args)]
@@ -48,6 +52,36 @@ pub struct TrainArgs {
     /// Print progress every N iterations.
     #[arg(long, default_value_t = 100)]
     pub log_every: u32,
+    /// Also train instance features from 2D masks: `oracle` (the dataset is a `synth` folder
+    /// with ground truth), `oracle:DIR` (the synth folder elsewhere) or `import:DIR`
+    /// (LangSplat/GaussianGraph `language_features/`). Without a config file the schedule is
+    /// the public code's (features from 30k of 70k), scaled to `--iterations`.
+    #[arg(long)]
+    pub masks: Option<String>,
+    /// Start from these Gaussians (Inria .ply) instead of the dataset's points; an RGB-only
+    /// file gets random features. With `--feature-from 0`: features only.
+    #[arg(long)]
+    pub init: Option<PathBuf>,
+    /// Feature channels (default 6 with --masks).
+    #[arg(long)]
+    pub feature_dim: Option<usize>,
+    /// Iteration after which the feature phase starts.
+    #[arg(long)]
+    pub feature_from: Option<u32>,
+    /// Gradient-norm window (FROM, UNTIL] of the Control statistic.
+    #[arg(long)]
+    pub grad_norm_from: Option<u32>,
+    #[arg(long)]
+    pub grad_norm_until: Option<u32>,
+    /// Instance loss: gaussian_graph (the paper's) or open_gaussian (the ablation).
+    #[arg(long)]
+    pub instance_loss: Option<String>,
+    /// Mask level to train on, or `random` for one per iteration.
+    #[arg(long)]
+    pub mask_level: Option<String>,
+    /// Also train geometry and colour during the feature phase (frozen by default).
+    #[arg(long)]
+    pub no_freeze: bool,
 }
 
 /// `gaussiangraph render`
@@ -154,17 +188,78 @@ pub fn parse_vec3(s: &str) -> Result<DVec3, String> {
 }
 
 fn train_config(args: &TrainArgs) -> Result<TrainConfig, BoxError> {
+    let with_masks = args.masks.is_some();
     let mut cfg: TrainConfig = match &args.config {
         Some(p) => {
             let text = std::fs::read_to_string(p).map_err(|e| format!("{}: {e}", p.display()))?;
             serde_json::from_str(&text)
                 .map_err(|e| format!("{}: line {}: {e}", p.display(), e.line()))?
         }
+        None if with_masks => TrainConfig::with_instance_features(),
         None => TrainConfig::default(),
     };
     if let Some(v) = args.iterations {
         cfg.iterations = v;
-        cfg.position_lr_max_steps = v;
+        if with_masks && args.config.is_none() {
+            // The 3DGS position decay and densification keep their 30k/15k proportions of
+            // the RGB phase; the instance schedule scales from 70k.
+            let inst = super::features::InstanceConfig::scaled(v);
+            cfg.position_lr_max_steps = inst.feature_from.max(1);
+            cfg.densify_until = (cfg.densify_until as u64 * v as u64 / 70_000) as u32;
+            cfg.instance = inst;
+        } else {
+            cfg.position_lr_max_steps = v;
+        }
+    }
+    if with_masks {
+        if let Some(v) = args.feature_dim {
+            cfg.feature_dim = v;
+        } else if cfg.feature_dim == 0 {
+            cfg.feature_dim = super::features::DEFAULT_FEATURE_DIM;
+        }
+        let ic = &mut cfg.instance;
+        if let Some(v) = args.feature_from {
+            ic.feature_from = v;
+        }
+        if let Some(v) = args.grad_norm_from {
+            ic.grad_norm_from = v;
+        }
+        if let Some(v) = args.grad_norm_until {
+            ic.grad_norm_until = v;
+        }
+        if let Some(v) = &args.instance_loss {
+            ic.loss.kind = match v.as_str() {
+                "gaussian_graph" | "gaussiangraph" => InstanceLoss::GaussianGraph,
+                "open_gaussian" | "opengaussian" => InstanceLoss::OpenGaussian,
+                other => {
+                    return Err(format!(
+                        "--instance-loss: `{other}` is not gaussian_graph or open_gaussian"
+                    )
+                    .into());
+                }
+            };
+        }
+        if let Some(v) = &args.mask_level {
+            ic.mask_level = match v.as_str() {
+                "random" => None,
+                n => Some(n.parse().map_err(|e| {
+                    format!("--mask-level: `{n}` is not a level number or `random`: {e}")
+                })?),
+            };
+        }
+        if args.no_freeze {
+            ic.freeze_geometry = false;
+        }
+    } else if args.feature_from.is_some()
+        || args.grad_norm_from.is_some()
+        || args.grad_norm_until.is_some()
+        || args.instance_loss.is_some()
+        || args.mask_level.is_some()
+        || args.no_freeze
+    {
+        return Err("instance-feature options need --masks".into());
+    } else if let Some(v) = args.feature_dim {
+        cfg.feature_dim = v;
     }
     if let Some(v) = args.downscale {
         cfg.downscale = v;
@@ -187,6 +282,7 @@ fn progress_printer(every: u32) -> impl FnMut(&TrainProgress) -> bool {
             tracing::info!(
                 iteration = p.iteration,
                 loss = p.loss,
+                feature_loss = p.feature_loss,
                 psnr = p.psnr,
                 gaussians = p.n_gaussians,
                 bytes_per_gaussian = p.bytes_per_gaussian,
@@ -195,10 +291,13 @@ fn progress_printer(every: u32) -> impl FnMut(&TrainProgress) -> bool {
                 "train"
             );
             eprintln!(
-                "it {:>6}/{} loss {:.4} psnr {:.2} gaussians {} ({:.0} B/G){}",
+                "it {:>6}/{} loss {:.4}{} psnr {:.2} gaussians {} ({:.0} B/G){}",
                 p.iteration,
                 p.total,
                 p.loss,
+                p.feature_loss
+                    .map(|f| format!(" (instance {f:.4})"))
+                    .unwrap_or_default(),
                 p.psnr,
                 p.n_gaussians,
                 p.bytes_per_gaussian,
@@ -211,8 +310,94 @@ fn progress_printer(every: u32) -> impl FnMut(&TrainProgress) -> bool {
     }
 }
 
+/// The `--masks` source for `ds` (loaded from `root`).
+fn mask_source(spec: &str, root: &std::path::Path) -> Result<Box<dyn PerceptionSource>, BoxError> {
+    let (kind, dir) = match spec.split_once(':') {
+        Some((k, d)) => (k, PathBuf::from(d)),
+        None => (spec, root.to_path_buf()),
+    };
+    match kind {
+        "oracle" => Ok(Box::new(
+            crate::eval::oracle::Oracle::from_dir(
+                &dir,
+                &ConstantEmbedder,
+                crate::eval::oracle::OracleNoise::none(),
+                0,
+            )
+            .map_err(|e| format!("--masks {spec}: {e}"))?,
+        )),
+        "import" => Ok(Box::new(crate::perceive::import::ImportSource::new(dir))),
+        other => Err(format!(
+            "--masks: unknown source `{other}` (expected oracle, oracle:DIR or import:DIR)"
+        )
+        .into()),
+    }
+}
+
+fn train_with_masks(args: &TrainArgs, spec: &str, cfg: &TrainConfig) -> CliResult {
+    let ds = load_dataset(&args.dataset)?;
+    let source = mask_source(spec, &args.dataset)?;
+    let masks = PerceptionMasks::new(source.as_ref(), &ds);
+    let init = match &args.init {
+        Some(p) => Some(Init::Cloud(read_ply_file(p)?)),
+        None => None,
+    };
+    let ctx = GpuContext::new(args.adapter)?;
+    eprintln!(
+        "adapter: {}; {} views, {} points; masks {spec}; {} feature channels, features after \
+         iteration {} of {}, {:?} loss",
+        ctx.adapter_name(),
+        ds.views.len(),
+        ds.points.len(),
+        cfg.feature_dim,
+        cfg.instance.feature_from,
+        cfg.iterations,
+        cfg.instance.loss.kind
+    );
+    let out = super::features::train_features(
+        &ctx,
+        &ds,
+        &masks,
+        init,
+        cfg,
+        &mut progress_printer(args.log_every.max(1)),
+    )?;
+    write_ply_file(&args.out, &out.train.cloud)?;
+    let mut wrote = vec![args.out.display().to_string()];
+    if let Some(g) = &out.grad_norm {
+        let path = super::features::grad_norm_path(&args.out);
+        super::features::save_grad_norm(&path, g)?;
+        wrote.push(path.display().to_string());
+    }
+    eprintln!(
+        "done: {} iterations in {:.1}s ({:.2} it/s), {} feature iterations at {:.2} it/s, final \
+         instance loss {}, {} Gaussians, held-out PSNR {}; wrote {}",
+        out.train.iterations,
+        out.train.elapsed_s,
+        out.train.iterations_per_s,
+        out.feature_iterations,
+        out.feature_iterations_per_s,
+        out.final_feature_loss
+            .map(|v| format!("{v:.4}"))
+            .unwrap_or("-".into()),
+        out.train.n_gaussians,
+        out.train
+            .test_psnr
+            .map(|v| format!("{v:.2}"))
+            .unwrap_or("-".into()),
+        wrote.join(", ")
+    );
+    Ok(())
+}
+
 pub fn train(args: TrainArgs) -> CliResult {
     let cfg = train_config(&args)?;
+    if let Some(spec) = &args.masks {
+        return train_with_masks(&args, spec, &cfg);
+    }
+    if args.init.is_some() {
+        return Err("--init is only used with --masks".into());
+    }
     let ds = load_dataset(&args.dataset)?;
     let ctx = GpuContext::new(args.adapter)?;
     eprintln!(

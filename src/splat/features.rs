@@ -114,7 +114,10 @@ pub struct FeatureOutcome {
 impl FeatureOutcome {
     /// The per-Gaussian mean gradient norm (empty when the window is off).
     pub fn grad_norm_mean(&self) -> &[f32] {
-        self.grad_norm.as_ref().map(|g| g.mean.as_slice()).unwrap_or(&[])
+        self.grad_norm
+            .as_ref()
+            .map(|g| g.mean.as_slice())
+            .unwrap_or(&[])
     }
 }
 
@@ -182,8 +185,8 @@ mod tests {
         assert_eq!(cfg.instance.loss.kind, InstanceLoss::OpenGaussian);
         assert_eq!(cfg.instance.loss.smooth_weight, 0.1);
         assert!(cfg.instance.freeze_geometry);
-        let typo = serde_json::from_str::<TrainConfig>(r#"{"instance": {"feature_frm": 5}}"#)
-            .unwrap_err();
+        let typo =
+            serde_json::from_str::<TrainConfig>(r#"{"instance": {"feature_frm": 5}}"#).unwrap_err();
         assert!(typo.to_string().contains("feature_frm"), "{typo}");
         let full = TrainConfig::with_instance_features();
         assert_eq!((full.iterations, full.feature_dim), (70_000, 6));

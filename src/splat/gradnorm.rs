@@ -209,8 +209,7 @@ pub fn write_npy_f32(path: &Path, shape: &[usize], data: &[f32]) -> Result<(), S
     } else {
         format!("({})", dims.join(", "))
     };
-    let mut header =
-        format!("{{'descr': '<f4', 'fortran_order': False, 'shape': {shape_txt}, }}");
+    let mut header = format!("{{'descr': '<f4', 'fortran_order': False, 'shape': {shape_txt}, }}");
     // Magic (6) + version (2) + length (2) + header + '\n' is a multiple of 64.
     while (10 + header.len() + 1) % 64 != 0 {
         header.push(' ');
@@ -252,7 +251,10 @@ pub fn load_state(path: &Path) -> Result<GradNormStat, SplatError> {
     }
     let n = arr.shape[0] - 1;
     if arr.data[1] as usize != n {
-        return Err(bad(format!("header says {} Gaussians, has {n}", arr.data[1])));
+        return Err(bad(format!(
+            "header says {} Gaussians, has {n}",
+            arr.data[1]
+        )));
     }
     Ok(GradNormStat {
         iterations: arr.data[0] as u32,

@@ -479,7 +479,11 @@ pub(crate) fn train_impl(
                 let r = ic.feature_init;
                 for row in rows.chunks_exact_mut(layout::stride(fd)) {
                     for v in &mut row[layout::FEAT..] {
-                        *v = if r > 0.0 { frng.random_range(-r..r) } else { 0.0 };
+                        *v = if r > 0.0 {
+                            frng.random_range(-r..r)
+                        } else {
+                            0.0
+                        };
                     }
                 }
             }
@@ -514,7 +518,10 @@ pub(crate) fn train_impl(
     let mut view_masks: Vec<Option<Option<ViewMasks>>> = vec![None; cams.len()];
     let mut grad_acc: Option<GradNormAccumulator> = None;
     if window && start > k1 {
-        let dir = cfg.checkpoint_dir.as_deref().expect("resumed from a checkpoint");
+        let dir = cfg
+            .checkpoint_dir
+            .as_deref()
+            .expect("resumed from a checkpoint");
         let st = gradnorm::load_state(&grad_state_path(dir))?;
         if st.iterations != start.min(k2) - k1 {
             return Err(SplatError::Checkpoint {
@@ -528,28 +535,26 @@ pub(crate) fn train_impl(
         }
         grad_acc = Some(GradNormAccumulator::restore(ctx, &scene, &st)?);
     }
-    let save = |scene: &GpuScene,
-                acc: &Option<GradNormAccumulator>,
-                it: u32|
-     -> Result<(), SplatError> {
-        if let Some(dir) = &cfg.checkpoint_dir {
-            let (m, v) = scene.read_adam(ctx)?;
-            if let Some(a) = acc {
-                gradnorm::save_state(&grad_state_path(dir), &a.read(ctx)?)?;
+    let save =
+        |scene: &GpuScene, acc: &Option<GradNormAccumulator>, it: u32| -> Result<(), SplatError> {
+            if let Some(dir) = &cfg.checkpoint_dir {
+                let (m, v) = scene.read_adam(ctx)?;
+                if let Some(a) = acc {
+                    gradnorm::save_state(&grad_state_path(dir), &a.read(ctx)?)?;
+                }
+                checkpoint::save(
+                    dir,
+                    &Checkpoint {
+                        iteration: it,
+                        feature_dim: fd,
+                        rows: scene.read_params(ctx)?,
+                        adam_m: m,
+                        adam_v: v,
+                    },
+                )?;
             }
-            checkpoint::save(
-                dir,
-                &Checkpoint {
-                    iteration: it,
-                    feature_dim: fd,
-                    rows: scene.read_params(ctx)?,
-                    adam_m: m,
-                    adam_v: v,
-                },
-            )?;
-        }
-        Ok(())
-    };
+            Ok(())
+        };
     let test_views: Vec<(Camera, &Image)> =
         test_idx.iter().map(|&i| (cams[i], &images[i])).collect();
     let densify_stop = densify_end(cfg, with_masks);
@@ -587,8 +592,7 @@ pub(crate) fn train_impl(
         renderer.forward(ctx, &scene, &cam, &opts)?;
         let hw = (cam.width * cam.height) as usize;
         let planes = if feature_phase { ch } else { 3 };
-        let out: Vec<f32> =
-            ctx.read(renderer.image_buffer().expect("rendered"), 0, planes * hw)?;
+        let out: Vec<f32> = ctx.read(renderer.image_buffer().expect("rendered"), 0, planes * hw)?;
         let rgb = &out[..3 * hw];
         let target = &images[vi].data;
         let (mut dl, mut loss_value) = if frozen {
@@ -652,12 +656,7 @@ pub(crate) fn train_impl(
             geometry: !frozen,
             features: !with_masks || feature_phase,
         };
-        adam.step(
-            ctx,
-            &scene,
-            &learning_rates(cfg, it, extent, trainable),
-            it,
-        )?;
+        adam.step(ctx, &scene, &learning_rates(cfg, it, extent, trainable), it)?;
 
         if densifying && it > cfg.densify_from && it.is_multiple_of(cfg.densify_interval.max(1)) {
             let (m, v) = scene.read_adam(ctx)?;
@@ -752,7 +751,10 @@ pub(crate) fn train_impl(
     };
     let tail = feature_losses.len().div_ceil(10);
     let final_feature_loss = (tail > 0).then(|| {
-        feature_losses[feature_losses.len() - tail..].iter().sum::<f64>() / tail as f64
+        feature_losses[feature_losses.len() - tail..]
+            .iter()
+            .sum::<f64>()
+            / tail as f64
     });
     Ok(FeatureOutcome {
         train: TrainOutcome {
@@ -815,7 +817,14 @@ pub fn reconstruct(
     progress: &mut dyn FnMut(&TrainProgress) -> bool,
 ) -> Result<TrainOutcome, SplatError> {
     let images = super::images::load_dataset_images(dataset, cfg.downscale)?;
-    train(ctx, dataset, &images, cfg, default_init(dataset, cfg), progress)
+    train(
+        ctx,
+        dataset,
+        &images,
+        cfg,
+        default_init(dataset, cfg),
+        progress,
+    )
 }
 
 #[cfg(test)]
