@@ -8,13 +8,21 @@
 
 #![allow(clippy::needless_range_loop)]
 
+#[path = "common/eval.rs"]
+mod eval_common;
 #[path = "common/splat.rs"]
 mod splat_common;
 
-use gaussiangraph::cluster::features::{InstanceLoss, LossConfig, MaskSource};
+use gaussiangraph::cluster::features::{
+    ConstantEmbedder, InstanceLoss, LossConfig, MaskSource, PerceptionMasks,
+};
+use gaussiangraph::eval::oracle::{Oracle, OracleNoise};
 use gaussiangraph::perceive::{ImagePerception, MaskInfo, PerceiveError};
 use gaussiangraph::scene::{Dataset, GaussianCloud, PoseFormat, read_ply, write_ply};
-use gaussiangraph::splat::features::{FeatureOutcome, InstanceConfig, train_with_masks};
+use gaussiangraph::splat::features::{
+    FeatureOutcome, InstanceConfig, grad_norm_path, save_grad_norm, train_features,
+    train_with_masks,
+};
 use gaussiangraph::splat::images::Image;
 use gaussiangraph::splat::raster::{RenderOptions, Renderer};
 use gaussiangraph::splat::scene::GpuScene;
@@ -472,4 +480,73 @@ fn feature_training_resumes_inside_the_gradient_norm_window() {
     };
     let e = run(&ctx, &s, &bad, &mut |_| true).unwrap_err().to_string();
     assert!(e.contains("densification"), "{e}");
+}
+
+#[test]
+fn train_features_reads_oracle_masks_of_a_synth_folder_at_half_resolution() {
+    let Some(ctx) = splat_common::gpu() else {
+        return;
+    };
+    let (dir, _out) = eval_common::synth_tiny(5);
+    let ds = gaussiangraph::scene::load_dataset(dir.path(), &Default::default()).unwrap();
+    let oracle = Oracle::from_dir(dir.path(), &ConstantEmbedder, OracleNoise::none(), 0).unwrap();
+    let masks = PerceptionMasks::new(&oracle, &ds);
+    // The 96×72 masks are resampled to the 48×36 training images.
+    let cfg = TrainConfig {
+        iterations: 30,
+        downscale: 2,
+        feature_dim: 6,
+        densify_until: 0,
+        instance: InstanceConfig {
+            feature_from: 10,
+            grad_norm_from: 20,
+            grad_norm_until: 30,
+            ..Default::default()
+        },
+        ..Default::default()
+    };
+    let mut feature_losses = 0;
+    let out = train_features(&ctx, &ds, &masks, None, &cfg, &mut |p| {
+        assert_eq!(
+            p.feature_loss.is_some(),
+            p.iteration > 10,
+            "{}",
+            p.iteration
+        );
+        feature_losses += p.feature_loss.is_some() as usize;
+        true
+    })
+    .unwrap();
+    assert_eq!((out.feature_iterations, feature_losses), (20, 20));
+    assert!(out.final_feature_loss.unwrap().is_finite());
+    let g = out.grad_norm.as_ref().unwrap();
+    assert_eq!((g.iterations, g.mean.len()), (10, out.train.n_gaussians));
+    assert!(g.mean.iter().any(|&v| v > 0.0));
+    let ply = dir.path().join("features.ply");
+    let path = grad_norm_path(&ply);
+    assert!(path.ends_with("features.grad_norm.npy"));
+    save_grad_norm(&path, g).unwrap();
+    let back = gaussiangraph::perceive::npy::read_npy(&path).unwrap();
+    assert_eq!(back.shape, vec![g.mean.len()]);
+    assert_eq!(back.to_f32(), g.mean);
+
+    // A view whose masks are malformed stops training with an error naming the view.
+    let bad = |_v: usize| -> Result<Option<ImagePerception>, PerceiveError> {
+        Ok(Some(ImagePerception {
+            image: "x.png".into(),
+            width: 2,
+            height: 2,
+            levels: vec![vec![0, 0, 0]],
+            masks: vec![],
+            objects: vec![],
+            relations: vec![],
+        }))
+    };
+    let e = train_features(&ctx, &ds, &bad, None, &cfg, &mut |_| true)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("masks of view") && e.contains("levels[0]"),
+        "{e}"
+    );
 }

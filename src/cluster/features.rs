@@ -43,7 +43,6 @@
 //! is first used ([`ViewMasks::from_perception`]).
 
 use std::collections::HashMap;
-use std::sync::Mutex;
 
 use rand::Rng;
 
@@ -346,6 +345,16 @@ impl ViewMasks {
         })
     }
 
+    /// Drop every level but the one `fixed` selects (memory: a run with a fixed level keeps one
+    /// map per view); `None` keeps them all.
+    pub fn retain_level(&mut self, fixed: Option<u32>) {
+        if let Some(l) = fixed {
+            let keep = (l as usize).min(self.levels.len() - 1);
+            let map = self.levels.swap_remove(keep);
+            self.levels = vec![map];
+        }
+    }
+
     /// The level to train on this iteration: `fixed` (clamped to the coarsest level this view
     /// has) or, when `None`, one drawn uniformly.
     pub fn pick_level(&self, fixed: Option<u32>, rng: &mut impl Rng) -> usize {
@@ -374,29 +383,21 @@ where
 }
 
 /// Masks from any [`PerceptionSource`] (the ONNX pipeline, imported files, the ground-truth
-/// oracle), asked per view with the view's image bytes; results are kept, so each view is
-/// perceived at most once.
+/// oracle), asked per view with the view's image bytes. Nothing is kept here: the training
+/// loop asks once per view and keeps the resampled maps itself.
 pub struct PerceptionMasks<'a> {
     source: &'a dyn PerceptionSource,
     dataset: &'a Dataset,
-    cache: Mutex<HashMap<usize, ImagePerception>>,
 }
 
 impl<'a> PerceptionMasks<'a> {
     pub fn new(source: &'a dyn PerceptionSource, dataset: &'a Dataset) -> Self {
-        PerceptionMasks {
-            source,
-            dataset,
-            cache: Mutex::new(HashMap::new()),
-        }
+        PerceptionMasks { source, dataset }
     }
 }
 
 impl MaskSource for PerceptionMasks<'_> {
     fn masks(&self, view: usize) -> Result<Option<ImagePerception>, PerceiveError> {
-        if let Some(p) = self.cache.lock().expect("mask cache").get(&view) {
-            return Ok(Some(p.clone()));
-        }
         let Some(v) = self.dataset.views.get(view) else {
             return Ok(None);
         };
@@ -405,12 +406,7 @@ impl MaskSource for PerceptionMasks<'_> {
             file: path.display().to_string(),
             source,
         })?;
-        let p = self.source.perceive(&v.name, &bytes)?;
-        self.cache
-            .lock()
-            .expect("mask cache")
-            .insert(view, p.clone());
-        Ok(Some(p))
+        self.source.perceive(&v.name, &bytes).map(Some)
     }
 }
 
@@ -610,6 +606,10 @@ mod tests {
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
         assert_eq!(v.pick_level(Some(1), &mut rng), 1);
         assert_eq!(v.pick_level(Some(9), &mut rng), 2);
+        let mut one = v.clone();
+        one.retain_level(Some(2));
+        assert_eq!(one.levels, vec![vec![-1]]);
+        assert_eq!(one.pick_level(Some(2), &mut rng), 0);
         let mut seen = [false; 3];
         for _ in 0..100 {
             seen[v.pick_level(None, &mut rng)] = true;

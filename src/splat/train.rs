@@ -617,8 +617,12 @@ pub(crate) fn train_impl(
                 let vm = src
                     .masks(vi)
                     .and_then(|p| {
-                        p.map(|p| ViewMasks::from_perception(&p, cam.width, cam.height))
-                            .transpose()
+                        p.map(|p| {
+                            let mut vm = ViewMasks::from_perception(&p, cam.width, cam.height)?;
+                            vm.retain_level(ic.mask_level);
+                            Ok(vm)
+                        })
+                        .transpose()
                     })
                     .map_err(|e| SplatError::Masks {
                         view: dataset.views[vi].name.clone(),
