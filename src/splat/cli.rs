@@ -638,6 +638,70 @@ pub fn bench(args: BenchArgs) -> CliResult {
 mod tests {
     use super::*;
 
+    #[derive(clap::Parser)]
+    struct T {
+        #[command(flatten)]
+        a: TrainArgs,
+    }
+
+    fn cfg_of(argv: &[&str]) -> Result<TrainConfig, String> {
+        use clap::Parser;
+        let t = T::try_parse_from(std::iter::once("train").chain(argv.iter().copied()))
+            .map_err(|e| e.to_string())?;
+        train_config(&t.a).map_err(|e| e.to_string())
+    }
+
+    #[test]
+    fn train_config_with_masks_scales_the_instance_schedule() {
+        let c = cfg_of(&["room", "--masks", "oracle", "--iterations", "7000"]).unwrap();
+        assert_eq!((c.iterations, c.feature_dim), (7000, 6));
+        assert_eq!(
+            (
+                c.instance.feature_from,
+                c.instance.grad_norm_from,
+                c.instance.grad_norm_until
+            ),
+            (3000, 3500, 4000)
+        );
+        assert_eq!((c.position_lr_max_steps, c.densify_until), (3000, 1500));
+        let c = cfg_of(&["room", "--masks", "oracle"]).unwrap();
+        assert_eq!((c.iterations, c.instance.feature_from), (70_000, 30_000));
+        let c = cfg_of(&[
+            "room",
+            "--masks",
+            "oracle",
+            "--feature-from",
+            "0",
+            "--instance-loss",
+            "open_gaussian",
+            "--mask-level",
+            "random",
+            "--no-freeze",
+        ])
+        .unwrap();
+        assert_eq!(c.instance.feature_from, 0);
+        assert_eq!(c.instance.loss.kind, InstanceLoss::OpenGaussian);
+        assert_eq!(c.instance.mask_level, None);
+        assert!(!c.instance.freeze_geometry);
+        let plain = cfg_of(&["room"]).unwrap();
+        assert_eq!(plain, TrainConfig::default());
+    }
+
+    #[test]
+    fn train_config_rejects_instance_options_without_masks_and_bad_values() {
+        let e = cfg_of(&["room", "--feature-from", "5"]).unwrap_err();
+        assert!(e.contains("--masks"), "{e}");
+        let e = cfg_of(&["room", "--masks", "oracle", "--instance-loss", "x"]).unwrap_err();
+        assert!(e.contains("--instance-loss"), "{e}");
+        let e = cfg_of(&["room", "--masks", "oracle", "--mask-level", "two"]).unwrap_err();
+        assert!(e.contains("--mask-level"), "{e}");
+        let e = mask_source("sam:x", std::path::Path::new("."))
+            .err()
+            .unwrap()
+            .to_string();
+        assert!(e.contains("unknown source"), "{e}");
+    }
+
     #[test]
     fn parse_vec3_accepts_triples_and_rejects_the_rest() {
         assert_eq!(parse_vec3("1, 2.5,-3").unwrap(), DVec3::new(1.0, 2.5, -3.0));
