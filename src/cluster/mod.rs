@@ -1,1 +1,751 @@
-//! Placeholder for the `cluster` stage; its issue fills it in.
+//! Gaussians → objects: the paper's Control-Follow clustering (Sec. III-B) and OpenGaussian's
+//! two-level k-means codebook as the baseline, behind one entry point, [`cluster`].
+//!
+//! Control-Follow, stage by stage:
+//! 1. [`control`]: stable points (mean instance-feature gradient norm below ε, or below a
+//!    quantile of it), down-sampled to `m` control points by [`fpfh`] (edge-aware) or [`fps`];
+//! 2. [`birch`]: a CF-tree over the control points in G = [w·I, XYZ]; its leaf subclusters,
+//!    grouped by an optional global step, are the initial clusters (their number is found);
+//! 3. [`follow`]: every Gaussian joins the nearest subcluster centre if close enough, or starts
+//!    a new one; centres are running means; new clusters close to any other are merged;
+//! 4. [`refine`]: a cluster whose instance features fall into two well separated groups is
+//!    split, recursively.
+//!
+//! Invariants of a [`Clustering`]: one label per input Gaussian; labels are `0..clusters.len()`
+//! with no gaps, numbered by decreasing size (ties: the cluster holding the lower Gaussian
+//! index first); `clusters[i].id == i` and `clusters[i].size` counts the Gaussians labelled
+//! `i`. The result depends only on the input and the config (the seed included), never on the
+//! number of threads.
+
+pub mod birch;
+pub mod control;
+pub mod fpfh;
+pub mod follow;
+pub mod fps;
+pub mod kmeans;
+pub mod refine;
+pub mod synthetic;
+
+use std::time::Instant;
+
+use serde::{Deserialize, Serialize};
+
+/// Errors of the clustering stage: every one is caused by the caller's input or config.
+#[derive(Debug, thiserror::Error, PartialEq)]
+pub enum ClusterError {
+    #[error("no Gaussians to cluster")]
+    Empty,
+    #[error("feature_dim must be at least 1")]
+    ZeroFeatureDim,
+    #[error(
+        "features hold {got} values but {n} Gaussians × feature_dim {dim} needs {expected}"
+    )]
+    FeatureLength {
+        got: usize,
+        n: usize,
+        dim: usize,
+        expected: usize,
+    },
+    #[error("grad_norm holds {got} values for {n} Gaussians")]
+    GradLength { got: usize, n: usize },
+    #[error("{what} of Gaussian {index} is not finite")]
+    NonFinite { what: &'static str, index: usize },
+    #[error("grad_norm of Gaussian {index} is negative")]
+    NegativeGrad { index: usize },
+    #[error("config {field}: {message}")]
+    Config {
+        field: &'static str,
+        message: String,
+    },
+}
+
+/// Which algorithm groups the Gaussians.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum Method {
+    #[default]
+    ControlFollow,
+    /// OpenGaussian's two-level codebook (the ablation baseline).
+    Kmeans,
+}
+
+/// How control points are drawn from the stable points.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum Sampling {
+    #[default]
+    Fpfh,
+    Fps,
+}
+
+/// Which Gaussians count as stable (paper eq. 2).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct StableConfig {
+    /// Absolute ε on the mean gradient norm; when set, `quantile` is ignored.
+    pub epsilon: Option<f32>,
+    /// Scale-free form: ε is this quantile of the gradient norms (0.5 = the calmer half).
+    pub quantile: f32,
+}
+
+impl Default for StableConfig {
+    fn default() -> Self {
+        StableConfig {
+            epsilon: None,
+            quantile: 0.5,
+        }
+    }
+}
+
+/// Which points FPFH ranks.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum FpfhCandidates {
+    /// The paper: only stable points are described and ranked.
+    #[default]
+    Stable,
+    /// The public code: every Gaussian is described and ranked; stability is not used.
+    All,
+}
+
+/// How "edge-like" a point's FPFH is.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum EdgeScore {
+    /// L1 distance of the normalised FPFH from the histogram of a flat surface (all mass in
+    /// the centre bin of each of α, φ, θ). 0 on a plane, up to 6 far from it.
+    #[default]
+    FlatDistance,
+    /// The public code's ranking: the summed mass of the un-normalised histogram (SPFH counts
+    /// plus neighbour SPFHs weighted by inverse distance), which favours dense, busy regions.
+    Mass,
+}
+
+/// FPFH description and selection of control points.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct FpfhConfig {
+    /// Voxel edge for the down-sampling before FPFH (and before FPS); `None` = the smallest
+    /// voxel that leaves at most `max_points` points (scale-free).
+    pub voxel: Option<f32>,
+    /// Bound on the voxel-grid point count when `voxel` is automatic.
+    pub max_points: usize,
+    /// FPFH neighbourhood radius; `None` = 5 voxels (the public code's 0.1 / 0.02).
+    pub radius: Option<f32>,
+    /// At most this many neighbours inside the radius (the public code: 50).
+    pub max_neighbours: usize,
+    /// Neighbours for the PCA normal.
+    pub normal_k: usize,
+    pub candidates: FpfhCandidates,
+    pub score: EdgeScore,
+}
+
+impl Default for FpfhConfig {
+    fn default() -> Self {
+        FpfhConfig {
+            voxel: None,
+            max_points: 20_000,
+            radius: None,
+            max_neighbours: 50,
+            normal_k: 20,
+            candidates: FpfhCandidates::Stable,
+            score: EdgeScore::FlatDistance,
+        }
+    }
+}
+
+/// BIRCH's optional global step over the leaf subclusters.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum GlobalStep {
+    /// Each leaf subcluster is a cluster.
+    None,
+    /// Agglomerative single-link merge of subclusters whose centroids are closer than
+    /// `global_scale × threshold`.
+    #[default]
+    SingleLink,
+}
+
+/// The CF-tree.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct BirchConfig {
+    /// Subcluster radius bound T in G-space; `None` = `threshold_scale ×` the public code's
+    /// (mean feature std · w + mean xyz std) / 2, measured on the control points.
+    pub threshold: Option<f32>,
+    pub threshold_scale: f32,
+    /// Most entries of a non-leaf node (B; the public code: 100).
+    pub branching_factor: usize,
+    /// Most subclusters of a leaf (L); `None` = `branching_factor`.
+    pub leaf_capacity: Option<usize>,
+    pub global: GlobalStep,
+    pub global_scale: f32,
+}
+
+impl Default for BirchConfig {
+    fn default() -> Self {
+        BirchConfig {
+            threshold: None,
+            threshold_scale: 0.5,
+            branching_factor: 100,
+            leaf_capacity: None,
+            global: GlobalStep::SingleLink,
+            global_scale: 1.0,
+        }
+    }
+}
+
+/// Distance rule of the follow stage.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum FollowMode {
+    /// Plain G-space distances; `join` and `merge` are multiples of the BIRCH threshold T.
+    #[default]
+    Absolute,
+    /// The public code: squared distances min-max normalised over each chunk × centres
+    /// matrix; `join` and `merge` are thresholds on those normalised values (0.1 / 0.1).
+    Normalised,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct FollowConfig {
+    pub mode: FollowMode,
+    /// Gaussians per chunk; centres are updated between chunks (the public code: 10,000).
+    pub chunk: usize,
+    /// Join threshold; `None` = 1.5 (absolute, × T) or 0.1 (normalised).
+    pub join: Option<f32>,
+    /// Merge threshold for new clusters; `None` = 1.0 (absolute, × T) or 0.1 (normalised).
+    pub merge: Option<f32>,
+}
+
+impl Default for FollowConfig {
+    fn default() -> Self {
+        FollowConfig {
+            mode: FollowMode::Absolute,
+            chunk: 10_000,
+            join: None,
+            merge: None,
+        }
+    }
+}
+
+/// Feature-only splitting of clusters that hold several objects.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RefineConfig {
+    pub enabled: bool,
+    /// Split when the two 2-means centres are farther apart than this many pooled standard
+    /// deviations of the features along the line joining them.
+    pub separation: f32,
+    /// Neither side of a split may hold fewer Gaussians than this.
+    pub min_points: usize,
+    /// … nor less than this fraction of the cluster.
+    pub min_fraction: f32,
+    /// Recursion depth bound (each level can at most double a cluster's pieces).
+    pub max_depth: u32,
+}
+
+impl Default for RefineConfig {
+    fn default() -> Self {
+        RefineConfig {
+            enabled: true,
+            separation: 4.0,
+            min_points: 20,
+            min_fraction: 0.01,
+            max_depth: 4,
+        }
+    }
+}
+
+/// OpenGaussian's codebook: coarse k-means on [w·I, XYZ], then fine k-means on I per coarse
+/// cluster.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct KmeansConfig {
+    pub k_coarse: usize,
+    pub k_fine: usize,
+    /// Lloyd iterations at most (stops early when no label changes).
+    pub iterations: usize,
+    /// Centroids are fitted on at most this many Gaussians (a seeded sample), then every
+    /// Gaussian is assigned; 0 = fit on all.
+    pub fit_sample: usize,
+}
+
+impl Default for KmeansConfig {
+    fn default() -> Self {
+        KmeansConfig {
+            k_coarse: 64,
+            k_fine: 10,
+            iterations: 20,
+            fit_sample: 200_000,
+        }
+    }
+}
+
+/// Everything [`cluster`] needs to know beyond the data. Unknown keys are refused.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ClusterConfig {
+    pub method: Method,
+    pub sampling: Sampling,
+    pub seed: u64,
+    /// w in G = [w·I, XYZ]; `None` = mean xyz std / mean feature std, so both halves weigh
+    /// alike whatever the feature scale.
+    pub feature_weight: Option<f32>,
+    /// m, the number of control points.
+    pub control_points: usize,
+    pub stable: StableConfig,
+    pub fpfh: FpfhConfig,
+    pub birch: BirchConfig,
+    pub follow: FollowConfig,
+    pub refine: RefineConfig,
+    pub kmeans: KmeansConfig,
+}
+
+impl Default for ClusterConfig {
+    fn default() -> Self {
+        ClusterConfig {
+            method: Method::ControlFollow,
+            sampling: Sampling::Fpfh,
+            seed: 0,
+            feature_weight: None,
+            control_points: 5000,
+            stable: StableConfig::default(),
+            fpfh: FpfhConfig::default(),
+            birch: BirchConfig::default(),
+            follow: FollowConfig::default(),
+            refine: RefineConfig::default(),
+            kmeans: KmeansConfig::default(),
+        }
+    }
+}
+
+impl ClusterConfig {
+    /// The authors' public code, as far as it differs from the defaults: FPFH over every
+    /// Gaussian at voxel 0.02 / radius 0.1 ranked by histogram mass, BIRCH threshold
+    /// (feature std + xyz std) / 2 with w = 1 and no global step, min-max normalised follow.
+    pub fn public_code() -> Self {
+        ClusterConfig {
+            feature_weight: Some(1.0),
+            fpfh: FpfhConfig {
+                voxel: Some(0.02),
+                radius: Some(0.1),
+                candidates: FpfhCandidates::All,
+                score: EdgeScore::Mass,
+                ..FpfhConfig::default()
+            },
+            birch: BirchConfig {
+                threshold_scale: 1.0,
+                global: GlobalStep::None,
+                ..BirchConfig::default()
+            },
+            follow: FollowConfig {
+                mode: FollowMode::Normalised,
+                ..FollowConfig::default()
+            },
+            refine: RefineConfig {
+                enabled: false,
+                ..RefineConfig::default()
+            },
+            ..ClusterConfig::default()
+        }
+    }
+
+    /// Refuses values no stage can work with, naming the key.
+    pub fn validate(&self) -> Result<(), ClusterError> {
+        let bad = |field: &'static str, message: &str| {
+            Err(ClusterError::Config {
+                field,
+                message: message.into(),
+            })
+        };
+        let positive = |v: Option<f32>| v.is_none_or(|v| v.is_finite() && v > 0.0);
+        if !positive(self.feature_weight) {
+            return bad("feature_weight", "must be a positive number");
+        }
+        if self.control_points == 0 {
+            return bad("control_points", "must be at least 1");
+        }
+        if self.stable.epsilon.is_some_and(|e| !e.is_finite() || e < 0.0) {
+            return bad("stable.epsilon", "must be a non-negative number");
+        }
+        if !(self.stable.quantile > 0.0 && self.stable.quantile <= 1.0) {
+            return bad("stable.quantile", "must lie in (0, 1]");
+        }
+        if !positive(self.fpfh.voxel) {
+            return bad("fpfh.voxel", "must be a positive number");
+        }
+        if !positive(self.fpfh.radius) {
+            return bad("fpfh.radius", "must be a positive number");
+        }
+        if self.fpfh.max_points == 0 {
+            return bad("fpfh.max_points", "must be at least 1");
+        }
+        if self.fpfh.max_neighbours < 2 {
+            return bad("fpfh.max_neighbours", "must be at least 2");
+        }
+        if self.fpfh.normal_k < 3 {
+            return bad("fpfh.normal_k", "must be at least 3");
+        }
+        if !positive(self.birch.threshold) {
+            return bad("birch.threshold", "must be a positive number");
+        }
+        if !positive(Some(self.birch.threshold_scale)) {
+            return bad("birch.threshold_scale", "must be a positive number");
+        }
+        if self.birch.branching_factor < 2 {
+            return bad("birch.branching_factor", "must be at least 2");
+        }
+        if self.birch.leaf_capacity.is_some_and(|l| l < 2) {
+            return bad("birch.leaf_capacity", "must be at least 2");
+        }
+        if !positive(Some(self.birch.global_scale)) {
+            return bad("birch.global_scale", "must be a positive number");
+        }
+        if self.follow.chunk == 0 {
+            return bad("follow.chunk", "must be at least 1");
+        }
+        if !positive(self.follow.join) {
+            return bad("follow.join", "must be a positive number");
+        }
+        if !positive(self.follow.merge) {
+            return bad("follow.merge", "must be a positive number");
+        }
+        if !positive(Some(self.refine.separation)) {
+            return bad("refine.separation", "must be a positive number");
+        }
+        if !(0.0..0.5).contains(&self.refine.min_fraction) {
+            return bad("refine.min_fraction", "must lie in [0, 0.5)");
+        }
+        if self.kmeans.k_coarse == 0 {
+            return bad("kmeans.k_coarse", "must be at least 1");
+        }
+        if self.kmeans.k_fine == 0 {
+            return bad("kmeans.k_fine", "must be at least 1");
+        }
+        if self.kmeans.iterations == 0 {
+            return bad("kmeans.iterations", "must be at least 1");
+        }
+        Ok(())
+    }
+}
+
+/// The Gaussians to cluster. `features` is `n × feature_dim`, row-major.
+#[derive(Debug, Clone, Copy)]
+pub struct ClusterInput<'a> {
+    pub positions: &'a [[f32; 3]],
+    pub features: &'a [f32],
+    pub feature_dim: usize,
+    /// Mean instance-feature gradient norm over iterations k1..k2; `None` = all stable.
+    pub grad_norm: Option<&'a [f32]>,
+}
+
+impl ClusterInput<'_> {
+    pub fn len(&self) -> usize {
+        self.positions.len()
+    }
+    pub fn is_empty(&self) -> bool {
+        self.positions.is_empty()
+    }
+    pub fn feature(&self, i: usize) -> &[f32] {
+        &self.features[i * self.feature_dim..(i + 1) * self.feature_dim]
+    }
+
+    /// Checks lengths and finiteness.
+    pub fn validate(&self) -> Result<(), ClusterError> {
+        let n = self.positions.len();
+        if n == 0 {
+            return Err(ClusterError::Empty);
+        }
+        if self.feature_dim == 0 {
+            return Err(ClusterError::ZeroFeatureDim);
+        }
+        let expected = n * self.feature_dim;
+        if self.features.len() != expected {
+            return Err(ClusterError::FeatureLength {
+                got: self.features.len(),
+                n,
+                dim: self.feature_dim,
+                expected,
+            });
+        }
+        if let Some(i) = self
+            .positions
+            .iter()
+            .position(|p| !p.iter().all(|v| v.is_finite()))
+        {
+            return Err(ClusterError::NonFinite {
+                what: "position",
+                index: i,
+            });
+        }
+        if let Some(k) = self.features.iter().position(|v| !v.is_finite()) {
+            return Err(ClusterError::NonFinite {
+                what: "instance feature",
+                index: k / self.feature_dim,
+            });
+        }
+        if let Some(g) = self.grad_norm {
+            if g.len() != n {
+                return Err(ClusterError::GradLength { got: g.len(), n });
+            }
+            if let Some(i) = g.iter().position(|v| !v.is_finite()) {
+                return Err(ClusterError::NonFinite {
+                    what: "grad_norm",
+                    index: i,
+                });
+            }
+            if let Some(i) = g.iter().position(|&v| v < 0.0) {
+                return Err(ClusterError::NegativeGrad { index: i });
+            }
+        }
+        Ok(())
+    }
+}
+
+/// One output cluster.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ClusterInfo {
+    pub id: u32,
+    pub size: usize,
+    pub centre_xyz: [f32; 3],
+    /// Mean instance feature (unweighted).
+    pub centre_feature: Vec<f32>,
+    pub bbox_min: [f32; 3],
+    pub bbox_max: [f32; 3],
+}
+
+/// Counts and seconds per stage. Stages a method does not run stay 0.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct ClusterStats {
+    pub n_gaussians: usize,
+    pub n_stable: usize,
+    pub n_control: usize,
+    /// BIRCH leaf subclusters.
+    pub n_subclusters: usize,
+    /// Clusters after BIRCH's global step (k_c).
+    pub n_initial_clusters: usize,
+    /// Clusters after the follow stage and its merge.
+    pub n_after_follow: usize,
+    /// New centres the follow stage started.
+    pub n_follow_new: usize,
+    pub n_after_refine: usize,
+    pub feature_weight: f32,
+    pub birch_threshold: f32,
+    pub seconds_stable: f64,
+    pub seconds_sample: f64,
+    pub seconds_birch: f64,
+    pub seconds_follow: f64,
+    pub seconds_refine: f64,
+    pub seconds_kmeans: f64,
+    pub seconds_total: f64,
+}
+
+/// Labels per Gaussian plus a row per cluster.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Clustering {
+    pub labels: Vec<u32>,
+    pub clusters: Vec<ClusterInfo>,
+    pub stats: ClusterStats,
+}
+
+/// The G-space rows [w·I, XYZ] of a set of Gaussians, row-major, `dim = feature_dim + 3`.
+#[derive(Debug, Clone)]
+pub struct GSpace {
+    pub dim: usize,
+    pub data: Vec<f32>,
+}
+
+impl GSpace {
+    pub fn build(input: &ClusterInput<'_>, w: f32) -> GSpace {
+        let fd = input.feature_dim;
+        let dim = fd + 3;
+        let mut data = vec![0.0f32; input.len() * dim];
+        use rayon::prelude::*;
+        data.par_chunks_mut(dim * 4096)
+            .enumerate()
+            .for_each(|(c, rows)| {
+                for (r, row) in rows.chunks_exact_mut(dim).enumerate() {
+                    let i = c * 4096 + r;
+                    for (d, &f) in row[..fd].iter_mut().zip(input.feature(i)) {
+                        *d = w * f;
+                    }
+                    row[fd..].copy_from_slice(&input.positions[i]);
+                }
+            });
+        GSpace { dim, data }
+    }
+    pub fn len(&self) -> usize {
+        self.data.len() / self.dim
+    }
+    pub fn is_empty(&self) -> bool {
+        self.data.is_empty()
+    }
+    pub fn row(&self, i: usize) -> &[f32] {
+        &self.data[i * self.dim..(i + 1) * self.dim]
+    }
+}
+
+/// Squared Euclidean distance.
+#[inline]
+pub fn dist2(a: &[f32], b: &[f32]) -> f32 {
+    a.iter().zip(b).map(|(x, y)| (x - y) * (x - y)).sum()
+}
+
+/// Mean over dimensions of the per-dimension standard deviation of `rows` (stride `dim`,
+/// columns `cols`), on the listed row indices (all when `None`).
+pub fn mean_std(data: &[f32], dim: usize, cols: std::ops::Range<usize>, idx: Option<&[usize]>) -> f64 {
+    let k = cols.len();
+    let mut s = vec![0.0f64; k];
+    let mut s2 = vec![0.0f64; k];
+    let mut n = 0usize;
+    let mut add = |row: &[f32]| {
+        for (j, c) in cols.clone().enumerate() {
+            let v = row[c] as f64;
+            s[j] += v;
+            s2[j] += v * v;
+        }
+        n += 1;
+    };
+    match idx {
+        Some(idx) => idx.iter().for_each(|&i| add(&data[i * dim..(i + 1) * dim])),
+        None => data.chunks_exact(dim).for_each(&mut add),
+    }
+    if n == 0 {
+        return 0.0;
+    }
+    let nf = n as f64;
+    (0..k)
+        .map(|j| (s2[j] / nf - (s[j] / nf).powi(2)).max(0.0).sqrt())
+        .sum::<f64>()
+        / k as f64
+}
+
+/// Groups the Gaussians into objects with the configured method.
+pub fn cluster(input: &ClusterInput<'_>, cfg: &ClusterConfig) -> Result<Clustering, ClusterError> {
+    cfg.validate()?;
+    input.validate()?;
+    let t0 = Instant::now();
+    let mut stats = ClusterStats {
+        n_gaussians: input.len(),
+        ..ClusterStats::default()
+    };
+    let fd = input.feature_dim;
+    let sx = mean_std(
+        bytemuck::cast_slice(input.positions),
+        3,
+        0..3,
+        None,
+    );
+    let sf = mean_std(input.features, fd, 0..fd, None);
+    let w = cfg.feature_weight.unwrap_or(if sf > 1e-12 && sx > 1e-12 {
+        (sx / sf) as f32
+    } else {
+        1.0
+    });
+    stats.feature_weight = w;
+    let g = GSpace::build(input, w);
+    let labels = match cfg.method {
+        Method::Kmeans => {
+            let t = Instant::now();
+            let l = kmeans::two_level(&g, fd, &cfg.kmeans, cfg.seed);
+            stats.seconds_kmeans = t.elapsed().as_secs_f64();
+            l
+        }
+        Method::ControlFollow => control_follow(input, &g, cfg, &mut stats)?,
+    };
+    let (labels, clusters) = finish(input, labels);
+    stats.seconds_total = t0.elapsed().as_secs_f64();
+    Ok(Clustering {
+        labels,
+        clusters,
+        stats,
+    })
+}
+
+fn control_follow(
+    input: &ClusterInput<'_>,
+    g: &GSpace,
+    cfg: &ClusterConfig,
+    stats: &mut ClusterStats,
+) -> Result<Vec<u32>, ClusterError> {
+    let fd = input.feature_dim;
+    let ctrl = control::control_stage(input, g, cfg, stats);
+    let t = Instant::now();
+    let follow = follow::follow(g, &ctrl, &cfg.follow);
+    stats.seconds_follow = t.elapsed().as_secs_f64();
+    stats.n_follow_new = follow.n_new;
+    stats.n_after_follow = count_distinct(&follow.labels);
+    let mut labels = follow.labels;
+    let t = Instant::now();
+    if cfg.refine.enabled {
+        labels = refine::refine(input.features, fd, &labels, &cfg.refine, cfg.seed);
+    }
+    stats.seconds_refine = t.elapsed().as_secs_f64();
+    stats.n_after_refine = count_distinct(&labels);
+    Ok(labels)
+}
+
+fn count_distinct(labels: &[u32]) -> usize {
+    let mut v = labels.to_vec();
+    v.sort_unstable();
+    v.dedup();
+    v.len()
+}
+
+/// Renumbers labels to `0..k` by decreasing size and computes the per-cluster rows.
+fn finish(input: &ClusterInput<'_>, labels: Vec<u32>) -> (Vec<u32>, Vec<ClusterInfo>) {
+    let fd = input.feature_dim;
+    let max = labels.iter().copied().max().unwrap_or(0) as usize;
+    let mut size = vec![0usize; max + 1];
+    let mut first = vec![usize::MAX; max + 1];
+    for (i, &l) in labels.iter().enumerate() {
+        size[l as usize] += 1;
+        if first[l as usize] == usize::MAX {
+            first[l as usize] = i;
+        }
+    }
+    let mut order: Vec<usize> = (0..=max).filter(|&l| size[l] > 0).collect();
+    order.sort_by_key(|&l| (std::cmp::Reverse(size[l]), first[l]));
+    let mut remap = vec![u32::MAX; max + 1];
+    for (new, &old) in order.iter().enumerate() {
+        remap[old] = new as u32;
+    }
+    let labels: Vec<u32> = labels.iter().map(|&l| remap[l as usize]).collect();
+    let k = order.len();
+    let mut sum_xyz = vec![[0.0f64; 3]; k];
+    let mut sum_f = vec![0.0f64; k * fd];
+    let mut lo = vec![[f32::INFINITY; 3]; k];
+    let mut hi = vec![[f32::NEG_INFINITY; 3]; k];
+    for (i, &l) in labels.iter().enumerate() {
+        let l = l as usize;
+        let p = input.positions[i];
+        for a in 0..3 {
+            sum_xyz[l][a] += p[a] as f64;
+            lo[l][a] = lo[l][a].min(p[a]);
+            hi[l][a] = hi[l][a].max(p[a]);
+        }
+        for (s, &f) in sum_f[l * fd..(l + 1) * fd].iter_mut().zip(input.feature(i)) {
+            *s += f as f64;
+        }
+    }
+    let clusters = (0..k)
+        .map(|l| {
+            let n = size[order[l]];
+            let nf = n as f64;
+            ClusterInfo {
+                id: l as u32,
+                size: n,
+                centre_xyz: sum_xyz[l].map(|s| (s / nf) as f32),
+                centre_feature: sum_f[l * fd..(l + 1) * fd]
+                    .iter()
+                    .map(|s| (s / nf) as f32)
+                    .collect(),
+                bbox_min: lo[l],
+                bbox_max: hi[l],
+            }
+        })
+        .collect();
+    (labels, clusters)
+}

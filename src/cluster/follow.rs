@@ -1,0 +1,334 @@
+//! The follow stage: every Gaussian joins the nearest centre in G = [w·I, XYZ] or starts a
+//! new one.
+//!
+//! The centres are BIRCH's leaf subclusters (not the merged clusters of its global step): a
+//! large object such as a floor is many subclusters chained together, and its far corners
+//! are close to one of them even though they are far from the object's mean. Each centre
+//! carries the cluster label it got from the global step.
+//!
+//! Gaussians are taken in index order, `chunk` at a time. Within a chunk the nearest centre
+//! of every Gaussian is found in parallel (brute force over the centres, with early exit once
+//! a partial sum exceeds the best so far); then, in order, a Gaussian under the join
+//! threshold is added to its centre's running sum, and the others are grouped greedily into
+//! new centres (the first one opens a centre, later ones join the nearest new centre under the
+//! join threshold). Centres become the running means of their members after each chunk — the
+//! paper's "after each assignment", batched so the search can run in parallel; the result
+//! still does not depend on the thread count.
+//!
+//! Finally every new centre is merged (union–find, transitively) with every centre, old or
+//! new, closer than the merge threshold.
+//!
+//! Thresholds ([`FollowMode`]):
+//! - `absolute` (default): join if ‖g − c‖ ≤ join·T, merge if ‖c − c′‖ ≤ merge·T, with T the
+//!   BIRCH threshold. T is the radius BIRCH allowed a subcluster, so "within 1.5 T of a
+//!   centre" means "could have been a member"; the rule is the same for every chunk.
+//! - `normalised` (the public code): the chunk × centres matrix of squared distances is
+//!   min-max normalised and a Gaussian joins if its normalised minimum is ≤ join (0.1); the
+//!   merge uses the new × all centre matrix normalised the same way (≤ 0.1). This makes the
+//!   effective radius depend on what else is in the chunk (a chunk spanning the whole room
+//!   has a loose one, a chunk inside one object a tight one), which is why it is not the
+//!   default.
+
+use rayon::prelude::*;
+
+use super::birch::UnionFind;
+use super::control::ControlResult;
+use super::{FollowConfig, FollowMode, GSpace};
+
+/// Labels after the follow stage (dense, `0..k`) and how many centres it opened.
+#[derive(Debug, Clone)]
+pub struct FollowResult {
+    pub labels: Vec<u32>,
+    pub n_new: usize,
+    /// Final centres, row-major in G-space, and the label of each.
+    pub centres: Vec<f32>,
+    pub centre_labels: Vec<u32>,
+}
+
+/// Nearest row of `centres` (stride `dim`) to `x`: (index, squared distance). Rows are
+/// scanned in order and a row stops as soon as its partial sum reaches the best so far.
+#[inline]
+fn nearest(x: &[f32], centres: &[f32], dim: usize) -> (usize, f32) {
+    let mut best = (usize::MAX, f32::INFINITY);
+    for (c, row) in centres.chunks_exact(dim).enumerate() {
+        let mut s = 0.0f32;
+        let mut pruned = false;
+        for (a, b) in x.iter().zip(row) {
+            s += (a - b) * (a - b);
+            if s >= best.1 {
+                pruned = true;
+                break;
+            }
+        }
+        if !pruned {
+            best = (c, s);
+        }
+    }
+    best
+}
+
+/// Nearest row and the largest squared distance to any row (for min-max normalisation).
+#[inline]
+fn nearest_and_max(x: &[f32], centres: &[f32], dim: usize) -> (usize, f32, f32) {
+    let mut best = (usize::MAX, f32::INFINITY);
+    let mut mx = 0.0f32;
+    for (c, row) in centres.chunks_exact(dim).enumerate() {
+        let s = super::dist2(x, row);
+        if s < best.1 {
+            best = (c, s);
+        }
+        mx = mx.max(s);
+    }
+    (best.0, best.1, mx)
+}
+
+struct Centres {
+    dim: usize,
+    mean: Vec<f32>,
+    sum: Vec<f64>,
+    count: Vec<f64>,
+}
+
+impl Centres {
+    fn len(&self) -> usize {
+        self.count.len()
+    }
+    fn push(&mut self, x: &[f32]) -> usize {
+        self.mean.extend_from_slice(x);
+        self.sum.extend(x.iter().map(|&v| v as f64));
+        self.count.push(1.0);
+        self.len() - 1
+    }
+    fn add(&mut self, c: usize, x: &[f32]) {
+        let d = self.dim;
+        for (s, &v) in self.sum[c * d..(c + 1) * d].iter_mut().zip(x) {
+            *s += v as f64;
+        }
+        self.count[c] += 1.0;
+    }
+    fn refresh(&mut self, c: usize) {
+        let d = self.dim;
+        let n = self.count[c];
+        for k in 0..d {
+            self.mean[c * d + k] = (self.sum[c * d + k] / n) as f32;
+        }
+    }
+    fn row(&self, c: usize) -> &[f32] {
+        &self.mean[c * self.dim..(c + 1) * self.dim]
+    }
+}
+
+/// Runs the follow stage over every row of `g`.
+pub fn follow(g: &GSpace, ctrl: &ControlResult, cfg: &FollowConfig) -> FollowResult {
+    let dim = g.dim;
+    let n = g.len();
+    let t = ctrl.threshold;
+    let k0 = ctrl.counts.len();
+    let mut cs = Centres {
+        dim,
+        mean: ctrl.centres.clone(),
+        sum: ctrl
+            .centres
+            .chunks_exact(dim)
+            .zip(&ctrl.counts)
+            .flat_map(|(row, &c)| row.iter().map(move |&v| v as f64 * c as f64))
+            .collect(),
+        count: ctrl.counts.iter().map(|&c| c as f64).collect(),
+    };
+    let (join, merge) = match cfg.mode {
+        FollowMode::Absolute => (cfg.join.unwrap_or(1.5) * t, cfg.merge.unwrap_or(1.0) * t),
+        FollowMode::Normalised => (cfg.join.unwrap_or(0.1), cfg.merge.unwrap_or(0.1)),
+    };
+    let mut assign = vec![0u32; n];
+    let mut touched = vec![false; k0];
+    for start in (0..n).step_by(cfg.chunk) {
+        let end = (start + cfg.chunk).min(n);
+        let k_before = cs.len();
+        // `accept(d2)` says whether a squared distance is under the join threshold.
+        let (near, accept): (Vec<(usize, f32)>, Box<dyn Fn(f32) -> bool>) = match cfg.mode {
+            FollowMode::Absolute => {
+                let near = (start..end)
+                    .into_par_iter()
+                    .with_min_len(256)
+                    .map(|i| nearest(g.row(i), &cs.mean, dim))
+                    .collect();
+                let j2 = join * join;
+                (near, Box::new(move |d2| d2 <= j2))
+            }
+            FollowMode::Normalised => {
+                let r: Vec<(usize, f32, f32)> = (start..end)
+                    .into_par_iter()
+                    .with_min_len(256)
+                    .map(|i| nearest_and_max(g.row(i), &cs.mean, dim))
+                    .collect();
+                let mn = r.iter().map(|x| x.1).fold(f32::INFINITY, f32::min);
+                let mx = r.iter().map(|x| x.2).fold(0.0f32, f32::max);
+                let span = mx - mn;
+                let near = r.into_iter().map(|(c, d, _)| (c, d)).collect();
+                (
+                    near,
+                    Box::new(move |d2| span <= 0.0 || (d2 - mn) / span <= join),
+                )
+            }
+        };
+        for (k, i) in (start..end).enumerate() {
+            let x = g.row(i);
+            let (c, d2) = near[k];
+            if accept(d2) {
+                cs.add(c, x);
+                assign[i] = c as u32;
+                if c < touched.len() {
+                    touched[c] = true;
+                }
+                continue;
+            }
+            // Far from every centre that existed when the chunk began: join or open a centre
+            // among those opened in this chunk.
+            let opened = &cs.mean[k_before * dim..];
+            let (j, dj) = nearest(x, opened, dim);
+            if j != usize::MAX && accept(dj) {
+                let c = k_before + j;
+                cs.add(c, x);
+                cs.refresh(c);
+                assign[i] = c as u32;
+            } else {
+                assign[i] = cs.push(x) as u32;
+            }
+        }
+        for c in 0..cs.len() {
+            if c >= k0 || touched[c] {
+                cs.refresh(c);
+            }
+        }
+        touched.iter_mut().for_each(|t| *t = false);
+    }
+    let k = cs.len();
+    let n_new = k - k0;
+    // Centres that start out in one BIRCH cluster stay together.
+    let mut uf = UnionFind::new(k);
+    let mut first_of = vec![usize::MAX; ctrl.birch.n_clusters];
+    for (s, &cl) in ctrl.birch.cluster_of_subcluster.iter().enumerate() {
+        let f = &mut first_of[cl as usize];
+        if *f == usize::MAX {
+            *f = s;
+        } else {
+            uf.union(*f, s);
+        }
+    }
+    // Merge each new centre with any centre under the merge threshold.
+    let pairs: Vec<(usize, usize, f32)> = (k0..k)
+        .into_par_iter()
+        .flat_map_iter(|a| {
+            let cs = &cs;
+            (0..k)
+                .filter(move |&b| b != a && !(b >= k0 && b < a))
+                .map(move |b| (a, b, super::dist2(cs.row(a), cs.row(b))))
+        })
+        .collect();
+    let limit: Box<dyn Fn(f32) -> bool> = match cfg.mode {
+        FollowMode::Absolute => {
+            let m2 = merge * merge;
+            Box::new(move |d2| d2 <= m2)
+        }
+        FollowMode::Normalised => {
+            let mn = pairs.iter().map(|p| p.2).fold(f32::INFINITY, f32::min);
+            let mx = pairs.iter().map(|p| p.2).fold(0.0f32, f32::max);
+            let span = mx - mn;
+            Box::new(move |d2| span <= 0.0 || (d2 - mn) / span <= merge)
+        }
+    };
+    for (a, b, d2) in pairs {
+        if limit(d2) {
+            uf.union(a, b);
+        }
+    }
+    let centre_labels = uf.labels();
+    let labels = assign.iter().map(|&c| centre_labels[c as usize]).collect();
+    FollowResult {
+        labels,
+        n_new,
+        centres: cs.mean,
+        centre_labels,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::super::birch::birch;
+    use super::*;
+    use rand::{Rng, SeedableRng};
+
+    fn blobs(n: usize, seed: u64) -> (GSpace, Vec<u32>) {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        let centres = [[0.0f32, 0.0, 0.0], [4.0, 0.0, 0.0], [0.0, 4.0, 0.0], [0.0, 0.0, 4.0]];
+        let mut data = Vec::new();
+        let mut gt = Vec::new();
+        for i in 0..n {
+            let c = centres[i % 4];
+            for a in c {
+                data.push(a + rng.random::<f32>() - 0.5);
+            }
+            gt.push((i % 4) as u32);
+        }
+        (GSpace { dim: 3, data }, gt)
+    }
+
+    fn control_from(g: &GSpace, idx: &[usize], t: f32) -> ControlResult {
+        let rows: Vec<f32> = idx.iter().flat_map(|&i| g.row(i).to_vec()).collect();
+        let b = birch(&rows, g.dim, t as f64, 10, 10, Some(2.0 * t));
+        ControlResult {
+            control: idx.to_vec(),
+            centres: b
+                .subclusters
+                .iter()
+                .flat_map(|s| s.cf.centroid().into_iter().map(|v| v as f32))
+                .collect(),
+            counts: b.subclusters.iter().map(|s| s.cf.n).collect(),
+            birch: b,
+            threshold: t,
+        }
+    }
+
+    fn same_partition(a: &[u32], b: &[u32]) -> bool {
+        let mut m = std::collections::HashMap::new();
+        let mut r = std::collections::HashMap::new();
+        a.iter()
+            .zip(b)
+            .all(|(x, y)| *m.entry(x).or_insert(y) == y && *r.entry(y).or_insert(x) == x)
+    }
+
+    #[test]
+    fn follow_assigns_separable_blobs_to_their_control_clusters() {
+        let (g, gt) = blobs(4000, 1);
+        // Control points from the first 200 Gaussians only.
+        let ctrl = control_from(&g, &(0..200).collect::<Vec<_>>(), 0.4);
+        assert_eq!(ctrl.birch.n_clusters, 4);
+        let r = follow(&g, &ctrl, &FollowConfig::default());
+        assert!(same_partition(&r.labels, &gt));
+    }
+
+    #[test]
+    fn follow_opens_and_merges_new_clusters_for_an_unseen_blob() {
+        let (g, gt) = blobs(4000, 2);
+        // Control points only from blobs 0..3: blob 3 must be discovered by the follow stage,
+        // as several new centres that merge into one cluster.
+        let idx: Vec<usize> = (0..400).filter(|i| i % 4 != 3).collect();
+        let ctrl = control_from(&g, &idx, 0.3);
+        assert_eq!(ctrl.birch.n_clusters, 3);
+        let r = follow(&g, &ctrl, &FollowConfig::default());
+        assert!(r.n_new >= 1);
+        assert!(same_partition(&r.labels, &gt), "four clusters");
+    }
+
+    #[test]
+    fn follow_normalised_mode_separates_far_blobs() {
+        let (g, gt) = blobs(4000, 3);
+        let ctrl = control_from(&g, &(0..200).collect::<Vec<_>>(), 0.4);
+        let cfg = FollowConfig {
+            mode: FollowMode::Normalised,
+            ..FollowConfig::default()
+        };
+        let r = follow(&g, &ctrl, &cfg);
+        assert!(same_partition(&r.labels, &gt));
+    }
+}

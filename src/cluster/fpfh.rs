@@ -1,0 +1,597 @@
+//! Point geometry for edge-aware control points: voxel down-sampling, PCA normals over k
+//! nearest neighbours, and Fast Point Feature Histograms (Rusu, Blodow & Beetz, ICRA 2009).
+//!
+//! For a pair (s, t) with normals n_s, n_t and d = (p_t − p_s)/‖p_t − p_s‖, the source is the
+//! point whose normal is closer to the line through both (larger |n·d|). The Darboux frame is
+//! u = n_s, v = u × d, w = u × v, and the pair features are α = v·n_t, φ = u·d,
+//! θ = atan2(w·n_t, u·n_t). A point's SPFH holds 11 bins for each of α ∈ [−1, 1],
+//! φ ∈ [−1, 1] and θ ∈ [−π, π] over its neighbours inside the radius (at most
+//! `max_neighbours`, the nearest ones); FPFH(p) = SPFH(p) + (1/k) Σ_j SPFH(p_j) / ‖p − p_j‖.
+//!
+//! Normals are PCA normals (eigenvector of the smallest eigenvalue of the neighbourhood
+//! covariance) oriented away from the cloud's centroid, which is rotation invariant. When a
+//! normal is perpendicular to that direction (a plane through the centroid) its largest
+//! component is made positive instead, so a plane still gets one consistent orientation.
+//!
+//! On a flat surface with consistent normals every pair gives α = φ = θ = 0, so the whole
+//! mass of each sub-histogram lies in its centre bin (index 5). The edge score
+//! ([`EdgeScore::FlatDistance`](super::EdgeScore)) is the L1 distance of the normalised FPFH
+//! (each sub-histogram summing to 1) from that flat histogram: 0 on planes, growing with
+//! curvature, largest at creases and corners.
+
+use std::num::NonZero;
+
+use kiddo::{ImmutableKdTree, SquaredEuclidean};
+use rayon::prelude::*;
+
+use super::{EdgeScore, FpfhConfig};
+
+pub const BINS: usize = 11;
+pub const HIST: usize = 3 * BINS;
+/// The bin that holds 0 for α, φ and θ.
+pub const FLAT_BIN: usize = 5;
+
+pub type Histogram = [f32; HIST];
+
+/// Representatives of a voxel grid over `points[idx]`: per occupied voxel, the point nearest
+/// the mean of the voxel's points, returned as indices into `points`, in voxel order.
+pub fn voxel_downsample(points: &[[f32; 3]], idx: &[usize], voxel: f32) -> Vec<usize> {
+    if idx.is_empty() {
+        return Vec::new();
+    }
+    let lo = lower_corner(points, idx);
+    let mut keyed: Vec<(u64, usize)> = idx
+        .par_iter()
+        .map(|&i| (voxel_key(points[i], lo, voxel), i))
+        .collect();
+    keyed.par_sort_unstable();
+    let mut runs = Vec::new();
+    let mut s = 0;
+    for e in 1..=keyed.len() {
+        if e == keyed.len() || keyed[e].0 != keyed[s].0 {
+            runs.push((s, e));
+            s = e;
+        }
+    }
+    runs.par_iter()
+        .map(|&(s, e)| {
+            let run = &keyed[s..e];
+            let mut m = [0.0f64; 3];
+            for &(_, i) in run {
+                for a in 0..3 {
+                    m[a] += points[i][a] as f64;
+                }
+            }
+            let n = run.len() as f64;
+            let m = m.map(|v| (v / n) as f32);
+            run.iter()
+                .map(|&(_, i)| (d2(points[i], m), i))
+                .min_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)))
+                .map(|(_, i)| i)
+                .expect("runs are non-empty")
+        })
+        .collect()
+}
+
+/// Number of occupied voxels of edge `voxel` over `points[idx]`.
+pub fn voxel_count(points: &[[f32; 3]], idx: &[usize], voxel: f32) -> usize {
+    if idx.is_empty() {
+        return 0;
+    }
+    let lo = lower_corner(points, idx);
+    let mut keys: Vec<u64> = idx
+        .par_iter()
+        .map(|&i| voxel_key(points[i], lo, voxel))
+        .collect();
+    keys.par_sort_unstable();
+    keys.dedup();
+    keys.len()
+}
+
+/// A voxel edge leaving at most `max_points` occupied voxels (and not much fewer): starts
+/// from the surface estimate diag/√max_points and grows by the square root of the excess.
+pub fn auto_voxel(points: &[[f32; 3]], idx: &[usize], max_points: usize) -> f32 {
+    if idx.len() <= 1 {
+        return 1.0;
+    }
+    let lo = lower_corner(points, idx);
+    let hi = idx.iter().fold([f32::NEG_INFINITY; 3], |h, &i| {
+        [0, 1, 2].map(|a| h[a].max(points[i][a]))
+    });
+    let diag = d2(lo, hi).sqrt().max(1e-6);
+    let mut v = diag / (max_points as f32).sqrt();
+    for _ in 0..12 {
+        let c = voxel_count(points, idx, v);
+        if c <= max_points {
+            return v;
+        }
+        v *= ((c as f32 / max_points as f32).sqrt() * 1.02).max(1.02);
+    }
+    v
+}
+
+fn lower_corner(points: &[[f32; 3]], idx: &[usize]) -> [f32; 3] {
+    idx.iter().fold([f32::INFINITY; 3], |l, &i| {
+        [0, 1, 2].map(|a| l[a].min(points[i][a]))
+    })
+}
+
+fn voxel_key(p: [f32; 3], lo: [f32; 3], voxel: f32) -> u64 {
+    const MAX: u64 = (1 << 21) - 1;
+    let c = |a: usize| (((p[a] - lo[a]) / voxel).floor().max(0.0) as u64).min(MAX);
+    (c(0) << 42) | (c(1) << 21) | c(2)
+}
+
+#[inline]
+fn d2(a: [f32; 3], b: [f32; 3]) -> f32 {
+    (a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)
+}
+
+#[inline]
+fn dot(a: [f32; 3], b: [f32; 3]) -> f32 {
+    a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+}
+
+#[inline]
+fn cross(a: [f32; 3], b: [f32; 3]) -> [f32; 3] {
+    [
+        a[1] * b[2] - a[2] * b[1],
+        a[2] * b[0] - a[0] * b[2],
+        a[0] * b[1] - a[1] * b[0],
+    ]
+}
+
+fn build_tree(points: &[[f32; 3]]) -> ImmutableKdTree<f32, 3> {
+    ImmutableKdTree::new_from_slice(points).expect("a k-d tree over finite points")
+}
+
+/// Eigenvector of the smallest eigenvalue of a symmetric 3×3 matrix (cyclic Jacobi, f64).
+pub fn smallest_eigenvector(m: [[f64; 3]; 3]) -> [f64; 3] {
+    let mut a = m;
+    let mut v = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]];
+    for _ in 0..32 {
+        let off = a[0][1].abs() + a[0][2].abs() + a[1][2].abs();
+        if off < 1e-30 {
+            break;
+        }
+        for (p, q) in [(0, 1), (0, 2), (1, 2)] {
+            if a[p][q].abs() < 1e-300 {
+                continue;
+            }
+            let theta = (a[q][q] - a[p][p]) / (2.0 * a[p][q]);
+            let t = theta.signum() / (theta.abs() + (theta * theta + 1.0).sqrt());
+            let t = if theta == 0.0 { 1.0 } else { t };
+            let c = 1.0 / (t * t + 1.0).sqrt();
+            let s = t * c;
+            // A ← Jᵀ A J with the rotation J in the (p, q) plane.
+            for k in 0..3 {
+                let (akp, akq) = (a[k][p], a[k][q]);
+                a[k][p] = c * akp - s * akq;
+                a[k][q] = s * akp + c * akq;
+            }
+            for k in 0..3 {
+                let (apk, aqk) = (a[p][k], a[q][k]);
+                a[p][k] = c * apk - s * aqk;
+                a[q][k] = s * apk + c * aqk;
+            }
+            for row in v.iter_mut() {
+                let (vp, vq) = (row[p], row[q]);
+                row[p] = c * vp - s * vq;
+                row[q] = s * vp + c * vq;
+            }
+        }
+    }
+    let k = (0..3)
+        .min_by(|&i, &j| a[i][i].total_cmp(&a[j][j]))
+        .expect("three eigenvalues");
+    [v[0][k], v[1][k], v[2][k]]
+}
+
+/// PCA normals over the `k` nearest neighbours (the point included), oriented as the module
+/// documentation says.
+pub fn estimate_normals(points: &[[f32; 3]], k: usize) -> Vec<[f32; 3]> {
+    if points.is_empty() {
+        return Vec::new();
+    }
+    let tree = build_tree(points);
+    let k = NonZero::new(k.clamp(1, points.len())).expect("k ≥ 1");
+    let c = centroid(points);
+    let scale = points.iter().map(|&p| d2(p, c)).fold(0.0f32, f32::max).sqrt();
+    points
+        .par_iter()
+        .map(|p| {
+            let nn = tree.query(p).nearest_n::<SquaredEuclidean<f32>>(k).execute();
+            let mut mean = [0.0f64; 3];
+            for r in &nn {
+                let q = points[r.item as usize];
+                for a in 0..3 {
+                    mean[a] += q[a] as f64;
+                }
+            }
+            let cnt = nn.len() as f64;
+            mean = mean.map(|v| v / cnt);
+            let mut cov = [[0.0f64; 3]; 3];
+            for r in &nn {
+                let q = points[r.item as usize];
+                let d = [0, 1, 2].map(|a| q[a] as f64 - mean[a]);
+                for i in 0..3 {
+                    for j in 0..3 {
+                        cov[i][j] += d[i] * d[j];
+                    }
+                }
+            }
+            let e = smallest_eigenvector(cov);
+            let mut n = [e[0] as f32, e[1] as f32, e[2] as f32];
+            let len = dot(n, n).sqrt();
+            if len > 0.0 {
+                n = n.map(|v| v / len);
+            }
+            let out = [p[0] - c[0], p[1] - c[1], p[2] - c[2]];
+            let s = dot(n, out);
+            let flip = if s.abs() > 1e-3 * scale.max(1e-12) {
+                s < 0.0
+            } else {
+                let big = (0..3)
+                    .max_by(|&i, &j| n[i].abs().total_cmp(&n[j].abs()))
+                    .expect("three axes");
+                n[big] < 0.0
+            };
+            if flip { n.map(|v| -v) } else { n }
+        })
+        .collect()
+}
+
+fn centroid(points: &[[f32; 3]]) -> [f32; 3] {
+    let mut s = [0.0f64; 3];
+    for p in points {
+        for a in 0..3 {
+            s[a] += p[a] as f64;
+        }
+    }
+    let n = points.len().max(1) as f64;
+    s.map(|v| (v / n) as f32)
+}
+
+/// The (α, φ, θ) of a pair, with the source chosen as the module documentation says.
+pub fn pair_features(ps: [f32; 3], ns: [f32; 3], pt: [f32; 3], nt: [f32; 3]) -> [f32; 3] {
+    let mut dvec = [pt[0] - ps[0], pt[1] - ps[1], pt[2] - ps[2]];
+    let len = dot(dvec, dvec).sqrt();
+    if len == 0.0 {
+        return [0.0; 3];
+    }
+    dvec = dvec.map(|v| v / len);
+    let (u, nt, d) = if dot(ns, dvec).abs() >= dot(nt, dvec).abs() {
+        (ns, nt, dvec)
+    } else {
+        (nt, ns, dvec.map(|v| -v))
+    };
+    let mut v = cross(u, d);
+    let vl = dot(v, v).sqrt();
+    if vl < 1e-12 {
+        // d is along the normal: the frame's v is undefined; any perpendicular will do.
+        v = if u[0].abs() < 0.9 {
+            cross(u, [1.0, 0.0, 0.0])
+        } else {
+            cross(u, [0.0, 1.0, 0.0])
+        };
+        let l = dot(v, v).sqrt();
+        v = v.map(|x| x / l);
+    } else {
+        v = v.map(|x| x / vl);
+    }
+    let w = cross(u, v);
+    let alpha = dot(v, nt);
+    let phi = dot(u, d);
+    let theta = dot(w, nt).atan2(dot(u, nt));
+    [alpha, phi, theta]
+}
+
+fn bin_of(x: f32, lo: f32, hi: f32) -> usize {
+    let b = ((x - lo) / (hi - lo) * BINS as f32).floor();
+    (b.max(0.0) as usize).min(BINS - 1)
+}
+
+/// Neighbour lists inside `radius` (at most `max_nn` nearest, the point itself excluded),
+/// with distances.
+pub fn radius_neighbours(points: &[[f32; 3]], radius: f32, max_nn: usize) -> Vec<Vec<(u32, f32)>> {
+    if points.is_empty() {
+        return Vec::new();
+    }
+    let tree = build_tree(points);
+    let k = NonZero::new((max_nn + 1).min(points.len())).expect("k ≥ 1");
+    let r2 = radius * radius;
+    points
+        .par_iter()
+        .enumerate()
+        .map(|(i, p)| {
+            tree.query(p)
+                .nearest_n::<SquaredEuclidean<f32>>(k)
+                .within(r2)
+                .execute()
+                .into_iter()
+                .filter(|r| r.item as usize != i)
+                .take(max_nn)
+                .map(|r| (r.item, r.distance.sqrt()))
+                .collect()
+        })
+        .collect()
+}
+
+/// Raw SPFH counts per point.
+pub fn spfh(points: &[[f32; 3]], normals: &[[f32; 3]], nbrs: &[Vec<(u32, f32)>]) -> Vec<Histogram> {
+    use std::f32::consts::PI;
+    nbrs.par_iter()
+        .enumerate()
+        .map(|(i, list)| {
+            let mut h = [0.0f32; HIST];
+            for &(j, _) in list {
+                let j = j as usize;
+                let [a, f, t] = pair_features(points[i], normals[i], points[j], normals[j]);
+                h[bin_of(a, -1.0, 1.0)] += 1.0;
+                h[BINS + bin_of(f, -1.0, 1.0)] += 1.0;
+                h[2 * BINS + bin_of(t, -PI, PI)] += 1.0;
+            }
+            h
+        })
+        .collect()
+}
+
+fn normalise(mut h: Histogram) -> Histogram {
+    for s in 0..3 {
+        let sum: f32 = h[s * BINS..(s + 1) * BINS].iter().sum();
+        if sum > 0.0 {
+            h[s * BINS..(s + 1) * BINS].iter_mut().for_each(|v| *v /= sum);
+        }
+    }
+    h
+}
+
+/// FPFH per point. `normalised` gives each sub-histogram a sum of 1 (SPFHs are normalised
+/// first, so a neighbour counts by its distance, not by how many neighbours it has); otherwise
+/// raw SPFH counts are combined, which is what [`EdgeScore::Mass`] ranks.
+pub fn fpfh_from_parts(spfh: &[Histogram], nbrs: &[Vec<(u32, f32)>], normalised: bool) -> Vec<Histogram> {
+    let base: Vec<Histogram> = if normalised {
+        spfh.par_iter().map(|&h| normalise(h)).collect()
+    } else {
+        spfh.to_vec()
+    };
+    nbrs.par_iter()
+        .enumerate()
+        .map(|(i, list)| {
+            let mut h = base[i];
+            if !list.is_empty() {
+                let k = list.len() as f32;
+                for &(j, d) in list {
+                    if d <= 0.0 {
+                        continue;
+                    }
+                    let wgt = 1.0 / (k * d);
+                    for (o, &v) in h.iter_mut().zip(&base[j as usize]) {
+                        *o += wgt * v;
+                    }
+                }
+            }
+            if normalised { normalise(h) } else { h }
+        })
+        .collect()
+}
+
+/// Normals (PCA over `normal_k`) and normalised FPFHs of a whole cloud.
+pub fn fpfh(points: &[[f32; 3]], normal_k: usize, radius: f32, max_nn: usize) -> Vec<Histogram> {
+    let normals = estimate_normals(points, normal_k);
+    let nbrs = radius_neighbours(points, radius, max_nn);
+    let s = spfh(points, &normals, &nbrs);
+    fpfh_from_parts(&s, &nbrs, true)
+}
+
+/// L1 distance of a normalised FPFH from the flat-surface histogram: 2·(3 − Σ centre bins).
+pub fn flat_distance(h: &Histogram) -> f32 {
+    2.0 * (3.0 - h[FLAT_BIN] - h[BINS + FLAT_BIN] - h[2 * BINS + FLAT_BIN]).max(0.0)
+}
+
+/// Edge scores of a cloud under the chosen rule.
+pub fn edge_scores(points: &[[f32; 3]], cfg: &FpfhConfig, radius: f32) -> Vec<f32> {
+    let normals = estimate_normals(points, cfg.normal_k);
+    let nbrs = radius_neighbours(points, radius, cfg.max_neighbours);
+    let s = spfh(points, &normals, &nbrs);
+    match cfg.score {
+        EdgeScore::FlatDistance => fpfh_from_parts(&s, &nbrs, true)
+            .iter()
+            .map(flat_distance)
+            .collect(),
+        EdgeScore::Mass => fpfh_from_parts(&s, &nbrs, false)
+            .iter()
+            .map(|h| h.iter().sum())
+            .collect(),
+    }
+}
+
+/// What FPFH selection did.
+#[derive(Debug, Clone)]
+pub struct EdgeSelection {
+    /// Chosen indices into the original point array, best score first.
+    pub indices: Vec<usize>,
+    pub voxel: f32,
+    pub radius: f32,
+    /// Points left after the voxel grid.
+    pub n_voxels: usize,
+}
+
+/// The `m` most edge-like of `points[candidates]` after voxel down-sampling.
+pub fn select_edge_points(
+    points: &[[f32; 3]],
+    candidates: &[usize],
+    m: usize,
+    cfg: &FpfhConfig,
+) -> EdgeSelection {
+    let voxel = cfg
+        .voxel
+        .unwrap_or_else(|| auto_voxel(points, candidates, cfg.max_points));
+    let radius = cfg.radius.unwrap_or(5.0 * voxel);
+    let reps = voxel_downsample(points, candidates, voxel);
+    let sub: Vec<[f32; 3]> = reps.iter().map(|&i| points[i]).collect();
+    let scores = edge_scores(&sub, cfg, radius);
+    let mut order: Vec<usize> = (0..sub.len()).collect();
+    order.sort_by(|&a, &b| scores[b].total_cmp(&scores[a]).then(a.cmp(&b)));
+    order.truncate(m);
+    EdgeSelection {
+        indices: order.iter().map(|&k| reps[k]).collect(),
+        voxel,
+        radius,
+        n_voxels: reps.len(),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A grid over the surface of the axis-aligned cube [0, 1]³, `g` samples per edge.
+    fn cube(g: usize) -> Vec<[f32; 3]> {
+        let mut v = Vec::new();
+        let t = |i: usize| i as f32 / (g - 1) as f32;
+        for i in 0..g {
+            for j in 0..g {
+                for axis in 0..3 {
+                    for side in [0.0, 1.0] {
+                        let mut p = [t(i), t(j), t(i)];
+                        p[axis] = side;
+                        p[(axis + 1) % 3] = t(i);
+                        p[(axis + 2) % 3] = t(j);
+                        v.push(p);
+                    }
+                }
+            }
+        }
+        // Edges and corners were generated by several faces: keep one copy.
+        v.sort_by(|a, b| a.partial_cmp(b).unwrap());
+        v.dedup();
+        v
+    }
+
+    fn edge_distance(p: [f32; 3]) -> f32 {
+        // Distance to the nearest cube edge for a point on the surface: the second smallest
+        // distance to a face plane.
+        let mut d: Vec<f32> = p.iter().map(|&c| c.min(1.0 - c)).collect();
+        d.sort_by(|a, b| a.total_cmp(b));
+        d[1]
+    }
+
+    #[test]
+    fn smallest_eigenvector_of_a_diagonal_and_a_rotated_matrix() {
+        let e = smallest_eigenvector([[3.0, 0.0, 0.0], [0.0, 0.5, 0.0], [0.0, 0.0, 2.0]]);
+        assert!((e[1].abs() - 1.0).abs() < 1e-9);
+        // Covariance of points on the plane x + y + z = 0.
+        let n = [1.0 / 3f64.sqrt(); 3];
+        let mut m = [[0.0; 3]; 3];
+        for i in 0..3 {
+            for j in 0..3 {
+                m[i][j] = if i == j { 1.0 } else { 0.0 } - n[i] * n[j];
+            }
+        }
+        let e = smallest_eigenvector(m);
+        let c = e[0] * n[0] + e[1] * n[1] + e[2] * n[2];
+        assert!((c.abs() - 1.0).abs() < 1e-9, "{e:?}");
+    }
+
+    #[test]
+    fn fpfh_of_a_plane_sits_in_the_flat_bins() {
+        let mut pts = Vec::new();
+        for i in 0..40 {
+            for j in 0..40 {
+                // A tilted plane, not through the origin.
+                let (x, y) = (i as f32 * 0.05, j as f32 * 0.05);
+                pts.push([x, y, 0.3 * x - 0.2 * y + 1.0]);
+            }
+        }
+        let h = fpfh(&pts, 12, 0.16, 50);
+        for (i, hist) in h.iter().enumerate() {
+            for s in 0..3 {
+                assert!(
+                    hist[s * BINS + FLAT_BIN] > 0.999,
+                    "point {i} sub-histogram {s}: {:?}",
+                    &hist[s * BINS..(s + 1) * BINS]
+                );
+            }
+            assert!(flat_distance(hist) < 1e-3);
+        }
+    }
+
+    #[test]
+    fn fpfh_edges_and_corners_of_a_cube_score_highest() {
+        let pts = cube(26);
+        let r = 0.1;
+        let cfg = FpfhConfig {
+            normal_k: 8,
+            ..FpfhConfig::default()
+        };
+        let scores = edge_scores(&pts, &cfg, r);
+        let far: Vec<f32> = (0..pts.len())
+            .filter(|&i| edge_distance(pts[i]) > 2.5 * r)
+            .map(|i| scores[i])
+            .collect();
+        assert!(!far.is_empty());
+        assert!(far.iter().all(|&s| s < 1e-3), "face interiors are flat");
+        let near: Vec<f32> = (0..pts.len())
+            .filter(|&i| edge_distance(pts[i]) < 1e-6)
+            .map(|i| scores[i])
+            .collect();
+        let min_near = near.iter().copied().fold(f32::INFINITY, f32::min);
+        assert!(min_near > 0.5, "points on edges score high: {min_near}");
+        // The top scorers are on or next to an edge.
+        let mut order: Vec<usize> = (0..pts.len()).collect();
+        order.sort_by(|&a, &b| scores[b].total_cmp(&scores[a]));
+        for &i in &order[..near.len()] {
+            assert!(edge_distance(pts[i]) <= 0.08, "{:?} {}", pts[i], scores[i]);
+        }
+        // Corners score at least as high as the median edge point.
+        let corner: Vec<f32> = (0..pts.len())
+            .filter(|&i| pts[i].iter().all(|&c| c == 0.0 || c == 1.0))
+            .map(|i| scores[i])
+            .collect();
+        assert_eq!(corner.len(), 8);
+        let mut ns = near.clone();
+        ns.sort_by(|a, b| a.total_cmp(b));
+        let median = ns[ns.len() / 2];
+        assert!(corner.iter().all(|&c| c >= median * 0.9), "{corner:?} vs {median}");
+    }
+
+    #[test]
+    fn fpfh_is_invariant_to_rotating_the_cloud() {
+        let pts = cube(16);
+        let (s, c) = (0.7f32.sin(), 0.7f32.cos());
+        let (s2, c2) = (1.1f32.sin(), 1.1f32.cos());
+        let rot = |p: [f32; 3]| {
+            let q = [c * p[0] - s * p[1], s * p[0] + c * p[1], p[2]];
+            [q[0], c2 * q[1] - s2 * q[2], s2 * q[1] + c2 * q[2]]
+        };
+        let rotated: Vec<[f32; 3]> = pts.iter().map(|&p| rot(p)).map(|p| [p[0] + 3.0, p[1] - 1.0, p[2] + 0.5]).collect();
+        let a = fpfh(&pts, 8, 0.15, 50);
+        let b = fpfh(&rotated, 8, 0.15, 50);
+        let mut worst = 0.0f32;
+        for (ha, hb) in a.iter().zip(&b) {
+            let l1: f32 = ha.iter().zip(hb).map(|(x, y)| (x - y).abs()).sum();
+            worst = worst.max(l1);
+        }
+        // Bin edges can move a pair feature by one bin under float rounding; allow a little.
+        let mean: f32 = a
+            .iter()
+            .zip(&b)
+            .map(|(ha, hb)| ha.iter().zip(hb).map(|(x, y)| (x - y).abs()).sum::<f32>())
+            .sum::<f32>()
+            / a.len() as f32;
+        assert!(mean < 0.01, "mean L1 {mean}, worst {worst}");
+    }
+
+    #[test]
+    fn voxel_downsample_keeps_one_point_per_voxel() {
+        let pts: Vec<[f32; 3]> = (0..1000)
+            .map(|i| [(i % 10) as f32 * 0.01, (i / 10 % 10) as f32 * 0.01, (i / 100) as f32 * 0.01])
+            .collect();
+        let all: Vec<usize> = (0..pts.len()).collect();
+        assert_eq!(voxel_downsample(&pts, &all, 0.05).len(), 8);
+        assert_eq!(voxel_count(&pts, &all, 0.05), 8);
+        let v = auto_voxel(&pts, &all, 100);
+        assert!(voxel_count(&pts, &all, v) <= 100);
+    }
+}

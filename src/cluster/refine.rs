@@ -1,0 +1,237 @@
+//! Refinement: split a cluster that holds several objects, on the instance features alone.
+//!
+//! Rule: run 2-means on the cluster's features (seeded by the point farthest from the mean
+//! and the point farthest from that one; Lloyd to convergence, at most 20 rounds). Project
+//! every feature on the line through the two centres and measure the gap between the centres
+//! in pooled within-side standard deviations along that line. Split when the gap is at least
+//! `separation` (default 4) and each side keeps at least `min_points` Gaussians and
+//! `min_fraction` of the cluster; then refine each side again, up to `max_depth` levels.
+//!
+//! Why this rule: clusters that hold two objects are made by the geometric half of G (the
+//! objects touch, a cup on a table); their features still differ, because the contrastive loss
+//! pushed the two masks' features apart. A single object's features form one mode, and
+//! 2-means on one mode yields a gap of about 2.7 σ for a Gaussian and 3.5 σ for a uniform
+//! spread, so a threshold of 4 does not cut a unimodal cluster, while two objects whose
+//! features are several noise widths apart are separated. The test is scale-free (a ratio),
+//! so it needs no knowledge of the feature norm. Connected components with a gap threshold
+//! would need an absolute distance and a neighbour search in feature space; the 2-means
+//! projection costs two passes per round and handles any number of objects by recursion.
+//!
+//! The 2-means is fitted on at most 20,000 evenly strided members of a cluster and then
+//! applied to all of them, so the cost per level stays linear and small.
+
+use rayon::prelude::*;
+
+use super::RefineConfig;
+
+const FIT_MAX: usize = 20_000;
+
+/// Splits clusters of `labels` as the module documentation says; returns dense labels in
+/// order of first appearance of the refined clusters.
+pub fn refine(features: &[f32], dim: usize, labels: &[u32], cfg: &RefineConfig, _seed: u64) -> Vec<u32> {
+    let k = labels.iter().map(|&l| l as usize + 1).max().unwrap_or(0);
+    let mut members: Vec<Vec<u32>> = vec![Vec::new(); k];
+    for (i, &l) in labels.iter().enumerate() {
+        members[l as usize].push(i as u32);
+    }
+    let pieces: Vec<Vec<Vec<u32>>> = members
+        .into_par_iter()
+        .map(|m| {
+            let mut out = Vec::new();
+            split_rec(features, dim, m, cfg, 0, &mut out);
+            out
+        })
+        .collect();
+    let mut out = vec![0u32; labels.len()];
+    let mut first: Vec<(u32, Vec<u32>)> = pieces
+        .into_iter()
+        .flatten()
+        .filter(|p| !p.is_empty())
+        .map(|p| (p[0], p))
+        .collect();
+    first.sort_by_key(|(f, _)| *f);
+    for (new, (_, p)) in first.into_iter().enumerate() {
+        for i in p {
+            out[i as usize] = new as u32;
+        }
+    }
+    out
+}
+
+fn split_rec(features: &[f32], dim: usize, idx: Vec<u32>, cfg: &RefineConfig, depth: u32, out: &mut Vec<Vec<u32>>) {
+    let n = idx.len();
+    let min_side = cfg.min_points.max((cfg.min_fraction as f64 * n as f64).ceil() as usize).max(1);
+    if depth >= cfg.max_depth || n < 2 * min_side {
+        out.push(idx);
+        return;
+    }
+    match two_means_split(features, dim, &idx, cfg.separation as f64, min_side) {
+        Some((a, b)) => {
+            split_rec(features, dim, a, cfg, depth + 1, out);
+            split_rec(features, dim, b, cfg, depth + 1, out);
+        }
+        None => out.push(idx),
+    }
+}
+
+fn row(features: &[f32], dim: usize, i: u32) -> &[f32] {
+    &features[i as usize * dim..(i as usize + 1) * dim]
+}
+
+fn d2(a: &[f32], b: &[f64]) -> f64 {
+    a.iter().zip(b).map(|(&x, &y)| (x as f64 - y).powi(2)).sum()
+}
+
+/// The 2-means split of `idx` and its gap ratio, when it passes the test.
+fn two_means_split(
+    features: &[f32],
+    dim: usize,
+    idx: &[u32],
+    separation: f64,
+    min_side: usize,
+) -> Option<(Vec<u32>, Vec<u32>)> {
+    let stride = idx.len().div_ceil(FIT_MAX).max(1);
+    let fit: Vec<u32> = idx.iter().step_by(stride).copied().collect();
+    let (c0, c1, gap) = two_means(features, dim, &fit)?;
+    if gap < separation {
+        return None;
+    }
+    let (mut a, mut b) = (Vec::new(), Vec::new());
+    for &i in idx {
+        let r = row(features, dim, i);
+        if d2(r, &c0) <= d2(r, &c1) {
+            a.push(i);
+        } else {
+            b.push(i);
+        }
+    }
+    if a.len() < min_side || b.len() < min_side {
+        return None;
+    }
+    Some((a, b))
+}
+
+/// Two centres and the gap between them in pooled standard deviations along their line.
+pub fn two_means(features: &[f32], dim: usize, idx: &[u32]) -> Option<(Vec<f64>, Vec<f64>, f64)> {
+    if idx.len() < 2 {
+        return None;
+    }
+    let mut mean = vec![0.0f64; dim];
+    for &i in idx {
+        for (m, &v) in mean.iter_mut().zip(row(features, dim, i)) {
+            *m += v as f64;
+        }
+    }
+    mean.iter_mut().for_each(|m| *m /= idx.len() as f64);
+    let far = |from: &[f64]| {
+        idx.iter()
+            .copied()
+            .max_by(|&a, &b| {
+                d2(row(features, dim, a), from)
+                    .total_cmp(&d2(row(features, dim, b), from))
+                    .then(b.cmp(&a))
+            })
+            .expect("non-empty")
+    };
+    let s0 = far(&mean);
+    let mut c0: Vec<f64> = row(features, dim, s0).iter().map(|&v| v as f64).collect();
+    let s1 = far(&c0);
+    let mut c1: Vec<f64> = row(features, dim, s1).iter().map(|&v| v as f64).collect();
+    if d2(row(features, dim, s1), &c0) == 0.0 {
+        return None; // all features equal
+    }
+    let mut side = vec![false; idx.len()];
+    for round in 0..20 {
+        let mut changed = false;
+        let (mut s0, mut s1) = (vec![0.0f64; dim], vec![0.0f64; dim]);
+        let (mut n0, mut n1) = (0usize, 0usize);
+        for (k, &i) in idx.iter().enumerate() {
+            let r = row(features, dim, i);
+            let b = d2(r, &c1) < d2(r, &c0);
+            if b != side[k] || round == 0 {
+                changed |= b != side[k];
+                side[k] = b;
+            }
+            let (s, n) = if b { (&mut s1, &mut n1) } else { (&mut s0, &mut n0) };
+            for (a, &v) in s.iter_mut().zip(r) {
+                *a += v as f64;
+            }
+            *n += 1;
+        }
+        if n0 == 0 || n1 == 0 {
+            return None;
+        }
+        c0 = s0.iter().map(|v| v / n0 as f64).collect();
+        c1 = s1.iter().map(|v| v / n1 as f64).collect();
+        if !changed && round > 0 {
+            break;
+        }
+    }
+    let diff: Vec<f64> = c1.iter().zip(&c0).map(|(a, b)| a - b).collect();
+    let gap = diff.iter().map(|v| v * v).sum::<f64>().sqrt();
+    if gap == 0.0 {
+        return None;
+    }
+    let u: Vec<f64> = diff.iter().map(|v| v / gap).collect();
+    let proj = |r: &[f32], c: &[f64]| -> f64 { r.iter().zip(c).zip(&u).map(|((&x, &m), &d)| (x as f64 - m) * d).sum() };
+    let mut ss = 0.0;
+    for (k, &i) in idx.iter().enumerate() {
+        let r = row(features, dim, i);
+        let p = if side[k] { proj(r, &c1) } else { proj(r, &c0) };
+        ss += p * p;
+    }
+    let sigma = (ss / idx.len() as f64).sqrt();
+    let ratio = if sigma > 0.0 { gap / sigma } else { f64::INFINITY };
+    Some((c0, c1, ratio))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use super::super::synthetic::standard_normal as normal;
+    use rand::SeedableRng;
+
+    fn feats(modes: &[[f32; 3]], per: usize, sigma: f32, seed: u64) -> Vec<f32> {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        let mut v = Vec::new();
+        for m in modes {
+            for _ in 0..per {
+                for &c in m {
+                    v.push(c + sigma * normal(&mut rng));
+                }
+            }
+        }
+        v
+    }
+
+    #[test]
+    fn refine_splits_a_cluster_of_three_feature_modes() {
+        let f = feats(&[[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]], 500, 0.05, 1);
+        let labels = vec![0u32; 1500];
+        let out = refine(&f, 3, &labels, &RefineConfig::default(), 0);
+        for m in 0..3 {
+            let l = out[m * 500];
+            assert!(out[m * 500..(m + 1) * 500].iter().all(|&x| x == l), "mode {m} kept whole");
+        }
+        assert_ne!(out[0], out[500]);
+        assert_ne!(out[500], out[1000]);
+        assert_ne!(out[0], out[1000]);
+    }
+
+    #[test]
+    fn refine_leaves_a_unimodal_cluster_alone() {
+        let f = feats(&[[0.3, -0.2, 0.5]], 3000, 0.1, 2);
+        let labels: Vec<u32> = (0..3000).map(|i| (i / 1500) as u32).collect();
+        let out = refine(&f, 3, &labels, &RefineConfig::default(), 0);
+        assert_eq!(out, labels);
+    }
+
+    #[test]
+    fn refine_respects_min_points() {
+        // 990 + 10: the small mode is below min_points (20), so no split.
+        let mut f = feats(&[[1.0, 0.0, 0.0]], 990, 0.05, 3);
+        f.extend(feats(&[[0.0, 1.0, 0.0]], 10, 0.05, 4));
+        let out = refine(&f, 3, &[0u32; 1000], &RefineConfig::default(), 0);
+        assert!(out.iter().all(|&l| l == 0));
+    }
+}
