@@ -46,6 +46,9 @@ pub enum BenchCommand {
     Splat(crate::splat::cli::BenchArgs),
     /// 2D perception: images/s for mask generation + CLIP, and the pre/post-processing overhead.
     Perceive(crate::perceive::cli::BenchArgs),
+    /// Clustering: Control-Follow and the k-means baseline, seconds per stage, peak memory,
+    /// instance mIoU on a synthetic room.
+    Cluster(crate::cluster::bench::BenchArgs),
 }
 
 pub fn run(cli: Cli) -> CliResult {
@@ -59,5 +62,6 @@ pub fn run(cli: Cli) -> CliResult {
         Command::Bench(BenchCommand::Ingest(a)) => crate::jobs::bench::ingest(a),
         Command::Bench(BenchCommand::Splat(a)) => crate::splat::cli::bench(a),
         Command::Bench(BenchCommand::Perceive(a)) => crate::perceive::cli::bench(a),
+        Command::Bench(BenchCommand::Cluster(a)) => crate::cluster::bench::bench(a),
     }
 }

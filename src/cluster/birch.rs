@@ -556,7 +556,7 @@ mod tests {
     #[test]
     fn birch_invariants_hold_on_random_blobs() {
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
-        for &(threshold, b, l) in &[(0.3, 4, 3), (0.05, 3, 2), (1.0, 10, 10), (0.2, 50, 50)] {
+        for &(threshold, b, l) in &[(0.3, 4, 3), (0.05, 3, 2), (1.0, 3, 2), (0.2, 50, 50)] {
             let pts: Vec<Vec<f64>> = (0..800)
                 .map(|i| {
                     let c = (i % 5) as f64 * 3.0;

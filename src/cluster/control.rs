@@ -61,7 +61,7 @@ pub fn stable_indices(grad: Option<&[f32]>, cfg: &StableConfig, n: usize, m: usi
 /// The `q` quantile (nearest rank) of `v`.
 pub fn quantile(v: &[f32], q: f32) -> f32 {
     let mut c = v.to_vec();
-    let k = ((q as f64 * c.len() as f64).ceil() as usize).clamp(1, c.len()) - 1;
+    let k = ((q as f64 * c.len() as f64 - 1e-6).ceil() as usize).clamp(1, c.len()) - 1;
     let (_, x, _) = c.select_nth_unstable_by(k, |a, b| a.total_cmp(b));
     *x
 }

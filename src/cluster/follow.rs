@@ -19,9 +19,12 @@
 //! new, closer than the merge threshold.
 //!
 //! Thresholds ([`FollowMode`]):
-//! - `absolute` (default): join if ‖g − c‖ ≤ join·T, merge if ‖c − c′‖ ≤ merge·T, with T the
-//!   BIRCH threshold. T is the radius BIRCH allowed a subcluster, so "within 1.5 T of a
-//!   centre" means "could have been a member"; the rule is the same for every chunk.
+//! - `absolute` (default): join if ‖g − c‖ ≤ join·T (default 2), merge if ‖c − c′‖ ≤ merge·T
+//!   (default 3), with T the BIRCH threshold. T is the RMS radius BIRCH allowed a subcluster,
+//!   so a member can lie about 2 T from its centre; a new centre is by construction more than
+//!   `join` from every centre, so `merge` must exceed `join` for regions the control points
+//!   missed (flat interiors, when FPFH took the edges) to chain back to their object. The rule
+//!   is the same for every chunk.
 //! - `normalised` (the public code): the chunk × centres matrix of squared distances is
 //!   min-max normalised and a Gaussian joins if its normalised minimum is ≤ join (0.1); the
 //!   merge uses the new × all centre matrix normalised the same way (≤ 0.1). This makes the
@@ -136,7 +139,7 @@ pub fn follow(g: &GSpace, ctrl: &ControlResult, cfg: &FollowConfig) -> FollowRes
         count: ctrl.counts.iter().map(|&c| c as f64).collect(),
     };
     let (join, merge) = match cfg.mode {
-        FollowMode::Absolute => (cfg.join.unwrap_or(1.5) * t, cfg.merge.unwrap_or(1.0) * t),
+        FollowMode::Absolute => (cfg.join.unwrap_or(2.0) * t, cfg.merge.unwrap_or(3.0) * t),
         FollowMode::Normalised => (cfg.join.unwrap_or(0.1), cfg.merge.unwrap_or(0.1)),
     };
     let mut assign = vec![0u32; n];

@@ -558,7 +558,18 @@ mod tests {
 
     #[test]
     fn fpfh_is_invariant_to_rotating_the_cloud() {
-        let pts = cube(16);
+        // Random samples, not a grid: a grid has equidistant neighbours, and which of them a
+        // k-nearest query keeps would change with rounding under rotation.
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(4);
+        let pts: Vec<[f32; 3]> = (0..3000)
+            .map(|_| {
+                let mut p: [f32; 3] = [rng.random(), rng.random(), rng.random()];
+                let axis = rng.random_range(0..3);
+                p[axis] = if rng.random::<bool>() { 1.0 } else { 0.0 };
+                p
+            })
+            .collect();
         let (s, c) = (0.7f32.sin(), 0.7f32.cos());
         let (s2, c2) = (1.1f32.sin(), 1.1f32.cos());
         let rot = |p: [f32; 3]| {
@@ -566,8 +577,8 @@ mod tests {
             [q[0], c2 * q[1] - s2 * q[2], s2 * q[1] + c2 * q[2]]
         };
         let rotated: Vec<[f32; 3]> = pts.iter().map(|&p| rot(p)).map(|p| [p[0] + 3.0, p[1] - 1.0, p[2] + 0.5]).collect();
-        let a = fpfh(&pts, 8, 0.15, 50);
-        let b = fpfh(&rotated, 8, 0.15, 50);
+        let a = fpfh(&pts, 12, 0.15, 50);
+        let b = fpfh(&rotated, 12, 0.15, 50);
         let mut worst = 0.0f32;
         for (ha, hb) in a.iter().zip(&b) {
             let l1: f32 = ha.iter().zip(hb).map(|(x, y)| (x - y).abs()).sum();

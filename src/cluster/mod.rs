@@ -17,6 +17,7 @@
 //! `i`. The result depends only on the input and the config (the seed included), never on the
 //! number of threads.
 
+pub mod bench;
 pub mod birch;
 pub mod control;
 pub mod fpfh;
@@ -213,9 +214,9 @@ pub struct FollowConfig {
     pub mode: FollowMode,
     /// Gaussians per chunk; centres are updated between chunks (the public code: 10,000).
     pub chunk: usize,
-    /// Join threshold; `None` = 1.5 (absolute, × T) or 0.1 (normalised).
+    /// Join threshold; `None` = 2.0 (absolute, × T) or 0.1 (normalised).
     pub join: Option<f32>,
-    /// Merge threshold for new clusters; `None` = 1.0 (absolute, × T) or 0.1 (normalised).
+    /// Merge threshold for new clusters; `None` = 3.0 (absolute, × T) or 0.1 (normalised).
     pub merge: Option<f32>,
 }
 

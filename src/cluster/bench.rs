@@ -1,0 +1,166 @@
+//! `gaussiangraph bench cluster`: Control-Follow (FPFH and FPS control points) and the k-means
+//! baseline on synthetic rooms of 100k and 1M Gaussians. Rows: seconds per stage, total
+//! seconds, peak resident memory during the run, and instance mIoU / purity against the known
+//! objects, each row carrying `n_gaussians` and `method`.
+//!
+//! Peak memory is the kernel's RSS high-water mark (`VmHWM` in /proc/self/status), reset
+//! before each run by writing 5 to /proc/self/clear_refs, so each row's peak belongs to its own
+//! run (it includes the input arrays, which are allocated before the reset).
+
+use std::time::Instant;
+
+use crate::bench::{BenchRow, emit};
+use crate::cli::CliResult;
+
+use super::synthetic::{FeatureNoise, room_cloud};
+use super::{ClusterConfig, Method, Sampling, cluster};
+
+/// `gaussiangraph bench cluster`
+#[derive(Debug, clap::Args)]
+pub struct BenchArgs {
+    /// A run of a few seconds: 100k Gaussians only.
+    #[arg(long)]
+    pub quick: bool,
+    /// Gaussian counts (default 100000,1000000; quick: 100000).
+    #[arg(long, value_delimiter = ',')]
+    pub sizes: Option<Vec<usize>>,
+    /// Synthetic room preset the Gaussians are sampled on.
+    #[arg(long, default_value = "room")]
+    pub preset: String,
+    /// Seed of the room, the sampling and the clustering.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Skip the k-means baseline.
+    #[arg(long)]
+    pub no_kmeans: bool,
+    /// A TOML file with a `ClusterConfig` for the Control-Follow runs (sampling is still set
+    /// per run).
+    #[arg(long)]
+    pub config: Option<std::path::PathBuf>,
+}
+
+fn status_kib(key: &str) -> Option<u64> {
+    let s = std::fs::read_to_string("/proc/self/status").ok()?;
+    let line = s.lines().find(|l| l.starts_with(key))?;
+    line.split_whitespace().nth(1)?.parse().ok()
+}
+
+fn reset_peak() -> bool {
+    std::fs::write("/proc/self/clear_refs", "5").is_ok()
+}
+
+pub fn bench(args: BenchArgs) -> CliResult {
+    let sizes = args.sizes.clone().unwrap_or(if args.quick {
+        vec![100_000]
+    } else {
+        vec![100_000, 1_000_000]
+    });
+    let base: ClusterConfig = match &args.config {
+        Some(p) => {
+            let text = std::fs::read_to_string(p).map_err(|e| format!("{}: {e}", p.display()))?;
+            toml::from_str(&text).map_err(|e| format!("{}: {e}", p.display()))?
+        }
+        None => ClusterConfig::default(),
+    };
+    let threads = rayon::current_num_threads();
+    let adapter = format!("cpu x{threads}");
+    eprintln!("cluster bench on {adapter}, preset {}", args.preset);
+    let mut runs: Vec<(&str, ClusterConfig)> = vec![
+        (
+            "control_follow_fpfh",
+            ClusterConfig {
+                method: Method::ControlFollow,
+                sampling: Sampling::Fpfh,
+                seed: args.seed,
+                ..base.clone()
+            },
+        ),
+        (
+            "control_follow_fps",
+            ClusterConfig {
+                method: Method::ControlFollow,
+                sampling: Sampling::Fps,
+                seed: args.seed,
+                ..base.clone()
+            },
+        ),
+    ];
+    if !args.no_kmeans {
+        runs.push((
+            "kmeans",
+            ClusterConfig {
+                method: Method::Kmeans,
+                seed: args.seed,
+                ..base.clone()
+            },
+        ));
+    }
+    for n in sizes {
+        if n == 0 {
+            return Err("--sizes: counts must be positive".into());
+        }
+        let t = Instant::now();
+        let cloud = room_cloud(&args.preset, n, args.seed, &FeatureNoise::default())?;
+        eprintln!(
+            "{n} Gaussians on {} objects sampled in {:.2} s",
+            cloud.n_objects,
+            t.elapsed().as_secs_f64()
+        );
+        for (name, cfg) in &runs {
+            let peak_ok = reset_peak();
+            let out = cluster(&cloud.input(), cfg)?;
+            let peak = status_kib("VmHWM:").map(|k| k as f64 * 1024.0);
+            let q = crate::eval::metrics::instance_quality(&cloud.object, &out.labels, None)?;
+            let s = &out.stats;
+            let row = |metric: &str, v: f64, unit: &str| {
+                BenchRow::new("cluster", metric, v, unit, &adapter)
+                    .with("n_gaussians", n)
+                    .with("method", *name)
+                    .with("preset", args.preset.as_str())
+                    .with("threads", threads)
+            };
+            emit(
+                &row("seconds_total", s.seconds_total, "s")
+                    .with("n_clusters", out.clusters.len())
+                    .with("n_objects", q.n_gt),
+            );
+            let stages: &[(&str, f64)] = if cfg.method == Method::Kmeans {
+                &[("seconds_kmeans", s.seconds_kmeans)]
+            } else {
+                &[
+                    ("seconds_stable", s.seconds_stable),
+                    ("seconds_sample", s.seconds_sample),
+                    ("seconds_birch", s.seconds_birch),
+                    ("seconds_follow", s.seconds_follow),
+                    ("seconds_refine", s.seconds_refine),
+                ]
+            };
+            for &(m, v) in stages {
+                emit(&row(m, v, "s"));
+            }
+            if let Some(p) = peak {
+                emit(&row("peak_rss_bytes", p, "B").with("peak_reset", peak_ok));
+            }
+            emit(
+                &row("instance_miou", q.miou, "1")
+                    .with("purity", q.purity)
+                    .with("n_clusters", q.n_pred)
+                    .with("n_objects", q.n_gt),
+            );
+            if cfg.method == Method::ControlFollow {
+                emit(
+                    &row("counts", s.n_control as f64, "control points")
+                        .with("n_stable", s.n_stable)
+                        .with("n_subclusters", s.n_subclusters)
+                        .with("n_initial_clusters", s.n_initial_clusters)
+                        .with("n_follow_new", s.n_follow_new)
+                        .with("n_after_follow", s.n_after_follow)
+                        .with("n_after_refine", s.n_after_refine)
+                        .with("birch_threshold", s.birch_threshold as f64)
+                        .with("feature_weight", s.feature_weight as f64),
+                );
+            }
+        }
+    }
+    Ok(())
+}
