@@ -112,6 +112,12 @@ pub fn bench(args: BenchArgs) -> CliResult {
             let peak = status_kib("VmHWM:").map(|k| k as f64 * 1024.0);
             let q = crate::eval::metrics::instance_quality(&cloud.object, &out.labels, None)?;
             let s = &out.stats;
+            if std::env::var_os("GG_CLUSTER_DEBUG").is_some() {
+                for (g, m, iou) in &q.matches {
+                    let size = cloud.object.iter().filter(|&&o| o == *g).count();
+                    eprintln!("  object {g}: {size} Gaussians, cluster {m:?}, IoU {iou:.3}");
+                }
+            }
             let row = |metric: &str, v: f64, unit: &str| {
                 BenchRow::new("cluster", metric, v, unit, &adapter)
                     .with("n_gaussians", n)

@@ -121,6 +121,23 @@ impl Centres {
     }
 }
 
+/// Threshold test on a squared distance: absolute (`d2 ≤ limit²`) or min-max normalised.
+#[derive(Debug, Clone, Copy)]
+enum Rule {
+    Absolute(f32),
+    Normalised { min: f32, span: f32, limit: f32 },
+}
+
+impl Rule {
+    #[inline]
+    fn ok(self, d2: f32) -> bool {
+        match self {
+            Rule::Absolute(l2) => d2 <= l2,
+            Rule::Normalised { min, span, limit } => span <= 0.0 || (d2 - min) / span <= limit,
+        }
+    }
+}
+
 /// Runs the follow stage over every row of `g`.
 pub fn follow(g: &GSpace, ctrl: &ControlResult, cfg: &FollowConfig) -> FollowResult {
     let dim = g.dim;
@@ -142,72 +159,102 @@ pub fn follow(g: &GSpace, ctrl: &ControlResult, cfg: &FollowConfig) -> FollowRes
         FollowMode::Absolute => (cfg.join.unwrap_or(2.0) * t, cfg.merge.unwrap_or(3.0) * t),
         FollowMode::Normalised => (cfg.join.unwrap_or(0.1), cfg.merge.unwrap_or(0.1)),
     };
+    // `redirect[c]` is the centre that absorbed `c` (itself while alive).
+    let mut redirect: Vec<usize> = (0..k0).collect();
+    // Alive centres, and their means packed for the parallel search.
+    let mut alive: Vec<usize> = (0..k0).collect();
+    let mut packed = cs.mean.clone();
     let mut assign = vec![0u32; n];
-    let mut touched = vec![false; k0];
     for start in (0..n).step_by(cfg.chunk) {
         let end = (start + cfg.chunk).min(n);
         let k_before = cs.len();
-        // `accept(d2)` says whether a squared distance is under the join threshold.
-        let (near, accept): (Vec<(usize, f32)>, Box<dyn Fn(f32) -> bool>) = match cfg.mode {
-            FollowMode::Absolute => {
-                let near = (start..end)
+        let (near, rule): (Vec<(usize, f32)>, Rule) = match cfg.mode {
+            FollowMode::Absolute => (
+                (start..end)
                     .into_par_iter()
                     .with_min_len(256)
-                    .map(|i| nearest(g.row(i), &cs.mean, dim))
-                    .collect();
-                let j2 = join * join;
-                (near, Box::new(move |d2| d2 <= j2))
-            }
+                    .map(|i| nearest(g.row(i), &packed, dim))
+                    .collect(),
+                Rule::Absolute(join * join),
+            ),
             FollowMode::Normalised => {
                 let r: Vec<(usize, f32, f32)> = (start..end)
                     .into_par_iter()
                     .with_min_len(256)
-                    .map(|i| nearest_and_max(g.row(i), &cs.mean, dim))
+                    .map(|i| nearest_and_max(g.row(i), &packed, dim))
                     .collect();
-                let mn = r.iter().map(|x| x.1).fold(f32::INFINITY, f32::min);
-                let mx = r.iter().map(|x| x.2).fold(0.0f32, f32::max);
-                let span = mx - mn;
-                let near = r.into_iter().map(|(c, d, _)| (c, d)).collect();
+                let min = r.iter().map(|x| x.1).fold(f32::INFINITY, f32::min);
+                let max = r.iter().map(|x| x.2).fold(0.0f32, f32::max);
                 (
-                    near,
-                    Box::new(move |d2| span <= 0.0 || (d2 - mn) / span <= join),
+                    r.into_iter().map(|(c, d, _)| (c, d)).collect(),
+                    Rule::Normalised {
+                        min,
+                        span: max - min,
+                        limit: join,
+                    },
                 )
             }
         };
+        let mut touched = Vec::new();
         for (k, i) in (start..end).enumerate() {
             let x = g.row(i);
-            let (c, d2) = near[k];
-            if accept(d2) {
+            let (pos, d2) = near[k];
+            if rule.ok(d2) {
+                let c = alive[pos];
                 cs.add(c, x);
                 assign[i] = c as u32;
-                if c < touched.len() {
-                    touched[c] = true;
-                }
+                touched.push(c);
                 continue;
             }
-            // Far from every centre that existed when the chunk began: join or open a centre
-            // among those opened in this chunk.
-            let opened = &cs.mean[k_before * dim..];
-            let (j, dj) = nearest(x, opened, dim);
-            if j != usize::MAX && accept(dj) {
+            // Far from every centre alive when the chunk began: join or open a centre among
+            // those opened in this chunk.
+            let (j, dj) = nearest(x, &cs.mean[k_before * dim..], dim);
+            if j != usize::MAX && rule.ok(dj) {
                 let c = k_before + j;
                 cs.add(c, x);
                 cs.refresh(c);
                 assign[i] = c as u32;
             } else {
                 assign[i] = cs.push(x) as u32;
+                redirect.push(cs.len() - 1);
             }
         }
-        for c in 0..cs.len() {
-            if c >= k0 || touched[c] {
-                cs.refresh(c);
+        touched.sort_unstable();
+        touched.dedup();
+        for c in touched.into_iter().chain(k_before..cs.len()) {
+            cs.refresh(c);
+        }
+        // Merge this chunk's new centres into a centre under the merge threshold (absorbing
+        // its sums, so the number of centres stays small), else keep them as new clusters.
+        let merge_rule = match rule {
+            Rule::Absolute(_) => Rule::Absolute(merge * merge),
+            Rule::Normalised { min, span, .. } => Rule::Normalised {
+                min,
+                span,
+                limit: merge,
+            },
+        };
+        for c in k_before..cs.len() {
+            let x = cs.row(c).to_vec();
+            let (pos, d2) = nearest(&x, &packed, dim);
+            if pos != usize::MAX && merge_rule.ok(d2) {
+                let target = alive[pos];
+                absorb(&mut cs, c, target);
+                redirect[c] = target;
+                let t_row = cs.row(target).to_vec();
+                packed[pos * dim..(pos + 1) * dim].copy_from_slice(&t_row);
+            } else {
+                alive.push(c);
+                packed.extend_from_slice(&x);
             }
         }
-        touched.iter_mut().for_each(|t| *t = false);
+        for (pos, &c) in alive.iter().enumerate() {
+            packed[pos * dim..(pos + 1) * dim].copy_from_slice(cs.row(c));
+        }
     }
     let k = cs.len();
-    let n_new = k - k0;
-    // Centres that start out in one BIRCH cluster stay together.
+    let n_new = alive.iter().filter(|&&c| c >= k0).count();
+    // Labels: centres of one BIRCH cluster share one; absorbed centres take their target's.
     let mut uf = UnionFind::new(k);
     let mut first_of = vec![usize::MAX; ctrl.birch.n_clusters];
     for (s, &cl) in ctrl.birch.cluster_of_subcluster.iter().enumerate() {
@@ -218,41 +265,89 @@ pub fn follow(g: &GSpace, ctrl: &ControlResult, cfg: &FollowConfig) -> FollowRes
             uf.union(*f, s);
         }
     }
-    // Merge each new centre with any centre under the merge threshold.
-    let pairs: Vec<(usize, usize, f32)> = (k0..k)
-        .into_par_iter()
-        .flat_map_iter(|a| {
-            let cs = &cs;
-            (0..k)
-                .filter(move |&b| b != a && !(b >= k0 && b < a))
-                .map(move |b| (a, b, super::dist2(cs.row(a), cs.row(b))))
-        })
-        .collect();
-    let limit: Box<dyn Fn(f32) -> bool> = match cfg.mode {
-        FollowMode::Absolute => {
-            let m2 = merge * merge;
-            Box::new(move |d2| d2 <= m2)
-        }
+    for (c, &r) in redirect.iter().enumerate() {
+        uf.union(c, r);
+    }
+    // Final pass: surviving new centres merge with any alive centre under the threshold.
+    let news: Vec<usize> = alive.iter().copied().filter(|&c| c >= k0).collect();
+    let final_rule = match cfg.mode {
+        FollowMode::Absolute => Rule::Absolute(merge * merge),
         FollowMode::Normalised => {
-            let mn = pairs.iter().map(|p| p.2).fold(f32::INFINITY, f32::min);
-            let mx = pairs.iter().map(|p| p.2).fold(0.0f32, f32::max);
-            let span = mx - mn;
-            Box::new(move |d2| span <= 0.0 || (d2 - mn) / span <= merge)
+            let (min, max) = news
+                .par_iter()
+                .map(|&a| {
+                    alive.iter().filter(|&&b| b != a).fold((f32::INFINITY, 0.0f32), |(lo, hi), &b| {
+                        let d = super::dist2(cs.row(a), cs.row(b));
+                        (lo.min(d), hi.max(d))
+                    })
+                })
+                .reduce(|| (f32::INFINITY, 0.0), |x, y| (x.0.min(y.0), x.1.max(y.1)));
+            Rule::Normalised {
+                min,
+                span: max - min,
+                limit: merge,
+            }
         }
     };
-    for (a, b, d2) in pairs {
-        if limit(d2) {
-            uf.union(a, b);
-        }
+    let pairs: Vec<(usize, usize)> = news
+        .par_iter()
+        .flat_map_iter(|&a| {
+            let cs = &cs;
+            alive
+                .iter()
+                .copied()
+                .filter(move |&b| b != a && final_rule.ok(super::dist2(cs.row(a), cs.row(b))))
+                .map(move |b| (a, b))
+        })
+        .collect();
+    for (a, b) in pairs {
+        uf.union(a, b);
     }
     let centre_labels = uf.labels();
-    let labels = assign.iter().map(|&c| centre_labels[c as usize]).collect();
+    let mut labels: Vec<u32> = assign.iter().map(|&c| centre_labels[c as usize]).collect();
+    // Tiny clusters (noisy Gaussians that opened a centre of their own) are dissolved: their
+    // Gaussians join the nearest centre of a cluster that is large enough.
+    let min_size = cfg
+        .min_cluster_size
+        .unwrap_or_else(|| (n / 20_000).max(10));
+    if min_size > 1 {
+        let nl = centre_labels.iter().map(|&l| l as usize + 1).max().unwrap_or(0);
+        let mut size = vec![0usize; nl];
+        labels.iter().for_each(|&l| size[l as usize] += 1);
+        let keep: Vec<usize> = alive
+            .iter()
+            .copied()
+            .filter(|&c| size[centre_labels[c] as usize] >= min_size)
+            .collect();
+        if !keep.is_empty() && keep.len() < alive.len() {
+            let kp: Vec<f32> = keep.iter().flat_map(|&c| cs.row(c).to_vec()).collect();
+            labels
+                .par_iter_mut()
+                .enumerate()
+                .with_min_len(1024)
+                .for_each(|(i, l)| {
+                    if size[*l as usize] < min_size {
+                        let (pos, _) = nearest(g.row(i), &kp, dim);
+                        *l = centre_labels[keep[pos]];
+                    }
+                });
+        }
+    }
     FollowResult {
         labels,
         n_new,
         centres: cs.mean,
         centre_labels,
     }
+}
+
+fn absorb(cs: &mut Centres, from: usize, into: usize) {
+    let d = cs.dim;
+    for k in 0..d {
+        cs.sum[into * d + k] += cs.sum[from * d + k];
+    }
+    cs.count[into] += cs.count[from];
+    cs.refresh(into);
 }
 
 #[cfg(test)]

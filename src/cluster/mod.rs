@@ -218,6 +218,9 @@ pub struct FollowConfig {
     pub join: Option<f32>,
     /// Merge threshold for new clusters; `None` = 3.0 (absolute, × T) or 0.1 (normalised).
     pub merge: Option<f32>,
+    /// Clusters smaller than this are dissolved into the nearest centre of a larger one;
+    /// `None` = max(10, n / 20000); 0 or 1 keeps every cluster.
+    pub min_cluster_size: Option<usize>,
 }
 
 impl Default for FollowConfig {
@@ -227,6 +230,7 @@ impl Default for FollowConfig {
             chunk: 10_000,
             join: None,
             merge: None,
+            min_cluster_size: None,
         }
     }
 }

@@ -1,7 +1,7 @@
 //! Synthetic clustering inputs with known objects, for tests and `bench cluster`.
 //!
-//! [`room_cloud`] samples Gaussians uniformly by area on the surfaces of a generated room
-//! ([`crate::eval::synth`]); each object gets a random unit instance feature and every
+//! [`room_cloud`] samples Gaussians on the surfaces of a generated room ([`crate::eval::synth`]),
+//! objects ∝ √area and uniformly by area within an object; each object gets a random unit instance feature and every
 //! Gaussian that vector plus Gaussian noise. A fraction of the Gaussians is "unstable": more
 //! feature noise and a larger gradient norm, which is what the control stage's stability
 //! test is meant to filter out. Everything is deterministic per seed.
@@ -37,7 +37,7 @@ impl Default for FeatureNoise {
             feature_dim: 6,
             sigma: 0.05,
             unstable_fraction: 0.2,
-            unstable_sigma: 0.4,
+            unstable_sigma: 0.15,
         }
     }
 }
@@ -99,12 +99,17 @@ fn corrupt(
 pub fn room_cloud(preset: &str, n: usize, seed: u64, noise: &FeatureNoise) -> Result<SyntheticCloud, EvalError> {
     let scene = generate(&Preset::by_name(preset)?, seed);
     let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0xC1A5_7E85);
+    // Objects are drawn with probability ∝ √area and parts within an object ∝ area: a
+    // trained 3DGS puts relatively more Gaussians on small, detailed objects than pure area
+    // would, and a cup should not be a dozen Gaussians next to a floor of a hundred thousand.
     let mut parts = Vec::new();
     let mut cum = Vec::new();
     let mut total = 0.0;
     for (oi, o) in scene.objects.iter().enumerate() {
+        let area = o.area().max(1e-9);
+        let weight = area.sqrt();
         for (pi, p) in o.parts.iter().enumerate() {
-            total += p.shape.area();
+            total += weight * p.shape.area() / area;
             parts.push((oi, pi));
             cum.push(total);
         }
