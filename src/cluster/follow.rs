@@ -15,8 +15,13 @@
 //! paper's "after each assignment", batched so the search can run in parallel; the result
 //! still does not depend on the thread count.
 //!
-//! Finally every new centre is merged (union–find, transitively) with every centre, old or
-//! new, closer than the merge threshold.
+//! After each chunk, each centre the chunk opened is absorbed (sums added) by the nearest
+//! existing centre when that is under the merge threshold; otherwise it stays as a new
+//! cluster — searchable by later chunks only if at least two Gaussians opened it, so lone
+//! outliers (noisy features) do not pile up as centres. At the end every surviving new
+//! centre is merged (union–find, transitively) with every centre under the merge threshold,
+//! and clusters smaller than `min_cluster_size` are dissolved into the nearest centre of a
+//! larger one (an addition to the paper: noisy Gaussians would otherwise be singletons).
 //!
 //! Thresholds ([`FollowMode`]):
 //! - `absolute` (default): join if ‖g − c‖ ≤ join·T (default 2), merge if ‖c − c′‖ ≤ merge·T
@@ -70,19 +75,53 @@ fn nearest(x: &[f32], centres: &[f32], dim: usize) -> (usize, f32) {
     best
 }
 
-/// Nearest row and the largest squared distance to any row (for min-max normalisation).
-#[inline]
-fn nearest_and_max(x: &[f32], centres: &[f32], dim: usize) -> (usize, f32, f32) {
-    let mut best = (usize::MAX, f32::INFINITY);
-    let mut mx = 0.0f32;
-    for (c, row) in centres.chunks_exact(dim).enumerate() {
-        let s = super::dist2(x, row);
-        if s < best.1 {
-            best = (c, s);
+/// Centres stored column by column (one contiguous array per dimension), so that the
+/// distance from one Gaussian to every centre is a loop the compiler vectorises.
+struct Soa {
+    k: usize,
+    cols: Vec<f32>,
+}
+
+impl Soa {
+    fn from_rows(rows: &[f32], dim: usize) -> Soa {
+        let k = rows.len() / dim;
+        let mut cols = vec![0.0f32; k * dim];
+        for (c, row) in rows.chunks_exact(dim).enumerate() {
+            for (d, &v) in row.iter().enumerate() {
+                cols[d * k + c] = v;
+            }
         }
-        mx = mx.max(s);
+        Soa { k, cols }
     }
-    (best.0, best.1, mx)
+
+    /// Squared distances from `x` to every centre, into `acc`.
+    #[inline]
+    fn distances(&self, x: &[f32], acc: &mut Vec<f32>) {
+        acc.clear();
+        acc.resize(self.k, 0.0);
+        for (d, &xd) in x.iter().enumerate() {
+            let col = &self.cols[d * self.k..(d + 1) * self.k];
+            for (a, &c) in acc.iter_mut().zip(col) {
+                let t = xd - c;
+                *a += t * t;
+            }
+        }
+    }
+
+    /// (index, squared distance, largest squared distance).
+    #[inline]
+    fn nearest(&self, x: &[f32], acc: &mut Vec<f32>) -> (usize, f32, f32) {
+        self.distances(x, acc);
+        let mut best = (usize::MAX, f32::INFINITY);
+        let mut mx = 0.0f32;
+        for (c, &d) in acc.iter().enumerate() {
+            if d < best.1 {
+                best = (c, d);
+            }
+            mx = mx.max(d);
+        }
+        (best.0, best.1, mx)
+    }
 }
 
 struct Centres {
@@ -168,21 +207,18 @@ pub fn follow(g: &GSpace, ctrl: &ControlResult, cfg: &FollowConfig) -> FollowRes
     for start in (0..n).step_by(cfg.chunk) {
         let end = (start + cfg.chunk).min(n);
         let k_before = cs.len();
+        let soa = Soa::from_rows(&packed, dim);
+        let r: Vec<(usize, f32, f32)> = (start..end)
+            .into_par_iter()
+            .with_min_len(256)
+            .map_init(Vec::new, |acc, i| soa.nearest(g.row(i), acc))
+            .collect();
         let (near, rule): (Vec<(usize, f32)>, Rule) = match cfg.mode {
             FollowMode::Absolute => (
-                (start..end)
-                    .into_par_iter()
-                    .with_min_len(256)
-                    .map(|i| nearest(g.row(i), &packed, dim))
-                    .collect(),
+                r.into_iter().map(|(c, d, _)| (c, d)).collect(),
                 Rule::Absolute(join * join),
             ),
             FollowMode::Normalised => {
-                let r: Vec<(usize, f32, f32)> = (start..end)
-                    .into_par_iter()
-                    .with_min_len(256)
-                    .map(|i| nearest_and_max(g.row(i), &packed, dim))
-                    .collect();
                 let min = r.iter().map(|x| x.1).fold(f32::INFINITY, f32::min);
                 let max = r.iter().map(|x| x.2).fold(0.0f32, f32::max);
                 (
@@ -243,10 +279,14 @@ pub fn follow(g: &GSpace, ctrl: &ControlResult, cfg: &FollowConfig) -> FollowRes
                 redirect[c] = target;
                 let t_row = cs.row(target).to_vec();
                 packed[pos * dim..(pos + 1) * dim].copy_from_slice(&t_row);
-            } else {
+            } else if cs.count[c] >= 2.0 {
                 alive.push(c);
                 packed.extend_from_slice(&x);
             }
+            // A new centre that nothing else in its chunk joined and that is far from every
+            // centre is an outlier (a noisy feature): it stays a cluster of its own but is not
+            // searched by later Gaussians, so outliers cannot slow the stage down.
+
         }
         for (pos, &c) in alive.iter().enumerate() {
             packed[pos * dim..(pos + 1) * dim].copy_from_slice(cs.row(c));
@@ -319,7 +359,7 @@ pub fn follow(g: &GSpace, ctrl: &ControlResult, cfg: &FollowConfig) -> FollowRes
             .copied()
             .filter(|&c| size[centre_labels[c] as usize] >= min_size)
             .collect();
-        if !keep.is_empty() && keep.len() < alive.len() {
+        if !keep.is_empty() && size.iter().any(|&z| z > 0 && z < min_size) {
             let kp: Vec<f32> = keep.iter().flat_map(|&c| cs.row(c).to_vec()).collect();
             labels
                 .par_iter_mut()

@@ -180,6 +180,10 @@ pub struct BirchConfig {
     /// Most subclusters of a leaf (L); `None` = `branching_factor`.
     pub leaf_capacity: Option<usize>,
     pub global: GlobalStep,
+    /// Single-link distance in units of T. Neighbouring subclusters tiling one surface have
+    /// centroids about 2√2·T apart (a disc of RMS radius T has radius √2·T), so 3 chains
+    /// them, while distinct objects differ by a whole feature distance (≈ 1.4·w for unit
+    /// features, several T).
     pub global_scale: f32,
 }
 
@@ -191,7 +195,7 @@ impl Default for BirchConfig {
             branching_factor: 100,
             leaf_capacity: None,
             global: GlobalStep::SingleLink,
-            global_scale: 1.0,
+            global_scale: 3.0,
         }
     }
 }
