@@ -1,0 +1,304 @@
+//! The clustering stage end to end: `cluster()` on synthetic rooms and blobs with known
+//! objects, scored with the evaluation module's instance mIoU; output invariants; thread-count
+//! independence; malformed input and config.
+
+use gaussiangraph::cluster::synthetic::{FeatureNoise, SyntheticCloud, blobs, room_cloud};
+use gaussiangraph::cluster::{
+    ClusterConfig, ClusterError, ClusterInput, Clustering, FollowMode, KmeansConfig, Method,
+    Sampling, cluster,
+};
+use gaussiangraph::eval::metrics::instance_quality;
+
+fn miou(cloud: &SyntheticCloud, out: &Clustering) -> f64 {
+    instance_quality(&cloud.object, &out.labels, None).unwrap().miou
+}
+
+fn cfg(method: Method, sampling: Sampling) -> ClusterConfig {
+    ClusterConfig {
+        method,
+        sampling,
+        ..ClusterConfig::default()
+    }
+}
+
+fn check_invariants(input: &ClusterInput<'_>, out: &Clustering) {
+    assert_eq!(out.labels.len(), input.len());
+    let k = out.clusters.len();
+    let mut size = vec![0usize; k];
+    for (i, &l) in out.labels.iter().enumerate() {
+        assert!((l as usize) < k, "label {l} of {k}");
+        size[l as usize] += 1;
+        let c = &out.clusters[l as usize];
+        let p = input.positions[i];
+        for a in 0..3 {
+            assert!(c.bbox_min[a] <= p[a] && p[a] <= c.bbox_max[a], "point {i} outside its box");
+        }
+    }
+    for (i, c) in out.clusters.iter().enumerate() {
+        assert_eq!(c.id as usize, i);
+        assert_eq!(c.size, size[i]);
+        assert!(c.size > 0);
+        assert_eq!(c.centre_feature.len(), input.feature_dim);
+        if i > 0 {
+            assert!(out.clusters[i - 1].size >= c.size, "sorted by size");
+        }
+    }
+    assert_eq!(out.stats.n_gaussians, input.len());
+}
+
+#[test]
+fn control_follow_fpfh_on_the_room_reaches_high_instance_miou() {
+    let cloud = room_cloud("room", 80_000, 0, &FeatureNoise::default()).unwrap();
+    let out = cluster(&cloud.input(), &cfg(Method::ControlFollow, Sampling::Fpfh)).unwrap();
+    check_invariants(&cloud.input(), &out);
+    let m = miou(&cloud, &out);
+    assert!(m >= 0.9, "mIoU {m}, {} clusters", out.clusters.len());
+    let s = &out.stats;
+    assert_eq!(s.n_control, 5000);
+    assert!(s.n_stable < cloud.positions.len(), "grad norms select a subset");
+    assert!(s.n_initial_clusters >= 1 && s.n_subclusters >= s.n_initial_clusters);
+}
+
+#[test]
+fn control_follow_fps_on_the_room_reaches_high_instance_miou() {
+    let cloud = room_cloud("room", 80_000, 1, &FeatureNoise::default()).unwrap();
+    let out = cluster(&cloud.input(), &cfg(Method::ControlFollow, Sampling::Fps)).unwrap();
+    check_invariants(&cloud.input(), &out);
+    let m = miou(&cloud, &out);
+    assert!(m >= 0.9, "mIoU {m}, {} clusters", out.clusters.len());
+}
+
+#[test]
+fn control_follow_beats_the_kmeans_baseline_by_four_points() {
+    let cloud = room_cloud("room", 60_000, 2, &FeatureNoise::default()).unwrap();
+    let cf = miou(
+        &cloud,
+        &cluster(&cloud.input(), &cfg(Method::ControlFollow, Sampling::Fpfh)).unwrap(),
+    );
+    let km_out = cluster(&cloud.input(), &cfg(Method::Kmeans, Sampling::Fpfh)).unwrap();
+    check_invariants(&cloud.input(), &km_out);
+    let km = miou(&cloud, &km_out);
+    assert!(cf >= km + 0.04, "Control-Follow {cf} vs k-means {km}");
+}
+
+#[test]
+fn control_follow_on_clean_blobs_finds_every_blob() {
+    let noise = FeatureNoise {
+        unstable_fraction: 0.0,
+        ..FeatureNoise::default()
+    };
+    let cloud = blobs(20_000, 6, 3.0, 0.3, 5, &noise);
+    let input = ClusterInput {
+        grad_norm: None,
+        ..cloud.input()
+    };
+    for sampling in [Sampling::Fpfh, Sampling::Fps] {
+        let out = cluster(&input, &cfg(Method::ControlFollow, sampling)).unwrap();
+        check_invariants(&input, &out);
+        let m = miou(&cloud, &out);
+        assert!(m >= 0.95, "{sampling:?}: mIoU {m}, {} clusters", out.clusters.len());
+        assert_eq!(out.stats.n_stable, 20_000, "no grad norms: all stable");
+    }
+}
+
+#[test]
+fn refine_separates_touching_objects_by_feature() {
+    // Two blobs at the same place with different features, and a feature weight so small that
+    // G is all geometry: BIRCH and the follow stage see one object, refine must split it.
+    let noise = FeatureNoise {
+        unstable_fraction: 0.0,
+        ..FeatureNoise::default()
+    };
+    let cloud = blobs(10_000, 2, 0.0, 0.5, 8, &noise);
+    let mut c = ClusterConfig {
+        feature_weight: Some(1e-3),
+        ..ClusterConfig::default()
+    };
+    c.refine.enabled = false;
+    let merged = cluster(&cloud.input(), &c).unwrap();
+    assert_eq!(merged.clusters.len(), 1);
+    assert!(miou(&cloud, &merged) < 0.7);
+    c.refine.enabled = true;
+    let out = cluster(&cloud.input(), &c).unwrap();
+    assert_eq!(out.clusters.len(), 2);
+    assert!(miou(&cloud, &out) >= 0.98, "{}", miou(&cloud, &out));
+}
+
+#[test]
+fn kmeans_baseline_on_separable_blobs() {
+    let noise = FeatureNoise {
+        unstable_fraction: 0.0,
+        ..FeatureNoise::default()
+    };
+    let cloud = blobs(12_000, 4, 10.0, 0.3, 6, &noise);
+    let c = ClusterConfig {
+        method: Method::Kmeans,
+        kmeans: KmeansConfig {
+            k_coarse: 4,
+            k_fine: 1,
+            ..KmeansConfig::default()
+        },
+        ..ClusterConfig::default()
+    };
+    let out = cluster(&cloud.input(), &c).unwrap();
+    check_invariants(&cloud.input(), &out);
+    assert_eq!(out.clusters.len(), 4);
+    assert!(miou(&cloud, &out) >= 0.99);
+}
+
+#[test]
+fn public_code_normalised_follow_runs_and_labels_everything() {
+    let cloud = room_cloud("tiny", 20_000, 3, &FeatureNoise::default()).unwrap();
+    let c = ClusterConfig::public_code();
+    assert_eq!(c.follow.mode, FollowMode::Normalised);
+    let out = cluster(&cloud.input(), &c).unwrap();
+    check_invariants(&cloud.input(), &out);
+}
+
+#[test]
+fn cluster_result_does_not_depend_on_the_thread_count() {
+    let cloud = room_cloud("tiny", 30_000, 4, &FeatureNoise::default()).unwrap();
+    for (m, s) in [
+        (Method::ControlFollow, Sampling::Fpfh),
+        (Method::ControlFollow, Sampling::Fps),
+        (Method::Kmeans, Sampling::Fpfh),
+    ] {
+        let c = cfg(m, s);
+        let one = rayon::ThreadPoolBuilder::new()
+            .num_threads(1)
+            .build()
+            .unwrap()
+            .install(|| cluster(&cloud.input(), &c).unwrap());
+        let three = rayon::ThreadPoolBuilder::new()
+            .num_threads(3)
+            .build()
+            .unwrap()
+            .install(|| cluster(&cloud.input(), &c).unwrap());
+        assert_eq!(one.labels, three.labels, "{m:?} {s:?}");
+        assert_eq!(one.clusters, three.clusters);
+    }
+}
+
+#[test]
+fn cluster_refuses_malformed_input() {
+    let pos = vec![[0.0f32, 0.0, 0.0]; 4];
+    let feat = vec![0.5f32; 8];
+    let c = ClusterConfig::default();
+    let input = |positions: &'static [[f32; 3]], features: &'static [f32], dim, grad| ClusterInput {
+        positions,
+        features,
+        feature_dim: dim,
+        grad_norm: grad,
+    };
+    let pos: &'static [[f32; 3]] = Box::leak(pos.into_boxed_slice());
+    let feat: &'static [f32] = Box::leak(feat.into_boxed_slice());
+    assert_eq!(cluster(&input(&[], &[], 2, None), &c).unwrap_err(), ClusterError::Empty);
+    assert_eq!(cluster(&input(pos, feat, 0, None), &c).unwrap_err(), ClusterError::ZeroFeatureDim);
+    let e = cluster(&input(pos, &feat[..7], 2, None), &c).unwrap_err();
+    assert_eq!(
+        e,
+        ClusterError::FeatureLength {
+            got: 7,
+            n: 4,
+            dim: 2,
+            expected: 8
+        }
+    );
+    assert!(e.to_string().contains("feature_dim 2"));
+    let mut bad_pos = pos.to_vec();
+    bad_pos[2][1] = f32::NAN;
+    let bad_pos: &'static [[f32; 3]] = Box::leak(bad_pos.into_boxed_slice());
+    assert_eq!(
+        cluster(&input(bad_pos, feat, 2, None), &c).unwrap_err(),
+        ClusterError::NonFinite {
+            what: "position",
+            index: 2
+        }
+    );
+    let mut bad_f = feat.to_vec();
+    bad_f[7] = f32::INFINITY;
+    let bad_f: &'static [f32] = Box::leak(bad_f.into_boxed_slice());
+    assert_eq!(
+        cluster(&input(pos, bad_f, 2, None), &c).unwrap_err(),
+        ClusterError::NonFinite {
+            what: "instance feature",
+            index: 3
+        }
+    );
+    assert_eq!(
+        cluster(&input(pos, feat, 2, Some(&[0.1, 0.2, 0.3])), &c).unwrap_err(),
+        ClusterError::GradLength { got: 3, n: 4 }
+    );
+    assert_eq!(
+        cluster(&input(pos, feat, 2, Some(&[0.1, -0.2, 0.3, 0.0])), &c).unwrap_err(),
+        ClusterError::NegativeGrad { index: 1 }
+    );
+    assert!(matches!(
+        cluster(&input(pos, feat, 2, Some(&[0.1, f32::NAN, 0.3, 0.0])), &c).unwrap_err(),
+        ClusterError::NonFinite { what: "grad_norm", index: 1 }
+    ));
+}
+
+#[test]
+fn cluster_handles_degenerate_but_valid_input() {
+    // One Gaussian; identical Gaussians; all features equal.
+    for n in [1usize, 2, 50] {
+        let pos = vec![[1.0f32, 2.0, 3.0]; n];
+        let feat = vec![0.25f32; n * 3];
+        let input = ClusterInput {
+            positions: &pos,
+            features: &feat,
+            feature_dim: 3,
+            grad_norm: None,
+        };
+        for m in [Method::ControlFollow, Method::Kmeans] {
+            for s in [Sampling::Fpfh, Sampling::Fps] {
+                let out = cluster(&input, &cfg(m, s)).unwrap();
+                check_invariants(&input, &out);
+                assert_eq!(out.clusters.len(), 1, "n={n} {m:?} {s:?}");
+            }
+        }
+    }
+}
+
+#[test]
+fn cluster_config_refuses_unknown_keys_and_bad_values() {
+    let ok: ClusterConfig = toml::from_str(
+        "method = \"kmeans\"\nsampling = \"fps\"\n[birch]\nbranching_factor = 50\n[follow]\nmode = \"normalised\"\n",
+    )
+    .unwrap();
+    assert_eq!(ok.method, Method::Kmeans);
+    assert_eq!(ok.birch.branching_factor, 50);
+    assert_eq!(ok.birch.global_scale, ClusterConfig::default().birch.global_scale);
+    let e = toml::from_str::<ClusterConfig>("[birch]\nbranchin_factor = 50\n").unwrap_err();
+    assert!(e.to_string().contains("branchin_factor"), "{e}");
+    assert!(toml::from_str::<ClusterConfig>("sampling = \"random\"\n").is_err());
+    let round: ClusterConfig =
+        serde_json::from_str(&serde_json::to_string(&ClusterConfig::public_code()).unwrap()).unwrap();
+    assert_eq!(round, ClusterConfig::public_code());
+
+    let pos = [[0.0f32; 3]; 2];
+    let feat = [0.0f32; 2];
+    let input = ClusterInput {
+        positions: &pos,
+        features: &feat,
+        feature_dim: 1,
+        grad_norm: None,
+    };
+    let mut bad = ClusterConfig::default();
+    bad.birch.branching_factor = 1;
+    let e = cluster(&input, &bad).unwrap_err();
+    assert!(matches!(e, ClusterError::Config { field: "birch.branching_factor", .. }), "{e}");
+    let mut bad = ClusterConfig::default();
+    bad.stable.quantile = 0.0;
+    assert!(matches!(
+        cluster(&input, &bad).unwrap_err(),
+        ClusterError::Config { field: "stable.quantile", .. }
+    ));
+    let mut bad = ClusterConfig::default();
+    bad.feature_weight = Some(f32::NAN);
+    assert!(matches!(
+        cluster(&input, &bad).unwrap_err(),
+        ClusterError::Config { field: "feature_weight", .. }
+    ));
+}
