@@ -10,7 +10,9 @@ use gaussiangraph::cluster::{
 use gaussiangraph::eval::metrics::instance_quality;
 
 fn miou(cloud: &SyntheticCloud, out: &Clustering) -> f64 {
-    instance_quality(&cloud.object, &out.labels, None).unwrap().miou
+    instance_quality(&cloud.object, &out.labels, None)
+        .unwrap()
+        .miou
 }
 
 fn cfg(method: Method, sampling: Sampling) -> ClusterConfig {
@@ -30,8 +32,11 @@ fn check_invariants(input: &ClusterInput<'_>, out: &Clustering) {
         size[l as usize] += 1;
         let c = &out.clusters[l as usize];
         let p = input.positions[i];
-        for a in 0..3 {
-            assert!(c.bbox_min[a] <= p[a] && p[a] <= c.bbox_max[a], "point {i} outside its box");
+        for (a, &v) in p.iter().enumerate() {
+            assert!(
+                c.bbox_min[a] <= v && v <= c.bbox_max[a],
+                "point {i} outside its box"
+            );
         }
     }
     for (i, c) in out.clusters.iter().enumerate() {
@@ -55,7 +60,10 @@ fn control_follow_fpfh_on_the_room_reaches_high_instance_miou() {
     assert!(m >= 0.9, "mIoU {m}, {} clusters", out.clusters.len());
     let s = &out.stats;
     assert_eq!(s.n_control, 5000);
-    assert!(s.n_stable < cloud.positions.len(), "grad norms select a subset");
+    assert!(
+        s.n_stable < cloud.positions.len(),
+        "grad norms select a subset"
+    );
     assert!(s.n_initial_clusters >= 1 && s.n_subclusters >= s.n_initial_clusters);
 }
 
@@ -96,7 +104,11 @@ fn control_follow_on_clean_blobs_finds_every_blob() {
         let out = cluster(&input, &cfg(Method::ControlFollow, sampling)).unwrap();
         check_invariants(&input, &out);
         let m = miou(&cloud, &out);
-        assert!(m >= 0.95, "{sampling:?}: mIoU {m}, {} clusters", out.clusters.len());
+        assert!(
+            m >= 0.95,
+            "{sampling:?}: mIoU {m}, {} clusters",
+            out.clusters.len()
+        );
         assert_eq!(out.stats.n_stable, 20_000, "no grad norms: all stable");
     }
 }
@@ -184,16 +196,23 @@ fn cluster_refuses_malformed_input() {
     let pos = vec![[0.0f32, 0.0, 0.0]; 4];
     let feat = vec![0.5f32; 8];
     let c = ClusterConfig::default();
-    let input = |positions: &'static [[f32; 3]], features: &'static [f32], dim, grad| ClusterInput {
-        positions,
-        features,
-        feature_dim: dim,
-        grad_norm: grad,
-    };
+    let input =
+        |positions: &'static [[f32; 3]], features: &'static [f32], dim, grad| ClusterInput {
+            positions,
+            features,
+            feature_dim: dim,
+            grad_norm: grad,
+        };
     let pos: &'static [[f32; 3]] = Box::leak(pos.into_boxed_slice());
     let feat: &'static [f32] = Box::leak(feat.into_boxed_slice());
-    assert_eq!(cluster(&input(&[], &[], 2, None), &c).unwrap_err(), ClusterError::Empty);
-    assert_eq!(cluster(&input(pos, feat, 0, None), &c).unwrap_err(), ClusterError::ZeroFeatureDim);
+    assert_eq!(
+        cluster(&input(&[], &[], 2, None), &c).unwrap_err(),
+        ClusterError::Empty
+    );
+    assert_eq!(
+        cluster(&input(pos, feat, 0, None), &c).unwrap_err(),
+        ClusterError::ZeroFeatureDim
+    );
     let e = cluster(&input(pos, &feat[..7], 2, None), &c).unwrap_err();
     assert_eq!(
         e,
@@ -235,7 +254,10 @@ fn cluster_refuses_malformed_input() {
     );
     assert!(matches!(
         cluster(&input(pos, feat, 2, Some(&[0.1, f32::NAN, 0.3, 0.0])), &c).unwrap_err(),
-        ClusterError::NonFinite { what: "grad_norm", index: 1 }
+        ClusterError::NonFinite {
+            what: "grad_norm",
+            index: 1
+        }
     ));
 }
 
@@ -269,12 +291,16 @@ fn cluster_config_refuses_unknown_keys_and_bad_values() {
     .unwrap();
     assert_eq!(ok.method, Method::Kmeans);
     assert_eq!(ok.birch.branching_factor, 50);
-    assert_eq!(ok.birch.global_scale, ClusterConfig::default().birch.global_scale);
+    assert_eq!(
+        ok.birch.global_scale,
+        ClusterConfig::default().birch.global_scale
+    );
     let e = toml::from_str::<ClusterConfig>("[birch]\nbranchin_factor = 50\n").unwrap_err();
     assert!(e.to_string().contains("branchin_factor"), "{e}");
     assert!(toml::from_str::<ClusterConfig>("sampling = \"random\"\n").is_err());
     let round: ClusterConfig =
-        serde_json::from_str(&serde_json::to_string(&ClusterConfig::public_code()).unwrap()).unwrap();
+        serde_json::from_str(&serde_json::to_string(&ClusterConfig::public_code()).unwrap())
+            .unwrap();
     assert_eq!(round, ClusterConfig::public_code());
 
     let pos = [[0.0f32; 3]; 2];
@@ -288,17 +314,34 @@ fn cluster_config_refuses_unknown_keys_and_bad_values() {
     let mut bad = ClusterConfig::default();
     bad.birch.branching_factor = 1;
     let e = cluster(&input, &bad).unwrap_err();
-    assert!(matches!(e, ClusterError::Config { field: "birch.branching_factor", .. }), "{e}");
+    assert!(
+        matches!(
+            e,
+            ClusterError::Config {
+                field: "birch.branching_factor",
+                ..
+            }
+        ),
+        "{e}"
+    );
     let mut bad = ClusterConfig::default();
     bad.stable.quantile = 0.0;
     assert!(matches!(
         cluster(&input, &bad).unwrap_err(),
-        ClusterError::Config { field: "stable.quantile", .. }
+        ClusterError::Config {
+            field: "stable.quantile",
+            ..
+        }
     ));
-    let mut bad = ClusterConfig::default();
-    bad.feature_weight = Some(f32::NAN);
+    let bad = ClusterConfig {
+        feature_weight: Some(f32::NAN),
+        ..ClusterConfig::default()
+    };
     assert!(matches!(
         cluster(&input, &bad).unwrap_err(),
-        ClusterError::Config { field: "feature_weight", .. }
+        ClusterError::Config {
+            field: "feature_weight",
+            ..
+        }
     ));
 }

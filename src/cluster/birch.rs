@@ -84,7 +84,11 @@ impl Cf {
     /// Squared distance from the centroid to `x`.
     pub fn centroid_dist2(&self, x: &[f64]) -> f64 {
         let n = self.n.max(1) as f64;
-        self.ls.iter().zip(x).map(|(l, v)| (l / n - v).powi(2)).sum()
+        self.ls
+            .iter()
+            .zip(x)
+            .map(|(l, v)| (l / n - v).powi(2))
+            .sum()
     }
     fn centroid_dist2_cf(&self, o: &Cf) -> f64 {
         let (n, m) = (self.n.max(1) as f64, o.n.max(1) as f64);
@@ -135,7 +139,10 @@ pub struct Subcluster {
 impl CfTree {
     /// `branching` bounds non-leaf nodes (B), `leaf_capacity` bounds leaves (L); both ≥ 2.
     pub fn new(dim: usize, threshold: f64, branching: usize, leaf_capacity: usize) -> CfTree {
-        assert!(branching >= 2 && leaf_capacity >= 2, "node capacities below 2");
+        assert!(
+            branching >= 2 && leaf_capacity >= 2,
+            "node capacities below 2"
+        );
         CfTree {
             dim,
             threshold,
@@ -321,21 +328,39 @@ impl CfTree {
             }
             if cf.n != s.cf.n
                 || (cf.ss - s.cf.ss).abs() > eps(cf.ss)
-                || cf.ls.iter().zip(&s.cf.ls).any(|(a, b)| (a - b).abs() > eps(*a))
+                || cf
+                    .ls
+                    .iter()
+                    .zip(&s.cf.ls)
+                    .any(|(a, b)| (a - b).abs() > eps(*a))
             {
-                return Err(format!("subcluster CF {:?} ≠ sum of members {:?}", s.cf, cf));
+                return Err(format!(
+                    "subcluster CF {:?} ≠ sum of members {:?}",
+                    s.cf, cf
+                ));
             }
             if s.cf.radius() > self.threshold + 1e-9 {
-                return Err(format!("radius {} > threshold {}", s.cf.radius(), self.threshold));
+                return Err(format!(
+                    "radius {} > threshold {}",
+                    s.cf.radius(),
+                    self.threshold
+                ));
             }
         }
         if let Some(i) = seen.iter().position(|&c| c != 1) {
             return Err(format!("point {i} is in {} subclusters", seen[i]));
         }
         for (ni, n) in self.nodes.iter().enumerate() {
-            let cap = if n.leaf { self.leaf_capacity } else { self.branching };
+            let cap = if n.leaf {
+                self.leaf_capacity
+            } else {
+                self.branching
+            };
             if n.entries.len() > cap {
-                return Err(format!("node {ni} holds {} > {cap} entries", n.entries.len()));
+                return Err(format!(
+                    "node {ni} holds {} > {cap} entries",
+                    n.entries.len()
+                ));
             }
             if !n.leaf {
                 for e in &n.entries {
@@ -508,13 +533,15 @@ mod tests {
         assert_eq!(ab.centroid(), vec![1.0, 1.0]);
         // Every corner is √2 from the centre.
         assert!((ab.radius() - 2f64.sqrt()).abs() < 1e-12);
-        assert!((a.radius_with(&pts[2]) - {
-            let mut c = a.clone();
-            c.add_point(&pts[2]);
-            c.radius()
-        })
-        .abs()
-            < 1e-12);
+        assert!(
+            (a.radius_with(&pts[2]) - {
+                let mut c = a.clone();
+                c.add_point(&pts[2]);
+                c.radius()
+            })
+            .abs()
+                < 1e-12
+        );
     }
 
     #[test]
@@ -531,8 +558,14 @@ mod tests {
         // are 9.75 apart), not the third.
         let r = birch(&data, 1, 0.5, 2, 2, Some(10.0));
         assert_eq!(r.n_clusters, 2);
-        assert_eq!(r.cluster_of_subcluster[r.subcluster_of[0] as usize], r.cluster_of_subcluster[r.subcluster_of[4] as usize]);
-        assert_ne!(r.cluster_of_subcluster[r.subcluster_of[0] as usize], r.cluster_of_subcluster[r.subcluster_of[5] as usize]);
+        assert_eq!(
+            r.cluster_of_subcluster[r.subcluster_of[0] as usize],
+            r.cluster_of_subcluster[r.subcluster_of[4] as usize]
+        );
+        assert_ne!(
+            r.cluster_of_subcluster[r.subcluster_of[0] as usize],
+            r.cluster_of_subcluster[r.subcluster_of[5] as usize]
+        );
     }
 
     #[test]

@@ -109,7 +109,12 @@ pub fn control_stage(
     stats: &mut ClusterStats,
 ) -> ControlResult {
     let t = Instant::now();
-    let stable = stable_indices(input.grad_norm, &cfg.stable, input.len(), cfg.control_points);
+    let stable = stable_indices(
+        input.grad_norm,
+        &cfg.stable,
+        input.len(),
+        cfg.control_points,
+    );
     stats.n_stable = stable.len();
     stats.seconds_stable = t.elapsed().as_secs_f64();
 
@@ -121,7 +126,10 @@ pub fn control_stage(
     let t = Instant::now();
     let dim = g.dim;
     let fd = dim - 3;
-    let rows: Vec<f32> = control.iter().flat_map(|&i| g.row(i).iter().copied()).collect();
+    let rows: Vec<f32> = control
+        .iter()
+        .flat_map(|&i| g.row(i).iter().copied())
+        .collect();
     let threshold = cfg.birch.threshold.unwrap_or_else(|| {
         let sf = mean_std(&rows, dim, 0..fd, None);
         let sx = mean_std(&rows, dim, fd..dim, None);

@@ -178,6 +178,8 @@ impl Rule {
 }
 
 /// Runs the follow stage over every row of `g`.
+// Centre ids index several parallel arrays (sums, counts, redirect); index loops keep them in step.
+#[allow(clippy::needless_range_loop)]
 pub fn follow(g: &GSpace, ctrl: &ControlResult, cfg: &FollowConfig) -> FollowResult {
     let dim = g.dim;
     let n = g.len();
@@ -286,7 +288,6 @@ pub fn follow(g: &GSpace, ctrl: &ControlResult, cfg: &FollowConfig) -> FollowRes
             // A new centre that nothing else in its chunk joined and that is far from every
             // centre is an outlier (a noisy feature): it stays a cluster of its own but is not
             // searched by later Gaussians, so outliers cannot slow the stage down.
-
         }
         for (pos, &c) in alive.iter().enumerate() {
             packed[pos * dim..(pos + 1) * dim].copy_from_slice(cs.row(c));
@@ -316,10 +317,13 @@ pub fn follow(g: &GSpace, ctrl: &ControlResult, cfg: &FollowConfig) -> FollowRes
             let (min, max) = news
                 .par_iter()
                 .map(|&a| {
-                    alive.iter().filter(|&&b| b != a).fold((f32::INFINITY, 0.0f32), |(lo, hi), &b| {
-                        let d = super::dist2(cs.row(a), cs.row(b));
-                        (lo.min(d), hi.max(d))
-                    })
+                    alive.iter().filter(|&&b| b != a).fold(
+                        (f32::INFINITY, 0.0f32),
+                        |(lo, hi), &b| {
+                            let d = super::dist2(cs.row(a), cs.row(b));
+                            (lo.min(d), hi.max(d))
+                        },
+                    )
                 })
                 .reduce(|| (f32::INFINITY, 0.0), |x, y| (x.0.min(y.0), x.1.max(y.1)));
             Rule::Normalised {
@@ -347,11 +351,13 @@ pub fn follow(g: &GSpace, ctrl: &ControlResult, cfg: &FollowConfig) -> FollowRes
     let mut labels: Vec<u32> = assign.iter().map(|&c| centre_labels[c as usize]).collect();
     // Tiny clusters (noisy Gaussians that opened a centre of their own) are dissolved: their
     // Gaussians join the nearest centre of a cluster that is large enough.
-    let min_size = cfg
-        .min_cluster_size
-        .unwrap_or_else(|| (n / 20_000).max(10));
+    let min_size = cfg.min_cluster_size.unwrap_or_else(|| (n / 20_000).max(10));
     if min_size > 1 {
-        let nl = centre_labels.iter().map(|&l| l as usize + 1).max().unwrap_or(0);
+        let nl = centre_labels
+            .iter()
+            .map(|&l| l as usize + 1)
+            .max()
+            .unwrap_or(0);
         let mut size = vec![0usize; nl];
         labels.iter().for_each(|&l| size[l as usize] += 1);
         let keep: Vec<usize> = alive
@@ -398,7 +404,12 @@ mod tests {
 
     fn blobs(n: usize, seed: u64) -> (GSpace, Vec<u32>) {
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
-        let centres = [[0.0f32, 0.0, 0.0], [4.0, 0.0, 0.0], [0.0, 4.0, 0.0], [0.0, 0.0, 4.0]];
+        let centres = [
+            [0.0f32, 0.0, 0.0],
+            [4.0, 0.0, 0.0],
+            [0.0, 4.0, 0.0],
+            [0.0, 0.0, 4.0],
+        ];
         let mut data = Vec::new();
         let mut gt = Vec::new();
         for i in 0..n {

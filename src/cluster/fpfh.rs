@@ -146,6 +146,8 @@ fn build_tree(points: &[[f32; 3]]) -> ImmutableKdTree<f32, 3> {
 }
 
 /// Eigenvector of the smallest eigenvalue of a symmetric 3×3 matrix (cyclic Jacobi, f64).
+// Index loops read as the textbook rotation formulas; iterator forms would hide that.
+#[allow(clippy::needless_range_loop)]
 pub fn smallest_eigenvector(m: [[f64; 3]; 3]) -> [f64; 3] {
     let mut a = m;
     let mut v = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]];
@@ -196,11 +198,18 @@ pub fn estimate_normals(points: &[[f32; 3]], k: usize) -> Vec<[f32; 3]> {
     let tree = build_tree(points);
     let k = NonZero::new(k.clamp(1, points.len())).expect("k ≥ 1");
     let c = centroid(points);
-    let scale = points.iter().map(|&p| d2(p, c)).fold(0.0f32, f32::max).sqrt();
+    let scale = points
+        .iter()
+        .map(|&p| d2(p, c))
+        .fold(0.0f32, f32::max)
+        .sqrt();
     points
         .par_iter()
         .map(|p| {
-            let nn = tree.query(p).nearest_n::<SquaredEuclidean<f32>>(k).execute();
+            let nn = tree
+                .query(p)
+                .nearest_n::<SquaredEuclidean<f32>>(k)
+                .execute();
             let mut mean = [0.0f64; 3];
             for r in &nn {
                 let q = points[r.item as usize];
@@ -340,7 +349,9 @@ fn normalise(mut h: Histogram) -> Histogram {
     for s in 0..3 {
         let sum: f32 = h[s * BINS..(s + 1) * BINS].iter().sum();
         if sum > 0.0 {
-            h[s * BINS..(s + 1) * BINS].iter_mut().for_each(|v| *v /= sum);
+            h[s * BINS..(s + 1) * BINS]
+                .iter_mut()
+                .for_each(|v| *v /= sum);
         }
     }
     h
@@ -349,7 +360,11 @@ fn normalise(mut h: Histogram) -> Histogram {
 /// FPFH per point. `normalised` gives each sub-histogram a sum of 1 (SPFHs are normalised
 /// first, so a neighbour counts by its distance, not by how many neighbours it has); otherwise
 /// raw SPFH counts are combined, which is what [`EdgeScore::Mass`] ranks.
-pub fn fpfh_from_parts(spfh: &[Histogram], nbrs: &[Vec<(u32, f32)>], normalised: bool) -> Vec<Histogram> {
+pub fn fpfh_from_parts(
+    spfh: &[Histogram],
+    nbrs: &[Vec<(u32, f32)>],
+    normalised: bool,
+) -> Vec<Histogram> {
     let base: Vec<Histogram> = if normalised {
         spfh.par_iter().map(|&h| normalise(h)).collect()
     } else {
@@ -553,7 +568,10 @@ mod tests {
         let mut ns = near.clone();
         ns.sort_by(|a, b| a.total_cmp(b));
         let median = ns[ns.len() / 2];
-        assert!(corner.iter().all(|&c| c >= median * 0.9), "{corner:?} vs {median}");
+        assert!(
+            corner.iter().all(|&c| c >= median * 0.9),
+            "{corner:?} vs {median}"
+        );
     }
 
     #[test]
@@ -576,7 +594,11 @@ mod tests {
             let q = [c * p[0] - s * p[1], s * p[0] + c * p[1], p[2]];
             [q[0], c2 * q[1] - s2 * q[2], s2 * q[1] + c2 * q[2]]
         };
-        let rotated: Vec<[f32; 3]> = pts.iter().map(|&p| rot(p)).map(|p| [p[0] + 3.0, p[1] - 1.0, p[2] + 0.5]).collect();
+        let rotated: Vec<[f32; 3]> = pts
+            .iter()
+            .map(|&p| rot(p))
+            .map(|p| [p[0] + 3.0, p[1] - 1.0, p[2] + 0.5])
+            .collect();
         let a = fpfh(&pts, 12, 0.15, 50);
         let b = fpfh(&rotated, 12, 0.15, 50);
         let mut worst = 0.0f32;
@@ -597,7 +619,13 @@ mod tests {
     #[test]
     fn voxel_downsample_keeps_one_point_per_voxel() {
         let pts: Vec<[f32; 3]> = (0..1000)
-            .map(|i| [(i % 10) as f32 * 0.01, (i / 10 % 10) as f32 * 0.01, (i / 100) as f32 * 0.01])
+            .map(|i| {
+                [
+                    (i % 10) as f32 * 0.01,
+                    (i / 10 % 10) as f32 * 0.01,
+                    (i / 100) as f32 * 0.01,
+                ]
+            })
             .collect();
         let all: Vec<usize> = (0..pts.len()).collect();
         assert_eq!(voxel_downsample(&pts, &all, 0.05).len(), 8);

@@ -128,7 +128,15 @@ pub fn two_level(g: &GSpace, fd: usize, cfg: &KmeansConfig, seed: u64) -> Vec<u3
     let dim = g.dim;
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let fit = sample((0..n).collect(), cfg.fit_sample, &mut rng);
-    let coarse_c = kmeans(&g.data, dim, 0..dim, &fit, cfg.k_coarse, cfg.iterations, &mut rng);
+    let coarse_c = kmeans(
+        &g.data,
+        dim,
+        0..dim,
+        &fit,
+        cfg.k_coarse,
+        cfg.iterations,
+        &mut rng,
+    );
     let coarse: Vec<u32> = (0..n)
         .into_par_iter()
         .with_min_len(1024)
@@ -144,9 +152,19 @@ pub fn two_level(g: &GSpace, fd: usize, cfg: &KmeansConfig, seed: u64) -> Vec<u3
         .into_par_iter()
         .enumerate()
         .map(|(c, m)| {
-            let mut rng = ChaCha8Rng::seed_from_u64(seed ^ (0x9E37_79B9_7F4A_7C15u64.wrapping_mul(c as u64 + 1)));
+            let mut rng = ChaCha8Rng::seed_from_u64(
+                seed ^ (0x9E37_79B9_7F4A_7C15u64.wrapping_mul(c as u64 + 1)),
+            );
             let fit = sample(m.clone(), cfg.fit_sample, &mut rng);
-            let cents = kmeans(&g.data, dim, 0..fd, &fit, cfg.k_fine, cfg.iterations, &mut rng);
+            let cents = kmeans(
+                &g.data,
+                dim,
+                0..fd,
+                &fit,
+                cfg.k_fine,
+                cfg.iterations,
+                &mut rng,
+            );
             m.iter()
                 .map(|&i| {
                     let f = &g.row(i)[..fd];
@@ -169,7 +187,13 @@ mod tests {
     #[test]
     fn kmeans_finds_separable_blobs() {
         let mut rng = ChaCha8Rng::seed_from_u64(5);
-        let centres = [[0.0f32, 0.0], [10.0, 0.0], [0.0, 10.0], [10.0, 10.0], [5.0, 20.0]];
+        let centres = [
+            [0.0f32, 0.0],
+            [10.0, 0.0],
+            [0.0, 10.0],
+            [10.0, 10.0],
+            [5.0, 20.0],
+        ];
         let mut data = Vec::new();
         for i in 0..5000 {
             let c = centres[i % 5];
@@ -177,7 +201,15 @@ mod tests {
             data.push(c[1] + rng.random::<f32>() - 0.5);
         }
         let rows: Vec<usize> = (0..5000).collect();
-        let cents = kmeans(&data, 2, 0..2, &rows, 5, 50, &mut ChaCha8Rng::seed_from_u64(1));
+        let cents = kmeans(
+            &data,
+            2,
+            0..2,
+            &rows,
+            5,
+            50,
+            &mut ChaCha8Rng::seed_from_u64(1),
+        );
         assert_eq!(cents.len(), 10);
         for c in centres {
             let (_, d) = nearest(&c, &cents, 2);

@@ -20,8 +20,8 @@
 pub mod bench;
 pub mod birch;
 pub mod control;
-pub mod fpfh;
 pub mod follow;
+pub mod fpfh;
 pub mod fps;
 pub mod kmeans;
 pub mod refine;
@@ -38,9 +38,7 @@ pub enum ClusterError {
     Empty,
     #[error("feature_dim must be at least 1")]
     ZeroFeatureDim,
-    #[error(
-        "features hold {got} values but {n} Gaussians × feature_dim {dim} needs {expected}"
-    )]
+    #[error("features hold {got} values but {n} Gaussians × feature_dim {dim} needs {expected}")]
     FeatureLength {
         got: usize,
         n: usize,
@@ -376,7 +374,11 @@ impl ClusterConfig {
         if self.control_points == 0 {
             return bad("control_points", "must be at least 1");
         }
-        if self.stable.epsilon.is_some_and(|e| !e.is_finite() || e < 0.0) {
+        if self
+            .stable
+            .epsilon
+            .is_some_and(|e| !e.is_finite() || e < 0.0)
+        {
             return bad("stable.epsilon", "must be a non-negative number");
         }
         if !(self.stable.quantile > 0.0 && self.stable.quantile <= 1.0) {
@@ -604,7 +606,12 @@ pub fn dist2(a: &[f32], b: &[f32]) -> f32 {
 
 /// Mean over dimensions of the per-dimension standard deviation of `rows` (stride `dim`,
 /// columns `cols`), on the listed row indices (all when `None`).
-pub fn mean_std(data: &[f32], dim: usize, cols: std::ops::Range<usize>, idx: Option<&[usize]>) -> f64 {
+pub fn mean_std(
+    data: &[f32],
+    dim: usize,
+    cols: std::ops::Range<usize>,
+    idx: Option<&[usize]>,
+) -> f64 {
     let k = cols.len();
     let mut s = vec![0.0f64; k];
     let mut s2 = vec![0.0f64; k];
@@ -641,12 +648,7 @@ pub fn cluster(input: &ClusterInput<'_>, cfg: &ClusterConfig) -> Result<Clusteri
         ..ClusterStats::default()
     };
     let fd = input.feature_dim;
-    let sx = mean_std(
-        bytemuck::cast_slice(input.positions),
-        3,
-        0..3,
-        None,
-    );
+    let sx = mean_std(bytemuck::cast_slice(input.positions), 3, 0..3, None);
     let sf = mean_std(input.features, fd, 0..fd, None);
     let w = cfg.feature_weight.unwrap_or(if sf > 1e-12 && sx > 1e-12 {
         (sx / sf) as f32

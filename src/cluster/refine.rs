@@ -28,7 +28,13 @@ const FIT_MAX: usize = 20_000;
 
 /// Splits clusters of `labels` as the module documentation says; returns dense labels in
 /// order of first appearance of the refined clusters.
-pub fn refine(features: &[f32], dim: usize, labels: &[u32], cfg: &RefineConfig, _seed: u64) -> Vec<u32> {
+pub fn refine(
+    features: &[f32],
+    dim: usize,
+    labels: &[u32],
+    cfg: &RefineConfig,
+    _seed: u64,
+) -> Vec<u32> {
     let k = labels.iter().map(|&l| l as usize + 1).max().unwrap_or(0);
     let mut members: Vec<Vec<u32>> = vec![Vec::new(); k];
     for (i, &l) in labels.iter().enumerate() {
@@ -58,9 +64,19 @@ pub fn refine(features: &[f32], dim: usize, labels: &[u32], cfg: &RefineConfig, 
     out
 }
 
-fn split_rec(features: &[f32], dim: usize, idx: Vec<u32>, cfg: &RefineConfig, depth: u32, out: &mut Vec<Vec<u32>>) {
+fn split_rec(
+    features: &[f32],
+    dim: usize,
+    idx: Vec<u32>,
+    cfg: &RefineConfig,
+    depth: u32,
+    out: &mut Vec<Vec<u32>>,
+) {
     let n = idx.len();
-    let min_side = cfg.min_points.max((cfg.min_fraction as f64 * n as f64).ceil() as usize).max(1);
+    let min_side = cfg
+        .min_points
+        .max((cfg.min_fraction as f64 * n as f64).ceil() as usize)
+        .max(1);
     if depth >= cfg.max_depth || n < 2 * min_side {
         out.push(idx);
         return;
@@ -152,7 +168,11 @@ pub fn two_means(features: &[f32], dim: usize, idx: &[u32]) -> Option<(Vec<f64>,
                 changed |= b != side[k];
                 side[k] = b;
             }
-            let (s, n) = if b { (&mut s1, &mut n1) } else { (&mut s0, &mut n0) };
+            let (s, n) = if b {
+                (&mut s1, &mut n1)
+            } else {
+                (&mut s0, &mut n0)
+            };
             for (a, &v) in s.iter_mut().zip(r) {
                 *a += v as f64;
             }
@@ -173,7 +193,13 @@ pub fn two_means(features: &[f32], dim: usize, idx: &[u32]) -> Option<(Vec<f64>,
         return None;
     }
     let u: Vec<f64> = diff.iter().map(|v| v / gap).collect();
-    let proj = |r: &[f32], c: &[f64]| -> f64 { r.iter().zip(c).zip(&u).map(|((&x, &m), &d)| (x as f64 - m) * d).sum() };
+    let proj = |r: &[f32], c: &[f64]| -> f64 {
+        r.iter()
+            .zip(c)
+            .zip(&u)
+            .map(|((&x, &m), &d)| (x as f64 - m) * d)
+            .sum()
+    };
     let mut ss = 0.0;
     for (k, &i) in idx.iter().enumerate() {
         let r = row(features, dim, i);
@@ -181,14 +207,18 @@ pub fn two_means(features: &[f32], dim: usize, idx: &[u32]) -> Option<(Vec<f64>,
         ss += p * p;
     }
     let sigma = (ss / idx.len() as f64).sqrt();
-    let ratio = if sigma > 0.0 { gap / sigma } else { f64::INFINITY };
+    let ratio = if sigma > 0.0 {
+        gap / sigma
+    } else {
+        f64::INFINITY
+    };
     Some((c0, c1, ratio))
 }
 
 #[cfg(test)]
 mod tests {
-    use super::*;
     use super::super::synthetic::standard_normal as normal;
+    use super::*;
     use rand::SeedableRng;
 
     fn feats(modes: &[[f32; 3]], per: usize, sigma: f32, seed: u64) -> Vec<f32> {
@@ -206,12 +236,20 @@ mod tests {
 
     #[test]
     fn refine_splits_a_cluster_of_three_feature_modes() {
-        let f = feats(&[[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]], 500, 0.05, 1);
+        let f = feats(
+            &[[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]],
+            500,
+            0.05,
+            1,
+        );
         let labels = vec![0u32; 1500];
         let out = refine(&f, 3, &labels, &RefineConfig::default(), 0);
         for m in 0..3 {
             let l = out[m * 500];
-            assert!(out[m * 500..(m + 1) * 500].iter().all(|&x| x == l), "mode {m} kept whole");
+            assert!(
+                out[m * 500..(m + 1) * 500].iter().all(|&x| x == l),
+                "mode {m} kept whole"
+            );
         }
         assert_ne!(out[0], out[500]);
         assert_ne!(out[500], out[1000]);

@@ -75,12 +75,7 @@ fn unit_vector(dim: usize, rng: &mut impl Rng) -> Vec<f32> {
     }
 }
 
-fn corrupt(
-    base: &[f32],
-    noise: &FeatureNoise,
-    rng: &mut impl Rng,
-    features: &mut Vec<f32>,
-) -> f32 {
+fn corrupt(base: &[f32], noise: &FeatureNoise, rng: &mut impl Rng, features: &mut Vec<f32>) -> f32 {
     let unstable = rng.random::<f32>() < noise.unstable_fraction;
     let sigma = if unstable {
         noise.unstable_sigma
@@ -96,7 +91,12 @@ fn corrupt(
 }
 
 /// `n` Gaussians on the surfaces of the preset's room (`tiny`, `room`, …).
-pub fn room_cloud(preset: &str, n: usize, seed: u64, noise: &FeatureNoise) -> Result<SyntheticCloud, EvalError> {
+pub fn room_cloud(
+    preset: &str,
+    n: usize,
+    seed: u64,
+    noise: &FeatureNoise,
+) -> Result<SyntheticCloud, EvalError> {
     let scene = generate(&Preset::by_name(preset)?, seed);
     let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0xC1A5_7E85);
     // Objects are drawn with probability ∝ √area and parts within an object ∝ area: a
@@ -144,9 +144,18 @@ pub fn room_cloud(preset: &str, n: usize, seed: u64, noise: &FeatureNoise) -> Re
 
 /// `k` spherical blobs of radius ~`spread` on a line `gap` apart, each with its own unit
 /// feature; `n` Gaussians in all.
-pub fn blobs(n: usize, k: usize, gap: f32, spread: f32, seed: u64, noise: &FeatureNoise) -> SyntheticCloud {
+pub fn blobs(
+    n: usize,
+    k: usize,
+    gap: f32,
+    spread: f32,
+    seed: u64,
+    noise: &FeatureNoise,
+) -> SyntheticCloud {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    let feats: Vec<Vec<f32>> = (0..k).map(|_| unit_vector(noise.feature_dim, &mut rng)).collect();
+    let feats: Vec<Vec<f32>> = (0..k)
+        .map(|_| unit_vector(noise.feature_dim, &mut rng))
+        .collect();
     let mut out = SyntheticCloud {
         positions: Vec::with_capacity(n),
         features: Vec::with_capacity(n * noise.feature_dim),
