@@ -6,6 +6,9 @@
 //! Peak memory is the kernel's RSS high-water mark (`VmHWM` in /proc/self/status), reset
 //! before each run by writing 5 to /proc/self/clear_refs, so each row's peak belongs to its own
 //! run (it includes the input arrays, which are allocated before the reset).
+//!
+//! With `GG_CLUSTER_DEBUG` set, the per-object matches (size, matched cluster, IoU) go to
+//! stderr.
 
 use std::time::Instant;
 
