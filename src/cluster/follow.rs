@@ -1,0 +1,483 @@
+//! The follow stage: every Gaussian joins the nearest centre in G = [w·I, XYZ] or starts a
+//! new one.
+//!
+//! The centres are BIRCH's leaf subclusters (not the merged clusters of its global step): a
+//! large object such as a floor is many subclusters chained together, and its far corners
+//! are close to one of them even though they are far from the object's mean. Each centre
+//! carries the cluster label it got from the global step.
+//!
+//! Gaussians are taken in index order, `chunk` at a time. Within a chunk the nearest centre
+//! of every Gaussian is found in parallel (brute force over the centres, with early exit once
+//! a partial sum exceeds the best so far); then, in order, a Gaussian under the join
+//! threshold is added to its centre's running sum, and the others are grouped greedily into
+//! new centres (the first one opens a centre, later ones join the nearest new centre under the
+//! join threshold). Centres become the running means of their members after each chunk — the
+//! paper's "after each assignment", batched so the search can run in parallel; the result
+//! still does not depend on the thread count.
+//!
+//! After each chunk, each centre the chunk opened is absorbed (sums added) by the nearest
+//! existing centre when that is under the merge threshold; otherwise it stays as a new
+//! cluster — searchable by later chunks only if at least two Gaussians opened it, so lone
+//! outliers (noisy features) do not pile up as centres. At the end every surviving new
+//! centre is merged (union–find, transitively) with every centre under the merge threshold,
+//! and clusters smaller than `min_cluster_size` are dissolved into the nearest centre of a
+//! larger one (an addition to the paper: noisy Gaussians would otherwise be singletons).
+//!
+//! Thresholds ([`FollowMode`]):
+//! - `absolute` (default): join if ‖g − c‖ ≤ join·T (default 2), merge if ‖c − c′‖ ≤ merge·T
+//!   (default 3), with T the BIRCH threshold. T is the RMS radius BIRCH allowed a subcluster,
+//!   so a member can lie about 2 T from its centre; a new centre is by construction more than
+//!   `join` from every centre, so `merge` must exceed `join` for regions the control points
+//!   missed (flat interiors, when FPFH took the edges) to chain back to their object. The rule
+//!   is the same for every chunk.
+//! - `normalised` (the public code): the chunk × centres matrix of squared distances is
+//!   min-max normalised and a Gaussian joins if its normalised minimum is ≤ join (0.1); the
+//!   merge uses the new × all centre matrix normalised the same way (≤ 0.1). This makes the
+//!   effective radius depend on what else is in the chunk (a chunk spanning the whole room
+//!   has a loose one, a chunk inside one object a tight one), which is why it is not the
+//!   default.
+
+use rayon::prelude::*;
+
+use super::birch::UnionFind;
+use super::control::ControlResult;
+use super::{FollowConfig, FollowMode, GSpace};
+
+/// Labels after the follow stage (dense, `0..k`) and how many centres it opened.
+#[derive(Debug, Clone)]
+pub struct FollowResult {
+    pub labels: Vec<u32>,
+    pub n_new: usize,
+    /// Final centres, row-major in G-space, and the label of each.
+    pub centres: Vec<f32>,
+    pub centre_labels: Vec<u32>,
+}
+
+/// Nearest row of `centres` (stride `dim`) to `x`: (index, squared distance). Rows are
+/// scanned in order and a row stops as soon as its partial sum reaches the best so far.
+#[inline]
+fn nearest(x: &[f32], centres: &[f32], dim: usize) -> (usize, f32) {
+    let mut best = (usize::MAX, f32::INFINITY);
+    for (c, row) in centres.chunks_exact(dim).enumerate() {
+        let mut s = 0.0f32;
+        let mut pruned = false;
+        for (a, b) in x.iter().zip(row) {
+            s += (a - b) * (a - b);
+            if s >= best.1 {
+                pruned = true;
+                break;
+            }
+        }
+        if !pruned {
+            best = (c, s);
+        }
+    }
+    best
+}
+
+/// Centres stored column by column (one contiguous array per dimension), so that the
+/// distance from one Gaussian to every centre is a loop the compiler vectorises.
+struct Soa {
+    k: usize,
+    cols: Vec<f32>,
+}
+
+impl Soa {
+    fn from_rows(rows: &[f32], dim: usize) -> Soa {
+        let k = rows.len() / dim;
+        let mut cols = vec![0.0f32; k * dim];
+        for (c, row) in rows.chunks_exact(dim).enumerate() {
+            for (d, &v) in row.iter().enumerate() {
+                cols[d * k + c] = v;
+            }
+        }
+        Soa { k, cols }
+    }
+
+    /// Squared distances from `x` to every centre, into `acc`.
+    #[inline]
+    fn distances(&self, x: &[f32], acc: &mut Vec<f32>) {
+        acc.clear();
+        acc.resize(self.k, 0.0);
+        for (d, &xd) in x.iter().enumerate() {
+            let col = &self.cols[d * self.k..(d + 1) * self.k];
+            for (a, &c) in acc.iter_mut().zip(col) {
+                let t = xd - c;
+                *a += t * t;
+            }
+        }
+    }
+
+    /// (index, squared distance, largest squared distance).
+    #[inline]
+    fn nearest(&self, x: &[f32], acc: &mut Vec<f32>) -> (usize, f32, f32) {
+        self.distances(x, acc);
+        let mut best = (usize::MAX, f32::INFINITY);
+        let mut mx = 0.0f32;
+        for (c, &d) in acc.iter().enumerate() {
+            if d < best.1 {
+                best = (c, d);
+            }
+            mx = mx.max(d);
+        }
+        (best.0, best.1, mx)
+    }
+}
+
+struct Centres {
+    dim: usize,
+    mean: Vec<f32>,
+    sum: Vec<f64>,
+    count: Vec<f64>,
+}
+
+impl Centres {
+    fn len(&self) -> usize {
+        self.count.len()
+    }
+    fn push(&mut self, x: &[f32]) -> usize {
+        self.mean.extend_from_slice(x);
+        self.sum.extend(x.iter().map(|&v| v as f64));
+        self.count.push(1.0);
+        self.len() - 1
+    }
+    fn add(&mut self, c: usize, x: &[f32]) {
+        let d = self.dim;
+        for (s, &v) in self.sum[c * d..(c + 1) * d].iter_mut().zip(x) {
+            *s += v as f64;
+        }
+        self.count[c] += 1.0;
+    }
+    fn refresh(&mut self, c: usize) {
+        let d = self.dim;
+        let n = self.count[c];
+        for k in 0..d {
+            self.mean[c * d + k] = (self.sum[c * d + k] / n) as f32;
+        }
+    }
+    fn row(&self, c: usize) -> &[f32] {
+        &self.mean[c * self.dim..(c + 1) * self.dim]
+    }
+}
+
+/// Threshold test on a squared distance: absolute (`d2 ≤ limit²`) or min-max normalised.
+#[derive(Debug, Clone, Copy)]
+enum Rule {
+    Absolute(f32),
+    Normalised { min: f32, span: f32, limit: f32 },
+}
+
+impl Rule {
+    #[inline]
+    fn ok(self, d2: f32) -> bool {
+        match self {
+            Rule::Absolute(l2) => d2 <= l2,
+            Rule::Normalised { min, span, limit } => span <= 0.0 || (d2 - min) / span <= limit,
+        }
+    }
+}
+
+/// Runs the follow stage over every row of `g`.
+// Centre ids index several parallel arrays (sums, counts, redirect); index loops keep them in step.
+#[allow(clippy::needless_range_loop)]
+pub fn follow(g: &GSpace, ctrl: &ControlResult, cfg: &FollowConfig) -> FollowResult {
+    let dim = g.dim;
+    let n = g.len();
+    let t = ctrl.threshold;
+    let k0 = ctrl.counts.len();
+    let mut cs = Centres {
+        dim,
+        mean: ctrl.centres.clone(),
+        sum: ctrl
+            .centres
+            .chunks_exact(dim)
+            .zip(&ctrl.counts)
+            .flat_map(|(row, &c)| row.iter().map(move |&v| v as f64 * c as f64))
+            .collect(),
+        count: ctrl.counts.iter().map(|&c| c as f64).collect(),
+    };
+    let (join, merge) = match cfg.mode {
+        FollowMode::Absolute => (cfg.join.unwrap_or(2.0) * t, cfg.merge.unwrap_or(3.0) * t),
+        FollowMode::Normalised => (cfg.join.unwrap_or(0.1), cfg.merge.unwrap_or(0.1)),
+    };
+    // `redirect[c]` is the centre that absorbed `c` (itself while alive).
+    let mut redirect: Vec<usize> = (0..k0).collect();
+    // Alive centres, and their means packed for the parallel search.
+    let mut alive: Vec<usize> = (0..k0).collect();
+    let mut packed = cs.mean.clone();
+    let mut assign = vec![0u32; n];
+    for start in (0..n).step_by(cfg.chunk) {
+        let end = (start + cfg.chunk).min(n);
+        let k_before = cs.len();
+        let soa = Soa::from_rows(&packed, dim);
+        let r: Vec<(usize, f32, f32)> = (start..end)
+            .into_par_iter()
+            .with_min_len(256)
+            .map_init(Vec::new, |acc, i| soa.nearest(g.row(i), acc))
+            .collect();
+        let (near, rule): (Vec<(usize, f32)>, Rule) = match cfg.mode {
+            FollowMode::Absolute => (
+                r.into_iter().map(|(c, d, _)| (c, d)).collect(),
+                Rule::Absolute(join * join),
+            ),
+            FollowMode::Normalised => {
+                let min = r.iter().map(|x| x.1).fold(f32::INFINITY, f32::min);
+                let max = r.iter().map(|x| x.2).fold(0.0f32, f32::max);
+                (
+                    r.into_iter().map(|(c, d, _)| (c, d)).collect(),
+                    Rule::Normalised {
+                        min,
+                        span: max - min,
+                        limit: join,
+                    },
+                )
+            }
+        };
+        let mut touched = Vec::new();
+        for (k, i) in (start..end).enumerate() {
+            let x = g.row(i);
+            let (pos, d2) = near[k];
+            if rule.ok(d2) {
+                let c = alive[pos];
+                cs.add(c, x);
+                assign[i] = c as u32;
+                touched.push(c);
+                continue;
+            }
+            // Far from every centre alive when the chunk began: join or open a centre among
+            // those opened in this chunk.
+            let (j, dj) = nearest(x, &cs.mean[k_before * dim..], dim);
+            if j != usize::MAX && rule.ok(dj) {
+                let c = k_before + j;
+                cs.add(c, x);
+                cs.refresh(c);
+                assign[i] = c as u32;
+            } else {
+                assign[i] = cs.push(x) as u32;
+                redirect.push(cs.len() - 1);
+            }
+        }
+        touched.sort_unstable();
+        touched.dedup();
+        for c in touched.into_iter().chain(k_before..cs.len()) {
+            cs.refresh(c);
+        }
+        // Merge this chunk's new centres into a centre under the merge threshold (absorbing
+        // its sums, so the number of centres stays small), else keep them as new clusters.
+        let merge_rule = match rule {
+            Rule::Absolute(_) => Rule::Absolute(merge * merge),
+            Rule::Normalised { min, span, .. } => Rule::Normalised {
+                min,
+                span,
+                limit: merge,
+            },
+        };
+        for c in k_before..cs.len() {
+            let x = cs.row(c).to_vec();
+            let (pos, d2) = nearest(&x, &packed, dim);
+            if pos != usize::MAX && merge_rule.ok(d2) {
+                let target = alive[pos];
+                absorb(&mut cs, c, target);
+                redirect[c] = target;
+                let t_row = cs.row(target).to_vec();
+                packed[pos * dim..(pos + 1) * dim].copy_from_slice(&t_row);
+            } else if cs.count[c] >= 2.0 {
+                alive.push(c);
+                packed.extend_from_slice(&x);
+            }
+            // A new centre that nothing else in its chunk joined and that is far from every
+            // centre is an outlier (a noisy feature): it stays a cluster of its own but is not
+            // searched by later Gaussians, so outliers cannot slow the stage down.
+        }
+        for (pos, &c) in alive.iter().enumerate() {
+            packed[pos * dim..(pos + 1) * dim].copy_from_slice(cs.row(c));
+        }
+    }
+    let k = cs.len();
+    let n_new = alive.iter().filter(|&&c| c >= k0).count();
+    // Labels: centres of one BIRCH cluster share one; absorbed centres take their target's.
+    let mut uf = UnionFind::new(k);
+    let mut first_of = vec![usize::MAX; ctrl.birch.n_clusters];
+    for (s, &cl) in ctrl.birch.cluster_of_subcluster.iter().enumerate() {
+        let f = &mut first_of[cl as usize];
+        if *f == usize::MAX {
+            *f = s;
+        } else {
+            uf.union(*f, s);
+        }
+    }
+    for (c, &r) in redirect.iter().enumerate() {
+        uf.union(c, r);
+    }
+    // Final pass: surviving new centres merge with any alive centre under the threshold.
+    let news: Vec<usize> = alive.iter().copied().filter(|&c| c >= k0).collect();
+    let final_rule = match cfg.mode {
+        FollowMode::Absolute => Rule::Absolute(merge * merge),
+        FollowMode::Normalised => {
+            let (min, max) = news
+                .par_iter()
+                .map(|&a| {
+                    alive.iter().filter(|&&b| b != a).fold(
+                        (f32::INFINITY, 0.0f32),
+                        |(lo, hi), &b| {
+                            let d = super::dist2(cs.row(a), cs.row(b));
+                            (lo.min(d), hi.max(d))
+                        },
+                    )
+                })
+                .reduce(|| (f32::INFINITY, 0.0), |x, y| (x.0.min(y.0), x.1.max(y.1)));
+            Rule::Normalised {
+                min,
+                span: max - min,
+                limit: merge,
+            }
+        }
+    };
+    let pairs: Vec<(usize, usize)> = news
+        .par_iter()
+        .flat_map_iter(|&a| {
+            let cs = &cs;
+            alive
+                .iter()
+                .copied()
+                .filter(move |&b| b != a && final_rule.ok(super::dist2(cs.row(a), cs.row(b))))
+                .map(move |b| (a, b))
+        })
+        .collect();
+    for (a, b) in pairs {
+        uf.union(a, b);
+    }
+    let centre_labels = uf.labels();
+    let mut labels: Vec<u32> = assign.iter().map(|&c| centre_labels[c as usize]).collect();
+    // Tiny clusters (noisy Gaussians that opened a centre of their own) are dissolved: their
+    // Gaussians join the nearest centre of a cluster that is large enough.
+    let min_size = cfg.min_cluster_size.unwrap_or_else(|| (n / 20_000).max(10));
+    if min_size > 1 {
+        let nl = centre_labels
+            .iter()
+            .map(|&l| l as usize + 1)
+            .max()
+            .unwrap_or(0);
+        let mut size = vec![0usize; nl];
+        labels.iter().for_each(|&l| size[l as usize] += 1);
+        let keep: Vec<usize> = alive
+            .iter()
+            .copied()
+            .filter(|&c| size[centre_labels[c] as usize] >= min_size)
+            .collect();
+        if !keep.is_empty() && size.iter().any(|&z| z > 0 && z < min_size) {
+            let kp: Vec<f32> = keep.iter().flat_map(|&c| cs.row(c).to_vec()).collect();
+            labels
+                .par_iter_mut()
+                .enumerate()
+                .with_min_len(1024)
+                .for_each(|(i, l)| {
+                    if size[*l as usize] < min_size {
+                        let (pos, _) = nearest(g.row(i), &kp, dim);
+                        *l = centre_labels[keep[pos]];
+                    }
+                });
+        }
+    }
+    FollowResult {
+        labels,
+        n_new,
+        centres: cs.mean,
+        centre_labels,
+    }
+}
+
+fn absorb(cs: &mut Centres, from: usize, into: usize) {
+    let d = cs.dim;
+    for k in 0..d {
+        cs.sum[into * d + k] += cs.sum[from * d + k];
+    }
+    cs.count[into] += cs.count[from];
+    cs.refresh(into);
+}
+
+#[cfg(test)]
+mod tests {
+    use super::super::birch::birch;
+    use super::*;
+    use rand::{Rng, SeedableRng};
+
+    fn blobs(n: usize, seed: u64) -> (GSpace, Vec<u32>) {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        let centres = [
+            [0.0f32, 0.0, 0.0],
+            [4.0, 0.0, 0.0],
+            [0.0, 4.0, 0.0],
+            [0.0, 0.0, 4.0],
+        ];
+        let mut data = Vec::new();
+        let mut gt = Vec::new();
+        for i in 0..n {
+            let c = centres[i % 4];
+            for a in c {
+                data.push(a + rng.random::<f32>() - 0.5);
+            }
+            gt.push((i % 4) as u32);
+        }
+        (GSpace { dim: 3, data }, gt)
+    }
+
+    fn control_from(g: &GSpace, idx: &[usize], t: f32) -> ControlResult {
+        let rows: Vec<f32> = idx.iter().flat_map(|&i| g.row(i).to_vec()).collect();
+        let b = birch(&rows, g.dim, t as f64, 10, 10, Some(2.0 * t));
+        ControlResult {
+            control: idx.to_vec(),
+            centres: b
+                .subclusters
+                .iter()
+                .flat_map(|s| s.cf.centroid().into_iter().map(|v| v as f32))
+                .collect(),
+            counts: b.subclusters.iter().map(|s| s.cf.n).collect(),
+            birch: b,
+            threshold: t,
+        }
+    }
+
+    fn same_partition(a: &[u32], b: &[u32]) -> bool {
+        let mut m = std::collections::HashMap::new();
+        let mut r = std::collections::HashMap::new();
+        a.iter()
+            .zip(b)
+            .all(|(x, y)| *m.entry(x).or_insert(y) == y && *r.entry(y).or_insert(x) == x)
+    }
+
+    #[test]
+    fn follow_assigns_separable_blobs_to_their_control_clusters() {
+        let (g, gt) = blobs(4000, 1);
+        // Control points from the first 200 Gaussians only.
+        let ctrl = control_from(&g, &(0..200).collect::<Vec<_>>(), 0.4);
+        assert_eq!(ctrl.birch.n_clusters, 4);
+        let r = follow(&g, &ctrl, &FollowConfig::default());
+        assert!(same_partition(&r.labels, &gt));
+    }
+
+    #[test]
+    fn follow_opens_and_merges_new_clusters_for_an_unseen_blob() {
+        let (g, gt) = blobs(4000, 2);
+        // Control points only from blobs 0..3: blob 3 must be discovered by the follow stage,
+        // as several new centres that merge into one cluster.
+        let idx: Vec<usize> = (0..400).filter(|i| i % 4 != 3).collect();
+        let ctrl = control_from(&g, &idx, 0.3);
+        assert_eq!(ctrl.birch.n_clusters, 3);
+        let r = follow(&g, &ctrl, &FollowConfig::default());
+        assert!(r.n_new >= 1);
+        assert!(same_partition(&r.labels, &gt), "four clusters");
+    }
+
+    #[test]
+    fn follow_normalised_mode_separates_far_blobs() {
+        let (g, gt) = blobs(4000, 3);
+        let ctrl = control_from(&g, &(0..200).collect::<Vec<_>>(), 0.4);
+        let cfg = FollowConfig {
+            mode: FollowMode::Normalised,
+            ..FollowConfig::default()
+        };
+        let r = follow(&g, &ctrl, &cfg);
+        assert!(same_partition(&r.labels, &gt));
+    }
+}
