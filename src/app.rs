@@ -640,6 +640,12 @@ impl App {
         .map_err(AppError::internal)?
     }
 
+    /// The scene's clusters (empty before a `cluster` job ran).
+    pub async fn scene_clusters(&self, scene_id: &str) -> AppResult<Vec<crate::store::ClusterRow>> {
+        self.store.get_scene(scene_id).await?;
+        Ok(self.store.scene_clusters(scene_id).await?)
+    }
+
     pub async fn list_scenes(&self) -> AppResult<Vec<SceneRecord>> {
         Ok(self.store.list_scenes().await?)
     }

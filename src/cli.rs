@@ -33,9 +33,19 @@ pub enum Command {
     Render(crate::splat::cli::RenderArgs),
     /// Generate a synthetic room with exact ground truth.
     Synth(crate::eval::cli::SynthArgs),
+    /// Evaluations on ground-truth scenes.
+    #[command(subcommand)]
+    Eval(EvalCommand),
     /// Benchmarks: one JSON object per measurement on stdout.
     #[command(subcommand)]
     Bench(BenchCommand),
+}
+
+#[derive(Debug, Subcommand)]
+pub enum EvalCommand {
+    /// The clustering ablation (paper Table 4) on a synthetic scene: k-means baseline vs
+    /// Control-Follow + FPFH / FPS, instance mIoU against the GT objects.
+    Clusters(crate::eval::ablation::AblationArgs),
 }
 
 #[derive(Debug, Subcommand)]
@@ -59,6 +69,7 @@ pub fn run(cli: Cli) -> CliResult {
         Command::Train(a) => crate::splat::cli::train(a),
         Command::Render(a) => crate::splat::cli::render(a),
         Command::Synth(a) => crate::eval::cli::synth(a),
+        Command::Eval(EvalCommand::Clusters(a)) => crate::eval::ablation::run(a),
         Command::Bench(BenchCommand::Ingest(a)) => crate::jobs::bench::ingest(a),
         Command::Bench(BenchCommand::Splat(a)) => crate::splat::cli::bench(a),
         Command::Bench(BenchCommand::Perceive(a)) => crate::perceive::cli::bench(a),

@@ -27,6 +27,8 @@ pub struct Settings {
     /// Defaults of the `reconstruct` job (a `crate::splat::train::TrainConfig`); a job's params
     /// override them key by key.
     pub reconstruct: crate::splat::train::TrainConfig,
+    /// Defaults of the `cluster` job (a `crate::cluster::ClusterConfig`).
+    pub cluster: crate::cluster::ClusterConfig,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -109,6 +111,7 @@ impl Default for Settings {
             log: LogSettings::default(),
             perceive: crate::perceive::PerceiveConfig::default(),
             reconstruct: crate::splat::train::TrainConfig::default(),
+            cluster: crate::cluster::ClusterConfig::default(),
         }
     }
 }
@@ -299,6 +302,9 @@ impl Settings {
         }
         if r.feature_dim > 16 {
             return bad("reconstruct.feature_dim", "must be 0..=16");
+        }
+        if let Err(e) = self.cluster.validate() {
+            return Err(ConfigError::Invalid(format!("cluster.{e}")));
         }
         if r.checkpoint_dir.is_some() {
             return bad(

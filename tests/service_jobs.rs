@@ -499,3 +499,136 @@ async fn perceive_job_refuses_what_it_cannot_do() {
     }
     d.stop().await;
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn perceive_reconstruct_with_instance_features_then_cluster() {
+    if !have_gpu() {
+        return;
+    }
+    let Some(model_dir) = perceive_common::model_dir() else {
+        return;
+    };
+    let d = TestDaemon::start(|s| {
+        s.perceive.text = Some(gaussiangraph::perceive::config::TextModelConfig {
+            model: model_dir.join("minilm/model.onnx"),
+            tokenizer: model_dir.join("minilm/tokenizer.json"),
+            max_len: 128,
+        });
+    })
+    .await;
+    let (_synth, scene) = upload_tiny(&d, 11).await;
+
+    // Before anything: clustering has nothing to work on, and says so.
+    let (job, _) = run_job(&d, &scene, "cluster", serde_json::json!({})).await;
+    assert_eq!(job["state"], "failed", "{job}");
+    assert!(
+        job["error"].as_str().unwrap().contains("reconstruct"),
+        "{job}"
+    );
+    // Instance features need perception results first.
+    let (job, _) = run_job(
+        &d,
+        &scene,
+        "reconstruct",
+        serde_json::json!({"iterations": 20, "instance_masks": true}),
+    )
+    .await;
+    assert_eq!(job["state"], "failed", "{job}");
+    assert!(job["error"].as_str().unwrap().contains("perceive"), "{job}");
+    // Bad cluster params are refused at submission, naming the key.
+    let (status, body) = submit(
+        &d.http,
+        &d.base,
+        &scene,
+        "cluster",
+        serde_json::json!({"follow": {"jion": 1.0}}),
+    )
+    .await;
+    assert_eq!(status, 400, "{body}");
+    assert!(
+        body["error"]["message"].as_str().unwrap().contains("jion"),
+        "{body}"
+    );
+
+    let (job, _) = run_job(
+        &d,
+        &scene,
+        "perceive",
+        serde_json::json!({"source": "oracle"}),
+    )
+    .await;
+    assert_eq!(job["state"], "succeeded", "{job}");
+    let (job, _) = run_job(
+        &d,
+        &scene,
+        "reconstruct",
+        serde_json::json!({"iterations": 350, "sh_degree": 0, "instance_masks": true}),
+    )
+    .await;
+    assert_eq!(job["state"], "succeeded", "{job}");
+    assert_eq!(job["metrics"]["feature_dim"], 6, "{job}");
+    assert!(
+        job["metrics"]["feature_iterations"].as_u64().unwrap() > 100,
+        "{job}"
+    );
+    assert_eq!(job["metrics"]["grad_norm"], true, "{job}");
+    let scene_dir = d.data().join("scenes").join(&scene);
+    assert!(scene_dir.join("gaussians.grad_norm.npy").is_file());
+
+    let (job, _) = run_job(&d, &scene, "cluster", serde_json::json!({})).await;
+    assert_eq!(job["state"], "succeeded", "{job}");
+    let n = job["metrics"]["n_gaussians"].as_u64().unwrap();
+    let k = job["metrics"]["n_clusters"].as_u64().unwrap();
+    assert!(k > 1, "{job}");
+    assert_eq!(job["metrics"]["grad_norm"], true);
+    let rows = get_json(&d.http, d.url(&format!("/v1/scenes/{scene}/clusters"))).await;
+    let rows = rows["clusters"].as_array().unwrap().clone();
+    assert_eq!(rows.len() as u64, k);
+    assert_eq!(
+        rows.iter()
+            .map(|r| r["size"].as_u64().unwrap())
+            .sum::<u64>(),
+        n
+    );
+    // The PLY carries the labels, consistent with the rows.
+    let ply = d
+        .http
+        .get(d.url(&format!("/v1/scenes/{scene}/gaussians")))
+        .send()
+        .await
+        .unwrap();
+    let cloud = gaussiangraph::scene::read_ply(&ply.bytes().await.unwrap(), "download").unwrap();
+    assert_eq!(cloud.cluster_ids.len() as u64, n);
+    assert_eq!(cloud.feature_dim, 6);
+    for r in &rows {
+        let id = r["id"].as_u64().unwrap() as u32;
+        let size = cloud.cluster_ids.iter().filter(|&&c| c == id).count() as u64;
+        assert_eq!(size, r["size"].as_u64().unwrap(), "cluster {id}");
+    }
+    // One cluster alone covers less of the view than the whole scene.
+    let coverage = |q: String| {
+        let http = d.http.clone();
+        let url = d.url(&format!("/v1/scenes/{scene}/render?{q}"));
+        async move {
+            let r = http.get(url).send().await.unwrap();
+            assert_eq!(r.status(), 200);
+            let img = image::load_from_memory(&r.bytes().await.unwrap())
+                .unwrap()
+                .to_rgba8();
+            img.pixels().map(|p| p[3] as u64).sum::<u64>()
+        }
+    };
+    let all = coverage("view=2".into()).await;
+    let one = coverage("view=2&cluster=0".into()).await;
+    assert!(one < all, "cluster 0 alone {one} vs all {all}");
+    let (job, _) = run_job(
+        &d,
+        &scene,
+        "cluster",
+        serde_json::json!({"method": "kmeans", "kmeans": {"k_coarse": 4, "k_fine": 2}}),
+    )
+    .await;
+    assert_eq!(job["state"], "succeeded", "{job}");
+    assert!(job["metrics"]["n_clusters"].as_u64().unwrap() <= 8, "{job}");
+    d.stop().await;
+}

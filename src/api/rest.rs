@@ -156,6 +156,11 @@ pub struct SceneList {
 }
 
 #[derive(Debug, serde::Serialize, utoipa::ToSchema)]
+pub struct ClusterList {
+    pub clusters: Vec<crate::store::ClusterRow>,
+}
+
+#[derive(Debug, serde::Serialize, utoipa::ToSchema)]
 pub struct JobList {
     pub jobs: Vec<JobRecord>,
 }
@@ -174,6 +179,7 @@ pub struct JobList {
         put_gaussians,
         get_gaussians,
         render_scene,
+        list_clusters,
         submit_job,
         list_scene_jobs,
         get_job,
@@ -188,6 +194,7 @@ pub struct JobList {
         SceneDetail,
         SceneList,
         JobList,
+        ClusterList,
         SubmitJobBody,
         JobRecord,
         JobEvent
@@ -213,6 +220,7 @@ pub fn router(state: RestState) -> Router {
             post(submit_job).get(list_scene_jobs),
         )
         .route("/v1/scenes/{id}/render", get(render_scene))
+        .route("/v1/scenes/{id}/clusters", get(list_clusters))
         .route("/v1/jobs/{id}", get(get_job).delete(cancel_job))
         .route("/v1/jobs/{id}/events", get(job_events))
         .route("/metrics", get(metrics))
@@ -485,6 +493,19 @@ async fn get_gaussians(
         .map_err(AppError::internal)?;
     let body = Body::from_stream(tokio_util::io::ReaderStream::new(file));
     Ok(([(header::CONTENT_TYPE, "application/octet-stream")], body).into_response())
+}
+
+/// The scene's clusters: id (as in the PLY's `cluster_id`), size, centre, mean instance
+/// feature and box; empty before a `cluster` job ran.
+#[utoipa::path(get, path = "/v1/scenes/{id}/clusters", params(("id" = String, Path)),
+    responses((status = 200, body = ClusterList), (status = 404, body = ErrorBody)))]
+async fn list_clusters(
+    State(st): State<RestState>,
+    Path(id): Path<String>,
+) -> Result<Json<ClusterList>, ApiError> {
+    Ok(Json(ClusterList {
+        clusters: st.app.scene_clusters(&id).await?,
+    }))
 }
 
 /// A PNG of the scene's Gaussians seen from a scene camera or a look-at camera.

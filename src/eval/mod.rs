@@ -6,6 +6,7 @@
 //! malformed input and report the file and the place (line, field, byte offset) of the fault;
 //! metric functions take plain slices so any stage's output can be scored.
 
+pub mod ablation;
 pub mod cli;
 pub mod geom;
 pub mod hungarian;

@@ -14,12 +14,14 @@
 //! one worker at a time and is finished at most once (finishing is fenced on the lease owner).
 
 pub mod bench;
+pub mod cluster;
 mod context;
 mod ingest;
 pub mod perceive;
 mod pool;
 pub mod reconstruct;
 
+pub use cluster::ClusterJob;
 pub use context::{JobContext, JobError};
 pub use ingest::{IngestJob, compute_bounds as ingest_bounds, pyramid_path};
 pub use perceive::PerceiveJob;
@@ -54,6 +56,7 @@ impl Registry {
             std::sync::Arc::new(IngestJob),
             std::sync::Arc::new(ReconstructJob),
             std::sync::Arc::new(PerceiveJob::default()),
+            std::sync::Arc::new(ClusterJob),
         ])
     }
 
@@ -102,6 +105,7 @@ mod tests {
         assert!(r.get("ingest").is_some());
         assert!(r.get("reconstruct").is_some());
         assert!(r.get("perceive").is_some());
+        assert!(r.get("cluster").is_some());
         assert!(r.get("nope").is_none());
     }
 }

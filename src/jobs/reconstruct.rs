@@ -7,6 +7,12 @@
 //! events carry iteration, loss, training-view PSNR, Gaussian count and bytes per Gaussian (and
 //! the latest held-out PSNR/SSIM); the final metrics hold the held-out PSNR/SSIM.
 //!
+//! With `"instance_masks": true` the run also trains the paper's instance features from the
+//! scene's `perceive` results (`perception/index.json`): 6 channels unless `feature_dim` says
+//! otherwise, on the schedule of `instance` (when the params leave it out, the public code's
+//! schedule scaled to `iterations`: features from 3/7 of the run, the Control statistic over
+//! (1/2, 4/7]). The statistic is saved as `gaussians.grad_norm.npy` beside the Gaussians.
+//!
 //! Resume: checkpoints go to `scenes/<id>/splat/<job id>/` every `checkpoint_interval`
 //! iterations (1000 when the config says 0) and on cancel or shutdown, so a job that lost its
 //! worker continues where its last checkpoint stopped; a new job starts afresh. The folder is
@@ -29,9 +35,43 @@ pub struct ReconstructJob;
 /// Params keys the daemon sets itself.
 const RESERVED: &[&str] = &["checkpoint_dir", "max_chunk"];
 
-/// `base` with the keys of `params` laid over it; errors name the offending key.
+/// The job's own keys, beside the `TrainConfig` fields.
+const JOB_KEYS: &[&str] = &["instance_masks"];
+
+/// Whether the params ask for instance features from the scene's perception.
+pub fn wants_instance_masks(params: &serde_json::Value) -> Result<bool, String> {
+    match params.get("instance_masks") {
+        None => Ok(false),
+        Some(v) => v
+            .as_bool()
+            .ok_or_else(|| format!("params.instance_masks: expected true or false, got {v}")),
+    }
+}
+
+/// `base` with the keys of `params` laid over it; errors name the offending key. With
+/// `instance_masks`, `feature_dim` defaults to 6 and `instance` to the scaled schedule.
 pub fn merge_config(base: &TrainConfig, params: &serde_json::Value) -> Result<TrainConfig, String> {
     let obj = params.as_object().ok_or("params must be a JSON object")?;
+    let instance = wants_instance_masks(params)?;
+    let mut cfg = merge_train_keys(base, obj)?;
+    if instance {
+        if !obj.contains_key("feature_dim") && cfg.feature_dim == 0 {
+            cfg.feature_dim = crate::splat::features::DEFAULT_FEATURE_DIM;
+        }
+        if cfg.feature_dim == 0 {
+            return Err("params.feature_dim: instance_masks needs at least one channel".into());
+        }
+        if !obj.contains_key("instance") {
+            cfg.instance = crate::splat::features::InstanceConfig::scaled(cfg.iterations);
+        }
+    }
+    Ok(cfg)
+}
+
+fn merge_train_keys(
+    base: &TrainConfig,
+    obj: &serde_json::Map<String, serde_json::Value>,
+) -> Result<TrainConfig, String> {
     if let Some(k) = obj.keys().find(|k| RESERVED.contains(&k.as_str())) {
         return Err(format!("params.{k}: set by the daemon, not by a job"));
     }
@@ -39,6 +79,9 @@ pub fn merge_config(base: &TrainConfig, params: &serde_json::Value) -> Result<Tr
     let mut merged = base_value.clone();
     let m = merged.as_object_mut().expect("TrainConfig is an object");
     for (k, v) in obj {
+        if JOB_KEYS.contains(&k.as_str()) {
+            continue;
+        }
         if !m.contains_key(k) {
             return Err(format!(
                 "params.{k}: unknown parameter for reconstruct (a TrainConfig field)"
@@ -75,7 +118,8 @@ pub fn job_error(e: SplatError) -> JobError {
         | SplatError::Image { .. }
         | SplatError::InvalidCamera(_)
         | SplatError::TooLarge { .. }
-        | SplatError::NoAdapter(_) => JobError::User(e.to_string()),
+        | SplatError::NoAdapter(_)
+        | SplatError::Masks { .. } => JobError::User(e.to_string()),
         SplatError::Checkpoint { .. }
         | SplatError::Device(_)
         | SplatError::Readback(_)
@@ -157,7 +201,49 @@ impl JobKind for ReconstructJob {
             );
             ctx.check().is_ok()
         };
-        let out = match crate::splat::train::reconstruct(&gpu, &dataset, &cfg, &mut on_progress) {
+        let with_masks = wants_instance_masks(&ctx.job.params).map_err(JobError::User)?;
+        let result = if with_masks {
+            let index = super::perceive::PerceptionIndex::read(&scene_dir)
+                .map_err(|e| JobError::User(e.to_string()))?
+                .ok_or_else(|| {
+                    JobError::User(
+                        "instance_masks: the scene has no perception results; run a perceive job first"
+                            .into(),
+                    )
+                })?;
+            let by_name: std::collections::HashMap<&str, &str> = index
+                .images
+                .iter()
+                .map(|e| (e.image.as_str(), e.path.as_str()))
+                .collect();
+            let masks = |view: usize| -> Result<
+                Option<crate::perceive::ImagePerception>,
+                crate::perceive::PerceiveError,
+            > {
+                let Some(v) = dataset.views.get(view) else {
+                    return Ok(None);
+                };
+                match by_name.get(v.name.as_str()) {
+                    Some(rel) => {
+                        crate::perceive::pipeline::load_cached(&scene_dir.join(rel)).map(Some)
+                    }
+                    None => Ok(None),
+                }
+            };
+            crate::splat::features::train_features(
+                &gpu,
+                &dataset,
+                &masks,
+                None,
+                &cfg,
+                &mut on_progress,
+            )
+            .map(|f| (f.train, f.grad_norm, f.feature_iterations))
+        } else {
+            crate::splat::train::reconstruct(&gpu, &dataset, &cfg, &mut on_progress)
+                .map(|o| (o, None, 0))
+        };
+        let (out, grad_norm, feature_iterations) = match result {
             Ok(o) => o,
             Err(SplatError::Cancelled { .. }) => {
                 // The checkpoint is written; say why we stopped.
@@ -177,6 +263,15 @@ impl JobKind for ReconstructJob {
             .map_err(|e| JobError::Transient(format!("encoding the Gaussians: {e}")))?;
         Store::write_atomic(&scene_dir.join("gaussians.ply"), &ply)
             .map_err(|e| JobError::Transient(e.to_string()))?;
+        let grad_path = crate::splat::features::grad_norm_path(&scene_dir.join("gaussians.ply"));
+        match &grad_norm {
+            Some(g) => crate::splat::features::save_grad_norm(&grad_path, g)
+                .map_err(|e| JobError::Transient(e.to_string()))?,
+            None => {
+                // A statistic of earlier Gaussians must not be paired with these.
+                let _ = std::fs::remove_file(&grad_path);
+            }
+        }
         let blob = BlobRow {
             kind: "gaussians".into(),
             path: "gaussians.ply".into(),
@@ -207,6 +302,9 @@ impl JobKind for ReconstructJob {
             "peak_gpu_bytes": out.peak_gpu_bytes,
             "adapter": gpu.adapter_name(),
             "ply_bytes": ply.len(),
+            "feature_dim": out.cloud.feature_dim,
+            "feature_iterations": feature_iterations,
+            "grad_norm": grad_norm.is_some(),
         }))
     }
 }
@@ -242,5 +340,38 @@ mod tests {
             err(serde_json::json!({"checkpoint_dir": "/tmp/x"})).contains("params.checkpoint_dir")
         );
         assert!(err(serde_json::json!([1])).contains("JSON object"));
+        assert!(err(serde_json::json!({"instance_masks": 1})).contains("params.instance_masks"));
+        assert!(
+            err(serde_json::json!({"instance_masks": true, "feature_dim": 0}))
+                .contains("params.feature_dim")
+        );
+    }
+
+    #[test]
+    fn instance_masks_default_to_six_channels_on_the_scaled_schedule() {
+        let base = TrainConfig::default();
+        let cfg = merge_config(
+            &base,
+            &serde_json::json!({"instance_masks": true, "iterations": 7000}),
+        )
+        .unwrap();
+        assert_eq!(cfg.feature_dim, 6);
+        assert_eq!(
+            (
+                cfg.instance.feature_from,
+                cfg.instance.grad_norm_from,
+                cfg.instance.grad_norm_until
+            ),
+            (3000, 3500, 4000)
+        );
+        let cfg = merge_config(
+            &base,
+            &serde_json::json!({"instance_masks": true, "instance": {"feature_from": 10}}),
+        )
+        .unwrap();
+        assert_eq!(
+            cfg.instance.feature_from, 10,
+            "an explicit schedule is kept"
+        );
     }
 }

@@ -9,10 +9,12 @@
 //! - A job row is only finished by the worker that holds its lease (`lease_owner`), so a job whose
 //!   lease expired and was taken over can never be completed twice.
 
+mod clusters;
 mod jobs;
 mod model;
 mod scenes;
 
+pub use clusters::ClusterRow;
 pub use jobs::{Heartbeat, SubmitRefusal};
 pub use model::*;
 pub use scenes::BlobRow;

@@ -1,0 +1,377 @@
+//! The clustering ablation in the shape of the paper's Table 4: on a synthetic scene with exact
+//! ground truth, train 3D Gaussians with instance features from the oracle's masks, cluster
+//! them with the k-means baseline, Control-Follow + FPFH and Control-Follow + FPS, and score
+//! each against the GT objects (instance mIoU over Gaussians).
+//!
+//! Scoring: every Gaussian takes the instance id of the nearest GT surface point
+//! (`gt_points.ply`) when that point is within `label_radius`; farther Gaussians (floaters)
+//! are left out of every count. mIoU is [`crate::eval::metrics::instance_quality`]'s
+//! (Hungarian one-to-one matching, unmatched GT objects score 0); Acc@0.5 is the share of GT
+//! objects whose matched cluster has IoU ≥ 0.5.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use kiddo::{ImmutableKdTree, SquaredEuclidean};
+
+use crate::cli::CliResult;
+use crate::cluster::cloud::cluster_cloud;
+use crate::cluster::{ClusterConfig, Method, Sampling};
+use crate::scene::GaussianCloud;
+
+/// GT instance id of Gaussians too far from every GT surface point.
+pub const UNLABELLED: u32 = u32::MAX;
+
+/// `gaussiangraph eval clusters --gt DIR`
+#[derive(Debug, clap::Args)]
+pub struct AblationArgs {
+    /// A folder written by `gaussiangraph synth` (images, poses, masks, gt.json, gt_points.ply).
+    #[arg(long)]
+    pub gt: PathBuf,
+    /// Reuse Gaussians with instance features (and `<stem>.grad_norm.npy` beside them) instead
+    /// of training.
+    #[arg(long)]
+    pub gaussians: Option<PathBuf>,
+    /// Where to write the trained Gaussians (`features.ply` + `features.grad_norm.npy`).
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// RGB iterations before the feature phase. 0 (the default): no RGB training; the
+    /// Gaussians are the scene's sparse surface points as small opaque splats (scale half the
+    /// mean distance to 3 neighbours), which isolates the clustering from reconstruction
+    /// quality and keeps the run short on a CPU adapter.
+    #[arg(long, default_value_t = 0)]
+    pub rgb_iterations: u32,
+    /// Instance-feature iterations (geometry frozen); the Control statistic is collected over
+    /// their second half.
+    #[arg(long, default_value_t = 600)]
+    pub feature_iterations: u32,
+    /// Image scale 1/N for training.
+    #[arg(long, default_value_t = 2)]
+    pub downscale: u32,
+    /// Oracle noise as JSON (an `OracleNoise`; default: exact masks).
+    #[arg(long)]
+    pub noise: Option<String>,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// A Gaussian farther than this (metres) from every GT surface point is not scored.
+    #[arg(long, default_value_t = 0.1)]
+    pub label_radius: f32,
+    /// Adapter index for training.
+    #[arg(long)]
+    pub adapter: Option<usize>,
+}
+
+/// One row of the table.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct AblationRow {
+    pub method: String,
+    pub miou: f64,
+    pub acc50: f64,
+    pub purity: f64,
+    pub n_clusters: usize,
+    pub n_gt: usize,
+    pub seconds: f64,
+    pub n_gaussians: usize,
+    pub n_scored: usize,
+}
+
+/// The compared configurations: (row name, config).
+pub fn methods(seed: u64) -> Vec<(&'static str, ClusterConfig)> {
+    let base = ClusterConfig {
+        seed,
+        ..ClusterConfig::default()
+    };
+    vec![
+        (
+            "k-means codebook (OpenGaussian)",
+            ClusterConfig {
+                method: Method::Kmeans,
+                ..base.clone()
+            },
+        ),
+        (
+            "Control-Follow + FPFH",
+            ClusterConfig {
+                sampling: Sampling::Fpfh,
+                ..base.clone()
+            },
+        ),
+        (
+            "Control-Follow + FPS",
+            ClusterConfig {
+                sampling: Sampling::Fps,
+                ..base.clone()
+            },
+        ),
+        (
+            "Control-Follow + FPFH, public-code settings",
+            ClusterConfig {
+                seed,
+                ..ClusterConfig::public_code()
+            },
+        ),
+    ]
+}
+
+/// GT instance per Gaussian: the nearest GT point's, or [`UNLABELLED`] beyond `radius`.
+pub fn label_gaussians(
+    gaussians: &[[f32; 3]],
+    gt_points: &[[f32; 3]],
+    gt_instances: &[u32],
+    radius: f32,
+) -> Vec<u32> {
+    if gt_points.is_empty() {
+        return vec![UNLABELLED; gaussians.len()];
+    }
+    let tree: ImmutableKdTree<f32, 3> =
+        ImmutableKdTree::new_from_slice(gt_points).expect("finite GT points");
+    let r2 = radius * radius;
+    gaussians
+        .iter()
+        .map(|p| {
+            let nn = tree
+                .query(p)
+                .nearest_n::<SquaredEuclidean<f32>>(std::num::NonZero::<usize>::MIN)
+                .execute();
+            match nn.first() {
+                Some(n) if n.distance <= r2 => gt_instances[n.item as usize],
+                _ => UNLABELLED,
+            }
+        })
+        .collect()
+}
+
+/// Scores one clustering against the GT labels.
+pub fn score(
+    method: &str,
+    gt: &[u32],
+    labels: &[u32],
+    seconds: f64,
+) -> Result<AblationRow, crate::eval::EvalError> {
+    let q = crate::eval::metrics::instance_quality(gt, labels, Some(UNLABELLED))?;
+    let acc50 = if q.n_gt == 0 {
+        0.0
+    } else {
+        q.matches.iter().filter(|m| m.2 >= 0.5).count() as f64 / q.n_gt as f64
+    };
+    Ok(AblationRow {
+        method: method.to_string(),
+        miou: q.miou,
+        acc50,
+        purity: q.purity,
+        n_clusters: labels
+            .iter()
+            .copied()
+            .max()
+            .map(|m| m as usize + 1)
+            .unwrap_or(0),
+        n_gt: q.n_gt,
+        seconds,
+        n_gaussians: labels.len(),
+        n_scored: gt.iter().filter(|&&g| g != UNLABELLED).count(),
+    })
+}
+
+type BoxError = Box<dyn std::error::Error + Send + Sync>;
+
+fn read_cloud(path: &Path) -> Result<(GaussianCloud, Option<Vec<f32>>), BoxError> {
+    let bytes = std::fs::read(path).map_err(|e| format!("{}: {e}", path.display()))?;
+    let cloud = crate::scene::read_ply(&bytes, &path.display().to_string())?;
+    let gp = crate::splat::features::grad_norm_path(path);
+    let grad = if gp.is_file() {
+        Some(crate::perceive::npy::read_npy(&gp)?.to_f32())
+    } else {
+        None
+    };
+    Ok((cloud, grad))
+}
+
+/// Small opaque splats on the sparse surface points: scale half the 3-NN RMS distance (as
+/// 3DGS's initialisation, halved), opacity 0.88, colour from the points, no higher SH.
+pub fn surface_splats(points: &[crate::scene::Point3]) -> GaussianCloud {
+    let xyz: Vec<[f32; 3]> = points.iter().map(|p| p.xyz.map(|v| v as f32)).collect();
+    let d2 = crate::splat::densify::knn_mean_sq_dist(&xyz, 3);
+    let n = xyz.len();
+    // SH degree-0 basis constant.
+    const C0: f32 = 0.282_094_8;
+    GaussianCloud {
+        positions: xyz,
+        normals: vec![[0.0; 3]; n],
+        sh_dc: points
+            .iter()
+            .map(|p| p.rgb.map(|c| (c as f32 / 255.0 - 0.5) / C0))
+            .collect(),
+        sh_rest: Vec::new(),
+        sh_degree: 0,
+        opacity_logits: vec![2.0; n],
+        log_scales: d2
+            .iter()
+            .map(|d| [(0.5 * d.max(1e-14).sqrt()).ln(); 3])
+            .collect(),
+        rotations: vec![[1.0, 0.0, 0.0, 0.0]; n],
+        feature_dim: 0,
+        features: Vec::new(),
+        cluster_ids: Vec::new(),
+    }
+}
+
+/// Trains RGB then instance features on the synthetic scene with the oracle's masks.
+fn train(args: &AblationArgs) -> Result<(GaussianCloud, Option<Vec<f32>>), BoxError> {
+    use crate::splat::features::{DEFAULT_FEATURE_DIM, InstanceConfig};
+    if args.feature_iterations < 2 {
+        return Err("--feature-iterations must be at least 2".into());
+    }
+    let ds = crate::scene::load_dataset(&args.gt, &crate::scene::LoadOptions::default())?;
+    let noise = match &args.noise {
+        Some(j) => serde_json::from_str(j).map_err(|e| format!("--noise: {e}"))?,
+        None => crate::eval::oracle::OracleNoise::none(),
+    };
+    let oracle = crate::eval::oracle::Oracle::from_dir(
+        &args.gt,
+        &crate::cluster::features::ConstantEmbedder,
+        noise,
+        args.seed,
+    )?;
+    let masks = crate::cluster::features::PerceptionMasks::new(&oracle, &ds);
+    let (from, total) = (
+        args.rgb_iterations,
+        args.rgb_iterations + args.feature_iterations,
+    );
+    let cfg = crate::splat::train::TrainConfig {
+        iterations: total,
+        downscale: args.downscale,
+        sh_degree: 1,
+        feature_dim: DEFAULT_FEATURE_DIM,
+        densify_until: from,
+        seed: args.seed,
+        instance: InstanceConfig {
+            feature_from: from,
+            grad_norm_from: from + args.feature_iterations / 2,
+            grad_norm_until: total,
+            ..InstanceConfig::default()
+        },
+        ..Default::default()
+    };
+    let init = (args.rgb_iterations == 0)
+        .then(|| crate::splat::train::Init::Cloud(surface_splats(&ds.points)));
+    let ctx = crate::splat::GpuContext::new(args.adapter)?;
+    eprintln!(
+        "training on {}: {} views at 1/{}, {} RGB + {} feature iterations",
+        ctx.adapter_name(),
+        ds.views.len(),
+        args.downscale,
+        args.rgb_iterations,
+        args.feature_iterations
+    );
+    let t = Instant::now();
+    let mut last = Instant::now();
+    let out = crate::splat::features::train_features(&ctx, &ds, &masks, init, &cfg, &mut |p| {
+        if last.elapsed().as_secs() >= 30 || p.iteration == p.total {
+            last = Instant::now();
+            eprintln!(
+                "  it {}/{} loss {:.4} psnr {:.2} gaussians {}",
+                p.iteration, p.total, p.loss, p.psnr, p.n_gaussians
+            );
+        }
+        true
+    })?;
+    eprintln!(
+        "trained in {:.0} s: {} Gaussians, held-out PSNR {}",
+        t.elapsed().as_secs_f64(),
+        out.train.n_gaussians,
+        out.train
+            .test_psnr
+            .map(|v| format!("{v:.2} dB"))
+            .unwrap_or("-".into())
+    );
+    if let Some(dir) = &args.out {
+        std::fs::create_dir_all(dir)?;
+        let ply = dir.join("features.ply");
+        std::fs::write(&ply, crate::scene::try_write_ply(&out.train.cloud)?)?;
+        if let Some(g) = &out.grad_norm {
+            crate::splat::features::save_grad_norm(
+                &crate::splat::features::grad_norm_path(&ply),
+                g,
+            )?;
+        }
+        eprintln!("wrote {}", ply.display());
+    }
+    let grad = out.grad_norm.map(|g| g.mean);
+    Ok((out.train.cloud, grad))
+}
+
+/// `gaussiangraph eval clusters`: prints the table (markdown on stderr's neighbour, stdout)
+/// and one JSON row per method.
+pub fn run(args: AblationArgs) -> CliResult {
+    let (cloud, grad) = match &args.gaussians {
+        Some(p) => read_cloud(p)?,
+        None => train(&args)?,
+    };
+    if cloud.feature_dim == 0 {
+        return Err("the Gaussians have no instance features (feat_*)".into());
+    }
+    let gt_pts = crate::eval::labels::load_label_ply(&args.gt.join("gt_points.ply"))?;
+    let instances = gt_pts
+        .instances
+        .ok_or("gt_points.ply has no instance property")?;
+    let gt = label_gaussians(
+        &cloud.positions,
+        &gt_pts.positions,
+        &instances,
+        args.label_radius,
+    );
+    let mut rows = Vec::new();
+    for (name, cfg) in methods(args.seed) {
+        let t = Instant::now();
+        let c = cluster_cloud(&cloud, grad.as_deref(), &cfg)?;
+        let row = score(name, &gt, &c.labels, t.elapsed().as_secs_f64())?;
+        println!("{}", serde_json::to_string(&row)?);
+        rows.push(row);
+    }
+    println!();
+    println!(
+        "| method | instance mIoU | Acc@0.5 | purity | clusters (GT {}) | seconds |",
+        rows.first().map(|r| r.n_gt).unwrap_or(0)
+    );
+    println!("| --- | --- | --- | --- | --- | --- |");
+    for r in &rows {
+        println!(
+            "| {} | {:.4} | {:.4} | {:.4} | {} | {:.2} |",
+            r.method, r.miou, r.acc50, r.purity, r.n_clusters, r.seconds
+        );
+    }
+    if let Some(r) = rows.first() {
+        println!(
+            "\n{} Gaussians, {} scored (within {} m of a GT surface point)",
+            r.n_gaussians, r.n_scored, args.label_radius
+        );
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn gaussians_take_the_nearest_gt_instance_within_the_radius() {
+        let gt = [[0.0, 0.0, 0.0], [1.0, 0.0, 0.0]];
+        let inst = [7, 9];
+        let g = [[0.05, 0.0, 0.0], [0.9, 0.0, 0.0], [0.5, 3.0, 0.0]];
+        assert_eq!(label_gaussians(&g, &gt, &inst, 0.2), vec![7, 9, UNLABELLED]);
+    }
+
+    #[test]
+    fn score_counts_matches_at_half_iou_and_skips_unlabelled() {
+        // GT objects 1 (4 points) and 2 (2 points); cluster 0 covers 1 exactly, cluster 1
+        // holds one point of 2 and one unlabelled point.
+        let gt = [1, 1, 1, 1, 2, 2, UNLABELLED];
+        let pred = [0, 0, 0, 0, 1, 0, 1];
+        let r = score("x", &gt, &pred, 0.0).unwrap();
+        assert_eq!(r.n_gt, 2);
+        assert_eq!(r.n_scored, 6);
+        // IoU(1, c0) = 4/5, IoU(2, c1) = 1/2.
+        assert!((r.miou - (0.8 + 0.5) / 2.0).abs() < 1e-9, "{}", r.miou);
+        assert!((r.acc50 - 1.0).abs() < 1e-9);
+    }
+}

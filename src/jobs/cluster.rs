@@ -1,0 +1,137 @@
+//! The `cluster` job: Control-Follow (or the k-means baseline) over the scene's Gaussians and
+//! their instance features, with [`crate::cluster::cloud::cluster_cloud`] (the function the
+//! CLI and the ablation call).
+//!
+//! Parameters are a partial [`ClusterConfig`] (`{"method": "kmeans"}`, `{"sampling": "fps"}`,
+//! `{"follow": {"join": 0.5}}`), laid over the daemon's `[cluster]` settings key by key.
+//!
+//! Input: `scenes/<id>/gaussians.ply` with feature channels (a `reconstruct` job with
+//! `instance_masks`, or an uploaded PLY with `feat_*`) and, when present,
+//! `gaussians.grad_norm.npy` (the Control statistic; without it every Gaussian counts as
+//! stable). Output: the cluster id of every Gaussian written into `gaussians.ply`
+//! (`cluster_id`, replaced atomically) and one `clusters` row per cluster (size, centre, mean
+//! feature, box), replaced in one transaction. Re-running replaces both; nothing else changes,
+//! so a job that is interrupted simply runs again.
+
+use std::time::Instant;
+
+use super::{JobContext, JobError, JobKind};
+use crate::cluster::ClusterConfig;
+use crate::cluster::cloud::{cluster_cloud, merge_config};
+use crate::store::{BlobRow, ClusterRow, Store};
+
+pub struct ClusterJob;
+
+impl JobKind for ClusterJob {
+    fn name(&self) -> &'static str {
+        "cluster"
+    }
+
+    fn validate_params(&self, params: &serde_json::Value) -> Result<(), String> {
+        merge_config(&ClusterConfig::default(), params).map(|_| ())
+    }
+
+    fn run(&self, ctx: &JobContext) -> Result<serde_json::Value, JobError> {
+        let started = Instant::now();
+        let scene_id = ctx.job.scene_id.clone();
+        let cfg = merge_config(&ctx.settings.cluster, &ctx.job.params).map_err(JobError::User)?;
+        let scene_dir = ctx.scene_dir();
+        let ply_path = scene_dir.join("gaussians.ply");
+        let bytes = std::fs::read(&ply_path).map_err(|e| {
+            if e.kind() == std::io::ErrorKind::NotFound {
+                JobError::User(
+                    "the scene has no Gaussians yet; run a reconstruct job (with instance_masks) first"
+                        .into(),
+                )
+            } else {
+                JobError::Transient(format!("reading gaussians.ply: {e}"))
+            }
+        })?;
+        let mut cloud = crate::scene::read_ply(&bytes, "gaussians.ply")
+            .map_err(|e| JobError::User(e.to_string()))?;
+        if cloud.feature_dim == 0 {
+            return Err(JobError::User(
+                "gaussians.ply has no instance features (feat_*); train them with a reconstruct job with \"instance_masks\": true"
+                    .into(),
+            ));
+        }
+        let grad_path = crate::splat::features::grad_norm_path(&ply_path);
+        let grad_norm = if grad_path.is_file() {
+            let a = crate::perceive::npy::read_npy(&grad_path)
+                .map_err(|e| JobError::User(e.to_string()))?;
+            let g = a.to_f32();
+            if g.len() != cloud.len() {
+                return Err(JobError::User(format!(
+                    "gaussians.grad_norm.npy has {} values for {} Gaussians",
+                    g.len(),
+                    cloud.len()
+                )));
+            }
+            Some(g)
+        } else {
+            None
+        };
+        ctx.progress(
+            0.05,
+            "cluster",
+            format!(
+                "{} Gaussians, {} feature channels, {}",
+                cloud.len(),
+                cloud.feature_dim,
+                if grad_norm.is_some() {
+                    "with the Control statistic"
+                } else {
+                    "no Control statistic (all Gaussians stable)"
+                }
+            ),
+            serde_json::Value::Null,
+        );
+        ctx.check()?;
+        let clustering = cluster_cloud(&cloud, grad_norm.as_deref(), &cfg)
+            .map_err(|e| JobError::User(e.to_string()))?;
+        ctx.check()?;
+        ctx.progress(0.9, "store", "writing cluster ids", serde_json::Value::Null);
+        cloud.cluster_ids = clustering.labels.clone();
+        let out = crate::scene::try_write_ply(&cloud)
+            .map_err(|e| JobError::Transient(format!("encoding the Gaussians: {e}")))?;
+        Store::write_atomic(&ply_path, &out).map_err(|e| JobError::Transient(e.to_string()))?;
+        let rows: Vec<ClusterRow> = clustering
+            .clusters
+            .iter()
+            .map(|c| ClusterRow {
+                id: c.id,
+                size: c.size as u64,
+                centre: c.centre_xyz,
+                centre_feature: c.centre_feature.clone(),
+                bbox_min: c.bbox_min,
+                bbox_max: c.bbox_max,
+            })
+            .collect();
+        ctx.block_on(async {
+            ctx.store
+                .set_gaussians(
+                    &scene_id,
+                    cloud.len() as u64,
+                    &BlobRow {
+                        kind: "gaussians".into(),
+                        path: "gaussians.ply".into(),
+                        bytes: out.len() as u64,
+                    },
+                    None,
+                )
+                .await?;
+            ctx.store.replace_clusters(&scene_id, &rows).await
+        })
+        .map_err(|e| JobError::Transient(e.to_string()))?;
+        Ok(serde_json::json!({
+            "method": cfg.method,
+            "sampling": cfg.sampling,
+            "n_gaussians": cloud.len(),
+            "n_clusters": rows.len(),
+            "largest_cluster": rows.first().map(|r| r.size).unwrap_or(0),
+            "grad_norm": grad_norm.is_some(),
+            "stats": clustering.stats,
+            "seconds": started.elapsed().as_secs_f64(),
+        }))
+    }
+}
