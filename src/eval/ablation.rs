@@ -56,6 +56,9 @@ pub struct AblationArgs {
     /// A Gaussian farther than this (metres) from every GT surface point is not scored.
     #[arg(long, default_value_t = 0.1)]
     pub label_radius: f32,
+    /// A partial `ClusterConfig` (JSON) laid over the Control-Follow and k-means rows' config.
+    #[arg(long)]
+    pub cluster_config: Option<String>,
     /// Adapter index for training.
     #[arg(long)]
     pub adapter: Option<usize>,
@@ -76,11 +79,9 @@ pub struct AblationRow {
 }
 
 /// The compared configurations: (row name, config).
-pub fn methods(seed: u64) -> Vec<(&'static str, ClusterConfig)> {
-    let base = ClusterConfig {
-        seed,
-        ..ClusterConfig::default()
-    };
+pub fn methods(base: &ClusterConfig) -> Vec<(&'static str, ClusterConfig)> {
+    let seed = base.seed;
+    let base = base.clone();
     vec![
         (
             "k-means codebook (OpenGaussian)",
@@ -321,7 +322,17 @@ pub fn run(args: AblationArgs) -> CliResult {
         args.label_radius,
     );
     let mut rows = Vec::new();
-    for (name, cfg) in methods(args.seed) {
+    let mut base = ClusterConfig {
+        seed: args.seed,
+        ..ClusterConfig::default()
+    };
+    if let Some(j) = &args.cluster_config {
+        let v: serde_json::Value =
+            serde_json::from_str(j).map_err(|e| format!("--cluster-config: {e}"))?;
+        base = crate::cluster::cloud::merge_config(&base, &v)
+            .map_err(|e| format!("--cluster-config: {e}"))?;
+    }
+    for (name, cfg) in methods(&base) {
         let t = Instant::now();
         let c = cluster_cloud(&cloud, grad.as_deref(), &cfg)?;
         let row = score(name, &gt, &c.labels, t.elapsed().as_secs_f64())?;
