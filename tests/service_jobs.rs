@@ -309,6 +309,19 @@ async fn reconstruct_job_trains_stores_gaussians_and_renders_them() {
     d.stop().await;
 }
 
+/// A daemon whose `[perceive.text]` is the real MiniLM in `model_dir`.
+async fn minilm_daemon(model_dir: &Path) -> TestDaemon {
+    let model_dir = model_dir.to_path_buf();
+    TestDaemon::start(move |s| {
+        s.perceive.text = Some(gaussiangraph::perceive::config::TextModelConfig {
+            model: model_dir.join("minilm/model.onnx"),
+            tokenizer: model_dir.join("minilm/tokenizer.json"),
+            max_len: 128,
+        });
+    })
+    .await
+}
+
 async fn start_in(dir: &Path, mutate: impl FnOnce(&mut Settings)) -> (Daemon, String) {
     let mut s = test_settings(dir);
     mutate(&mut s);
@@ -379,14 +392,7 @@ async fn perceive_job_with_the_oracle_caches_per_image_and_reruns_for_free() {
     let Some(model_dir) = perceive_common::model_dir() else {
         return;
     };
-    let d = TestDaemon::start(|s| {
-        s.perceive.text = Some(gaussiangraph::perceive::config::TextModelConfig {
-            model: model_dir.join("minilm/model.onnx"),
-            tokenizer: model_dir.join("minilm/tokenizer.json"),
-            max_len: 128,
-        });
-    })
-    .await;
+    let d = minilm_daemon(&model_dir).await;
     let (_synth, scene) = upload_tiny(&d, 7).await;
     let (job, events) = run_job(
         &d,
@@ -508,14 +514,7 @@ async fn perceive_reconstruct_with_instance_features_then_cluster() {
     let Some(model_dir) = perceive_common::model_dir() else {
         return;
     };
-    let d = TestDaemon::start(|s| {
-        s.perceive.text = Some(gaussiangraph::perceive::config::TextModelConfig {
-            model: model_dir.join("minilm/model.onnx"),
-            tokenizer: model_dir.join("minilm/tokenizer.json"),
-            max_len: 128,
-        });
-    })
-    .await;
+    let d = minilm_daemon(&model_dir).await;
     let (_synth, scene) = upload_tiny(&d, 11).await;
 
     // Before anything: clustering has nothing to work on, and says so.
