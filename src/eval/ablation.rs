@@ -48,6 +48,11 @@ pub struct AblationArgs {
     /// Image scale 1/N for training.
     #[arg(long, default_value_t = 2)]
     pub downscale: u32,
+    /// Adam learning rate of the instance features. The public code's 0.001 moves a feature
+    /// at most ~0.001 per iteration, which its 40k feature iterations can afford; a run of a
+    /// few hundred iterations needs a larger step.
+    #[arg(long, default_value_t = 0.01)]
+    pub feature_lr: f32,
     /// Oracle noise as JSON (an `OracleNoise`; default: exact masks).
     #[arg(long)]
     pub noise: Option<String>,
@@ -108,6 +113,14 @@ pub fn methods(base: &ClusterConfig) -> Vec<(&'static str, ClusterConfig)> {
             "Control-Follow + FPFH, public-code settings",
             ClusterConfig {
                 seed,
+                ..ClusterConfig::public_code()
+            },
+        ),
+        (
+            "Control-Follow + FPS, public-code settings",
+            ClusterConfig {
+                seed,
+                sampling: Sampling::Fps,
                 ..ClusterConfig::public_code()
             },
         ),
@@ -243,6 +256,7 @@ fn train(args: &AblationArgs) -> Result<(GaussianCloud, Option<Vec<f32>>), BoxEr
         downscale: args.downscale,
         sh_degree: 1,
         feature_dim: DEFAULT_FEATURE_DIM,
+        feature_lr: args.feature_lr,
         densify_until: from,
         seed: args.seed,
         instance: InstanceConfig {
