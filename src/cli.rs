@@ -33,6 +33,8 @@ pub enum Command {
     Render(crate::splat::cli::RenderArgs),
     /// Generate a synthetic room with exact ground truth.
     Synth(crate::eval::cli::SynthArgs),
+    /// Cluster a Gaussian .ply with instance features into objects, offline.
+    Cluster(crate::cluster::cloud::ClusterArgs),
     /// Evaluations on ground-truth scenes.
     #[command(subcommand)]
     Eval(EvalCommand),
@@ -69,6 +71,7 @@ pub fn run(cli: Cli) -> CliResult {
         Command::Train(a) => crate::splat::cli::train(a),
         Command::Render(a) => crate::splat::cli::render(a),
         Command::Synth(a) => crate::eval::cli::synth(a),
+        Command::Cluster(a) => crate::cluster::cloud::cli(a),
         Command::Eval(EvalCommand::Clusters(a)) => crate::eval::ablation::run(a),
         Command::Bench(BenchCommand::Ingest(a)) => crate::jobs::bench::ingest(a),
         Command::Bench(BenchCommand::Splat(a)) => crate::splat::cli::bench(a),

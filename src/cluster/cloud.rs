@@ -68,6 +68,73 @@ pub fn merge_config(
     Ok(cfg)
 }
 
+/// `gaussiangraph cluster PLY`: cluster a Gaussian file offline with the job's function.
+#[derive(Debug, clap::Args)]
+pub struct ClusterArgs {
+    /// Inria .ply with instance features (`feat_*`).
+    pub ply: std::path::PathBuf,
+    /// Output .ply: the input with `cluster_id` set.
+    #[arg(long, default_value = "clustered.ply")]
+    pub out: std::path::PathBuf,
+    /// The Control statistic (default: `<stem>.grad_norm.npy` beside the input, if present).
+    #[arg(long)]
+    pub grad_norm: Option<std::path::PathBuf>,
+    /// A partial `ClusterConfig` as JSON, e.g. `{"sampling": "fps"}`.
+    #[arg(long)]
+    pub config: Option<String>,
+    /// Start from the public code's settings (`ClusterConfig::public_code()`).
+    #[arg(long)]
+    pub public_code: bool,
+}
+
+pub fn cli(args: ClusterArgs) -> crate::cli::CliResult {
+    let bytes = std::fs::read(&args.ply).map_err(|e| format!("{}: {e}", args.ply.display()))?;
+    let mut cloud = crate::scene::read_ply(&bytes, &args.ply.display().to_string())?;
+    let grad_path = args
+        .grad_norm
+        .clone()
+        .unwrap_or_else(|| crate::splat::features::grad_norm_path(&args.ply));
+    let grad = if grad_path.is_file() {
+        Some(crate::perceive::npy::read_npy(&grad_path)?.to_f32())
+    } else if args.grad_norm.is_some() {
+        return Err(format!("{}: not found", grad_path.display()).into());
+    } else {
+        None
+    };
+    let base = if args.public_code {
+        ClusterConfig::public_code()
+    } else {
+        ClusterConfig::default()
+    };
+    let cfg = match &args.config {
+        Some(j) => {
+            let v: serde_json::Value =
+                serde_json::from_str(j).map_err(|e| format!("--config: {e}"))?;
+            merge_config(&base, &v).map_err(|e| format!("--config: {e}"))?
+        }
+        None => base,
+    };
+    let c = cluster_cloud(&cloud, grad.as_deref(), &cfg)?;
+    cloud.cluster_ids = c.labels.clone();
+    let out = crate::scene::try_write_ply(&cloud)?;
+    let tmp = args.out.with_extension("ply.tmp");
+    std::fs::write(&tmp, out).map_err(|e| format!("{}: {e}", tmp.display()))?;
+    std::fs::rename(&tmp, &args.out).map_err(|e| format!("{}: {e}", args.out.display()))?;
+    println!("{}", serde_json::to_string(&c.stats)?);
+    eprintln!(
+        "{} Gaussians → {} clusters ({}); wrote {}",
+        cloud.len(),
+        c.clusters.len(),
+        if grad.is_some() {
+            "with the Control statistic"
+        } else {
+            "all Gaussians stable"
+        },
+        args.out.display()
+    );
+    Ok(())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -1,0 +1,110 @@
+//! `gaussiangraph cluster PLY`: the offline CLI over the job's function, on a file of two
+//! well separated objects with distinct instance features; and its refusals.
+
+use std::process::Command;
+
+use gaussiangraph::scene::GaussianCloud;
+use rand::{Rng, SeedableRng};
+
+fn two_objects(n: usize) -> GaussianCloud {
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(4);
+    let mut c = GaussianCloud {
+        positions: Vec::new(),
+        normals: Vec::new(),
+        sh_dc: Vec::new(),
+        sh_rest: Vec::new(),
+        sh_degree: 0,
+        opacity_logits: Vec::new(),
+        log_scales: Vec::new(),
+        rotations: Vec::new(),
+        feature_dim: 6,
+        features: Vec::new(),
+        cluster_ids: Vec::new(),
+    };
+    for i in 0..n {
+        let obj = i % 2;
+        let centre = if obj == 0 {
+            [0.0, 0.0, 0.0]
+        } else {
+            [3.0, 0.0, 0.0]
+        };
+        c.positions
+            .push(centre.map(|v| v + rng.random_range(-0.5f32..0.5)));
+        c.normals.push([0.0; 3]);
+        c.sh_dc.push([0.5; 3]);
+        c.opacity_logits.push(1.0);
+        c.log_scales.push([-4.0; 3]);
+        c.rotations.push([1.0, 0.0, 0.0, 0.0]);
+        for k in 0..6 {
+            let base = if k == obj { 1.0 } else { 0.0 };
+            c.features.push(base + rng.random_range(-0.05f32..0.05));
+        }
+    }
+    c
+}
+
+#[test]
+fn cluster_cli_labels_two_objects_and_refuses_bad_input() {
+    let dir = tempfile::tempdir().unwrap();
+    let input = dir.path().join("objects.ply");
+    let cloud = two_objects(2000);
+    std::fs::write(&input, gaussiangraph::scene::write_ply(&cloud)).unwrap();
+    let out = dir.path().join("clustered.ply");
+    let run = Command::new(env!("CARGO_BIN_EXE_gaussiangraph"))
+        .arg("cluster")
+        .arg(&input)
+        .arg("--out")
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(
+        run.status.success(),
+        "{}",
+        String::from_utf8_lossy(&run.stderr)
+    );
+    let stats: serde_json::Value = serde_json::from_slice(&run.stdout).unwrap();
+    assert_eq!(stats["n_gaussians"], 2000);
+    let labelled =
+        gaussiangraph::scene::read_ply(&std::fs::read(&out).unwrap(), "clustered.ply").unwrap();
+    assert_eq!(labelled.cluster_ids.len(), 2000);
+    // Every Gaussian of one object shares a label, and the two objects differ.
+    let (a, b) = (labelled.cluster_ids[0], labelled.cluster_ids[1]);
+    assert_ne!(a, b);
+    for (i, &l) in labelled.cluster_ids.iter().enumerate() {
+        assert_eq!(l, if i % 2 == 0 { a } else { b }, "Gaussian {i}");
+    }
+    assert_eq!(
+        labelled.positions, cloud.positions,
+        "the rest of the file is unchanged"
+    );
+
+    // A typo in the config, a missing statistic file, and a file without features.
+    let fail = |args: &[&std::ffi::OsStr]| {
+        let r = Command::new(env!("CARGO_BIN_EXE_gaussiangraph"))
+            .arg("cluster")
+            .args(args)
+            .output()
+            .unwrap();
+        assert!(!r.status.success());
+        String::from_utf8_lossy(&r.stderr).to_string()
+    };
+    let err = fail(&[
+        input.as_os_str(),
+        "--config".as_ref(),
+        r#"{"follw": {}}"#.as_ref(),
+    ]);
+    assert!(err.contains("follw"), "{err}");
+    let err = fail(&[
+        input.as_os_str(),
+        "--grad-norm".as_ref(),
+        "nope.npy".as_ref(),
+    ]);
+    assert!(err.contains("nope.npy"), "{err}");
+    let plain = dir.path().join("plain.ply");
+    let mut no_feat = cloud.clone();
+    no_feat.feature_dim = 0;
+    no_feat.features.clear();
+    std::fs::write(&plain, gaussiangraph::scene::write_ply(&no_feat)).unwrap();
+    let err = fail(&[plain.as_os_str()]);
+    assert!(err.contains("feature"), "{err}");
+}
