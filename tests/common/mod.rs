@@ -60,7 +60,13 @@ impl TestDaemon {
             dir,
             base,
             grpc,
-            http: reqwest::Client::new(),
+            // No pooled connections: the server may close an upload's connection after an
+            // early answer (before reading the whole body), and reusing it would fail the
+            // next request of the test with a spurious IncompleteMessage.
+            http: reqwest::Client::builder()
+                .pool_max_idle_per_host(0)
+                .build()
+                .expect("http client"),
         }
     }
 
