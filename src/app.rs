@@ -330,6 +330,14 @@ pub struct RenderRequest {
     pub background: [f32; 3],
 }
 
+/// A render's PNG bytes and its size.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RenderedPng {
+    pub png: Vec<u8>,
+    pub width: u32,
+    pub height: u32,
+}
+
 /// Largest rendered side in pixels.
 pub const MAX_RENDER_SIDE: u32 = 8192;
 
@@ -529,7 +537,7 @@ impl App {
     }
 
     /// Renders the scene's Gaussians for a camera and returns a PNG (RGBA, alpha = coverage).
-    pub async fn render(&self, scene_id: &str, req: RenderRequest) -> AppResult<Vec<u8>> {
+    pub async fn render(&self, scene_id: &str, req: RenderRequest) -> AppResult<RenderedPng> {
         let path = self.gaussians_path(scene_id).await?;
         let camera = match req.camera {
             RenderCamera::View { index, downscale } => {
@@ -588,7 +596,7 @@ impl App {
             ));
         }
         let state = self.render.clone();
-        tokio::task::spawn_blocking(move || -> AppResult<Vec<u8>> {
+        tokio::task::spawn_blocking(move || -> AppResult<RenderedPng> {
             let cloud = state.cloud_at(&path)?;
             if let Some(c) = req.cluster
                 && !cloud.cluster_ids.contains(&c)
@@ -634,7 +642,11 @@ impl App {
                         other => AppError::internal(other),
                     }
                 })?;
-            img.png().map_err(AppError::internal)
+            Ok(RenderedPng {
+                png: img.png().map_err(AppError::internal)?,
+                width: img.width,
+                height: img.height,
+            })
         })
         .await
         .map_err(AppError::internal)?

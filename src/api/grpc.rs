@@ -262,7 +262,7 @@ impl pb::scene_service_server::SceneService for SceneSvc {
                 c.map(|x| x as f32)
             }
         };
-        let png = self
+        let out = self
             .app
             .render(
                 &r.scene_id,
@@ -275,12 +275,11 @@ impl pb::scene_service_server::SceneService for SceneSvc {
             )
             .await
             .map_err(st)?;
-        let (width, height) = image::ImageReader::new(std::io::Cursor::new(&png))
-            .with_guessed_format()
-            .ok()
-            .and_then(|i| i.into_dimensions().ok())
-            .unwrap_or((0, 0));
-        Ok(Response::new(pb::RenderViewResponse { png, width, height }))
+        Ok(Response::new(pb::RenderViewResponse {
+            png: out.png,
+            width: out.width,
+            height: out.height,
+        }))
     }
 
     async fn upload_gaussians(

@@ -519,8 +519,8 @@ async fn render_scene(
 ) -> Result<Response, ApiError> {
     let Query(q) = query.map_err(|e| AppError::bad("invalid_query", e.body_text()))?;
     let req = q.request()?;
-    let png = st.app.render(&id, req).await?;
-    Ok(([(header::CONTENT_TYPE, "image/png")], png).into_response())
+    let r = st.app.render(&id, req).await?;
+    Ok(([(header::CONTENT_TYPE, "image/png")], r.png).into_response())
 }
 
 #[utoipa::path(post, path = "/v1/scenes/{id}/jobs", params(("id" = String, Path)), request_body = SubmitJobBody,

@@ -25,6 +25,25 @@ pub fn cluster_cloud(
     )
 }
 
+/// The Control statistic at `path` (a 1-D `.npy`, as `splat::features::save_grad_norm`
+/// writes it), or `None` when the file does not exist; its length must be `n`.
+pub fn read_grad_norm(path: &std::path::Path, n: usize) -> Result<Option<Vec<f32>>, String> {
+    if !path.is_file() {
+        return Ok(None);
+    }
+    let g = crate::perceive::npy::read_npy(path)
+        .map_err(|e| e.to_string())?
+        .to_f32();
+    if g.len() != n {
+        return Err(format!(
+            "{}: {} values for {n} Gaussians",
+            path.display(),
+            g.len()
+        ));
+    }
+    Ok(Some(g))
+}
+
 /// `base` with the keys of a JSON object laid over it, recursively (nested sections merge key
 /// by key); errors name the offending key path.
 pub fn merge_config(
@@ -94,13 +113,10 @@ pub fn cli(args: ClusterArgs) -> crate::cli::CliResult {
         .grad_norm
         .clone()
         .unwrap_or_else(|| crate::splat::features::grad_norm_path(&args.ply));
-    let grad = if grad_path.is_file() {
-        Some(crate::perceive::npy::read_npy(&grad_path)?.to_f32())
-    } else if args.grad_norm.is_some() {
+    let grad = read_grad_norm(&grad_path, cloud.len())?;
+    if grad.is_none() && args.grad_norm.is_some() {
         return Err(format!("{}: not found", grad_path.display()).into());
-    } else {
-        None
-    };
+    }
     let base = if args.public_code {
         ClusterConfig::public_code()
     } else {

@@ -191,12 +191,10 @@ type BoxError = Box<dyn std::error::Error + Send + Sync>;
 fn read_cloud(path: &Path) -> Result<(GaussianCloud, Option<Vec<f32>>), BoxError> {
     let bytes = std::fs::read(path).map_err(|e| format!("{}: {e}", path.display()))?;
     let cloud = crate::scene::read_ply(&bytes, &path.display().to_string())?;
-    let gp = crate::splat::features::grad_norm_path(path);
-    let grad = if gp.is_file() {
-        Some(crate::perceive::npy::read_npy(&gp)?.to_f32())
-    } else {
-        None
-    };
+    let grad = crate::cluster::cloud::read_grad_norm(
+        &crate::splat::features::grad_norm_path(path),
+        cloud.len(),
+    )?;
     Ok((cloud, grad))
 }
 

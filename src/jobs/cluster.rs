@@ -55,22 +55,11 @@ impl JobKind for ClusterJob {
                     .into(),
             ));
         }
-        let grad_path = crate::splat::features::grad_norm_path(&ply_path);
-        let grad_norm = if grad_path.is_file() {
-            let a = crate::perceive::npy::read_npy(&grad_path)
-                .map_err(|e| JobError::User(e.to_string()))?;
-            let g = a.to_f32();
-            if g.len() != cloud.len() {
-                return Err(JobError::User(format!(
-                    "gaussians.grad_norm.npy has {} values for {} Gaussians",
-                    g.len(),
-                    cloud.len()
-                )));
-            }
-            Some(g)
-        } else {
-            None
-        };
+        let grad_norm = crate::cluster::cloud::read_grad_norm(
+            &crate::splat::features::grad_norm_path(&ply_path),
+            cloud.len(),
+        )
+        .map_err(JobError::User)?;
         ctx.progress(
             0.05,
             "cluster",

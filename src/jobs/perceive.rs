@@ -26,7 +26,7 @@ use std::sync::{Arc, Mutex};
 use std::time::Instant;
 
 use super::{JobContext, JobError, JobKind};
-use crate::perceive::pipeline::{OnnxPerceiver, load_cached, perceive_dataset};
+use crate::perceive::pipeline::{OnnxPerceiver, load_cached_meta, perceive_dataset};
 use crate::perceive::{PerceiveConfig, PerceiveError, PerceptionSource};
 use crate::store::{BlobRow, Store};
 
@@ -275,7 +275,8 @@ impl JobKind for PerceiveJob {
         };
         let mut blobs = Vec::with_capacity(2 * entries.len() + 1);
         for e in &entries {
-            let r = load_cached(&e.path).map_err(perceive_error)?;
+            // Counts only: the mask maps were validated when written and are not re-read.
+            let r = load_cached_meta(&e.path).map_err(perceive_error)?;
             masks += r.masks.len();
             objects += r.objects.len();
             relations += r.relations.len();

@@ -432,6 +432,17 @@ pub fn save_cached(dir: &Path, key: &str, p: &ImagePerception) -> Result<PathBuf
     Ok(js)
 }
 
+/// The `.json` half of a result written by [`save_cached`]: masks, objects and relations,
+/// with `levels` left empty (the mask maps are not read).
+pub fn load_cached_meta(json_path: &Path) -> Result<ImagePerception, PerceiveError> {
+    let text = std::fs::read(json_path).map_err(|e| io_err(json_path, e))?;
+    serde_json::from_slice(&text).map_err(|e| PerceiveError::Malformed {
+        file: json_path.display().to_string(),
+        location: format!("line {} column {}", e.line(), e.column()),
+        message: e.to_string(),
+    })
+}
+
 /// Read a result written by [`save_cached`], validating the mask maps.
 pub fn load_cached(json_path: &Path) -> Result<ImagePerception, PerceiveError> {
     let bad = |f: &Path, loc: &str, m: String| PerceiveError::Malformed {
@@ -439,14 +450,7 @@ pub fn load_cached(json_path: &Path) -> Result<ImagePerception, PerceiveError> {
         location: loc.into(),
         message: m,
     };
-    let text = std::fs::read(json_path).map_err(|e| io_err(json_path, e))?;
-    let mut p: ImagePerception = serde_json::from_slice(&text).map_err(|e| {
-        bad(
-            json_path,
-            &format!("line {} column {}", e.line(), e.column()),
-            e.to_string(),
-        )
-    })?;
+    let mut p = load_cached_meta(json_path)?;
     let lv = json_path.with_extension("levels");
     let bytes = std::fs::read(&lv).map_err(|e| io_err(&lv, e))?;
     if bytes.len() < 16 || &bytes[..4] != LEVELS_MAGIC {

@@ -30,16 +30,7 @@ impl Store {
     /// Replaces the scene's clusters with `rows`, in one transaction.
     pub async fn replace_clusters(&self, scene_id: &str, rows: &[ClusterRow]) -> Result<()> {
         let mut tx = self.pool().begin().await?;
-        let exists = sqlx::query("SELECT 1 FROM scenes WHERE id = ?")
-            .bind(scene_id)
-            .fetch_optional(&mut *tx)
-            .await?;
-        if exists.is_none() {
-            return Err(StoreError::NotFound {
-                what: "scene",
-                id: scene_id.into(),
-            });
-        }
+        super::scenes::require_scene(&mut tx, scene_id).await?;
         sqlx::query("DELETE FROM clusters WHERE scene_id = ?")
             .bind(scene_id)
             .execute(&mut *tx)

@@ -227,16 +227,7 @@ impl Store {
     /// place), in one transaction.
     pub async fn replace_blobs(&self, id: &str, kind: &str, blobs: &[BlobRow]) -> Result<()> {
         let mut tx = self.pool().begin().await?;
-        let exists = sqlx::query("SELECT 1 FROM scenes WHERE id = ?")
-            .bind(id)
-            .fetch_optional(&mut *tx)
-            .await?;
-        if exists.is_none() {
-            return Err(StoreError::NotFound {
-                what: "scene",
-                id: id.into(),
-            });
-        }
+        require_scene(&mut tx, id).await?;
         sqlx::query("DELETE FROM blobs WHERE scene_id = ? AND kind = ?")
             .bind(id)
             .bind(kind)
@@ -280,6 +271,24 @@ impl Store {
         tx.commit().await?;
         Ok(())
     }
+}
+
+/// `NotFound` unless the scene exists (inside the caller's transaction).
+pub(super) async fn require_scene(
+    tx: &mut sqlx::Transaction<'_, sqlx::Sqlite>,
+    id: &str,
+) -> Result<()> {
+    let exists = sqlx::query("SELECT 1 FROM scenes WHERE id = ?")
+        .bind(id)
+        .fetch_optional(&mut **tx)
+        .await?;
+    if exists.is_none() {
+        return Err(StoreError::NotFound {
+            what: "scene",
+            id: id.into(),
+        });
+    }
+    Ok(())
 }
 
 async fn insert_blobs(
