@@ -9,7 +9,9 @@
 //! 3. [`follow`]: every Gaussian joins the nearest subcluster centre if close enough, or starts
 //!    a new one; centres are running means; new clusters close to any other are merged;
 //! 4. [`refine`]: a cluster whose instance features fall into two well separated groups is
-//!    split, recursively.
+//!    split, recursively;
+//! 5. [`merge`]: touching clusters whose features are not separated (pieces of one large
+//!    object that the follow stage cut apart) are joined.
 //!
 //! Invariants of a [`Clustering`]: one label per input Gaussian; labels are `0..clusters.len()`
 //! with no gaps, numbered by decreasing size (ties: the cluster holding the lower Gaussian
@@ -26,6 +28,7 @@ pub mod follow;
 pub mod fpfh;
 pub mod fps;
 pub mod kmeans;
+pub mod merge;
 pub mod refine;
 pub mod synthetic;
 
@@ -267,6 +270,37 @@ impl Default for RefineConfig {
     }
 }
 
+/// Merging of touching clusters whose features are not separated (see [`merge`]).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct MergeConfig {
+    pub enabled: bool,
+    /// Nearest neighbours each queried Gaussian looks at for contacts.
+    pub neighbours: usize,
+    /// Contact distance; `None` = 3 × the median nearest-neighbour distance.
+    pub radius: Option<f32>,
+    /// Two clusters touch when they have at least this many contacts.
+    pub min_contacts: usize,
+    /// Merge while the least separated touching pair is closer than this many pooled
+    /// standard deviations.
+    pub separation: f32,
+    /// At most this many Gaussians (evenly strided) query their neighbours.
+    pub max_queries: usize,
+}
+
+impl Default for MergeConfig {
+    fn default() -> Self {
+        MergeConfig {
+            enabled: false,
+            neighbours: 8,
+            radius: None,
+            min_contacts: 3,
+            separation: 4.0,
+            max_queries: 200_000,
+        }
+    }
+}
+
 /// OpenGaussian's codebook: coarse k-means on [w·I, XYZ], then fine k-means on I per coarse
 /// cluster.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -309,6 +343,7 @@ pub struct ClusterConfig {
     pub birch: BirchConfig,
     pub follow: FollowConfig,
     pub refine: RefineConfig,
+    pub merge: MergeConfig,
     pub kmeans: KmeansConfig,
 }
 
@@ -325,6 +360,7 @@ impl Default for ClusterConfig {
             birch: BirchConfig::default(),
             follow: FollowConfig::default(),
             refine: RefineConfig::default(),
+            merge: MergeConfig::default(),
             kmeans: KmeansConfig::default(),
         }
     }
@@ -356,6 +392,10 @@ impl ClusterConfig {
             refine: RefineConfig {
                 enabled: false,
                 ..RefineConfig::default()
+            },
+            merge: MergeConfig {
+                enabled: false,
+                ..MergeConfig::default()
             },
             ..ClusterConfig::default()
         }
@@ -430,6 +470,21 @@ impl ClusterConfig {
         }
         if !(0.0..0.5).contains(&self.refine.min_fraction) {
             return bad("refine.min_fraction", "must lie in [0, 0.5)");
+        }
+        if self.merge.neighbours == 0 {
+            return bad("merge.neighbours", "must be at least 1");
+        }
+        if !positive(self.merge.radius) {
+            return bad("merge.radius", "must be a positive number");
+        }
+        if self.merge.min_contacts == 0 {
+            return bad("merge.min_contacts", "must be at least 1");
+        }
+        if !(self.merge.separation.is_finite() && self.merge.separation >= 0.0) {
+            return bad("merge.separation", "must be a non-negative number");
+        }
+        if self.merge.max_queries == 0 {
+            return bad("merge.max_queries", "must be at least 1");
         }
         if self.kmeans.k_coarse == 0 {
             return bad("kmeans.k_coarse", "must be at least 1");
@@ -544,6 +599,8 @@ pub struct ClusterStats {
     /// New centres the follow stage started.
     pub n_follow_new: usize,
     pub n_after_refine: usize,
+    /// Clusters after merging touching, unseparated ones.
+    pub n_after_merge: usize,
     pub feature_weight: f32,
     pub birch_threshold: f32,
     pub seconds_stable: f64,
@@ -551,6 +608,7 @@ pub struct ClusterStats {
     pub seconds_birch: f64,
     pub seconds_follow: f64,
     pub seconds_refine: f64,
+    pub seconds_merge: f64,
     pub seconds_kmeans: f64,
     pub seconds_total: f64,
 }
@@ -697,6 +755,12 @@ fn control_follow(
     }
     stats.seconds_refine = t.elapsed().as_secs_f64();
     stats.n_after_refine = count_distinct(&labels);
+    let t = Instant::now();
+    if cfg.merge.enabled {
+        labels = merge::merge(input.positions, input.features, fd, &labels, &cfg.merge);
+    }
+    stats.seconds_merge = t.elapsed().as_secs_f64();
+    stats.n_after_merge = count_distinct(&labels);
     Ok(labels)
 }
 

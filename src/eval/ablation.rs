@@ -53,6 +53,10 @@ pub struct AblationArgs {
     /// few hundred iterations needs a larger step.
     #[arg(long, default_value_t = 0.01)]
     pub feature_lr: f32,
+    /// A partial `InstanceConfig` (JSON) laid over the feature phase's: loss weights
+    /// (`{"loss": {"smooth_weight": 1.0}}`), `feature_init`, mask level.
+    #[arg(long)]
+    pub instance: Option<String>,
     /// Oracle noise as JSON (an `OracleNoise`; default: exact masks).
     #[arg(long)]
     pub noise: Option<String>,
@@ -249,6 +253,18 @@ fn train(args: &AblationArgs) -> Result<(GaussianCloud, Option<Vec<f32>>), BoxEr
         args.rgb_iterations,
         args.rgb_iterations + args.feature_iterations,
     );
+    let mut instance = InstanceConfig {
+        feature_from: from,
+        grad_norm_from: from + args.feature_iterations / 2,
+        grad_norm_until: total,
+        ..InstanceConfig::default()
+    };
+    if let Some(j) = &args.instance {
+        let v: serde_json::Value =
+            serde_json::from_str(j).map_err(|e| format!("--instance: {e}"))?;
+        instance = crate::cluster::cloud::overlay_json(&instance, &v)
+            .map_err(|e| format!("--instance: {e}"))?;
+    }
     let cfg = crate::splat::train::TrainConfig {
         iterations: total,
         downscale: args.downscale,
@@ -257,12 +273,7 @@ fn train(args: &AblationArgs) -> Result<(GaussianCloud, Option<Vec<f32>>), BoxEr
         feature_lr: args.feature_lr,
         densify_until: from,
         seed: args.seed,
-        instance: InstanceConfig {
-            feature_from: from,
-            grad_norm_from: from + args.feature_iterations / 2,
-            grad_norm_until: total,
-            ..InstanceConfig::default()
-        },
+        instance,
         ..Default::default()
     };
     let init = (args.rgb_iterations == 0)

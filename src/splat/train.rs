@@ -589,10 +589,12 @@ pub(crate) fn train_impl(
         if feature_phase && feature_t0.is_none() {
             feature_t0 = Some(Instant::now());
         }
+        let tp = Instant::now();
         renderer.forward(ctx, &scene, &cam, &opts)?;
         let hw = (cam.width * cam.height) as usize;
         let planes = if feature_phase { ch } else { 3 };
         let out: Vec<f32> = ctx.read(renderer.image_buffer().expect("rendered"), 0, planes * hw)?;
+        let prof_fwd = tp.elapsed().as_secs_f64();
         let rgb = &out[..3 * hw];
         let target = &images[vi].data;
         let (mut dl, mut loss_value) = if frozen {
@@ -650,6 +652,7 @@ pub(crate) fn train_impl(
                 feature_losses.push(fl.loss);
             }
         }
+        let prof_loss = tp.elapsed().as_secs_f64() - prof_fwd;
         let densifying = it < densify_stop;
         renderer.backward(ctx, &scene, &dl, densifying)?;
         if window && it > k1 && it <= k2 {
@@ -661,6 +664,18 @@ pub(crate) fn train_impl(
             features: !with_masks || feature_phase,
         };
         adam.step(ctx, &scene, &learning_rates(cfg, it, extent, trainable), it)?;
+        // Wait for the iteration's GPU work before the next one is encoded. The next forward
+        // reads back anyway, so this costs a real GPU no overlap worth having; on lavapipe,
+        // leaving backward + Adam in flight while the next frame is set up made fox training
+        // 7× slower (0.5 against 3.5 iterations/s at 13k Gaussians, 1/4 resolution).
+        ctx.wait()?;
+        tracing::trace!(
+            iteration = it,
+            forward_read_s = prof_fwd,
+            loss_s = prof_loss,
+            backward_adam_s = tp.elapsed().as_secs_f64() - prof_fwd - prof_loss,
+            "iteration timing"
+        );
 
         if densifying && it > cfg.densify_from && it.is_multiple_of(cfg.densify_interval.max(1)) {
             let (m, v) = scene.read_adam(ctx)?;
