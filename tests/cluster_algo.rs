@@ -4,8 +4,8 @@
 
 use gaussiangraph::cluster::synthetic::{FeatureNoise, SyntheticCloud, blobs, room_cloud};
 use gaussiangraph::cluster::{
-    ClusterConfig, ClusterError, ClusterInput, Clustering, FollowMode, KmeansConfig, Method,
-    Sampling, cluster,
+    BirchConfig, ClusterConfig, ClusterError, ClusterInput, Clustering, FollowMode, GlobalStep,
+    KmeansConfig, MergeConfig, Method, Sampling, cluster,
 };
 use gaussiangraph::eval::metrics::instance_quality;
 
@@ -87,6 +87,47 @@ fn control_follow_beats_the_kmeans_baseline_by_four_points() {
     check_invariants(&cloud.input(), &km_out);
     let km = miou(&cloud, &km_out);
     assert!(cf >= km + 0.04, "Control-Follow {cf} vs k-means {km}");
+}
+
+#[test]
+fn merge_joins_the_pieces_of_an_over_segmented_room() {
+    // No global step and a small BIRCH threshold: every large surface comes out of the follow
+    // stage in many pieces. The merge stage must join pieces that touch and share one feature
+    // distribution, and leave distinct objects apart.
+    let cloud = room_cloud("room", 40_000, 3, &FeatureNoise::default()).unwrap();
+    let split = ClusterConfig {
+        birch: BirchConfig {
+            global: GlobalStep::None,
+            threshold_scale: 0.25,
+            ..BirchConfig::default()
+        },
+        ..ClusterConfig::default()
+    };
+    let before = cluster(&cloud.input(), &split).unwrap();
+    let merged_cfg = ClusterConfig {
+        merge: MergeConfig {
+            enabled: true,
+            ..MergeConfig::default()
+        },
+        ..split
+    };
+    let after = cluster(&cloud.input(), &merged_cfg).unwrap();
+    check_invariants(&cloud.input(), &after);
+    let (m0, m1) = (miou(&cloud, &before), miou(&cloud, &after));
+    assert!(
+        before.clusters.len() > 2 * cloud.n_objects,
+        "the split config over-segments: {} clusters for {} objects",
+        before.clusters.len(),
+        cloud.n_objects
+    );
+    assert!(
+        after.clusters.len() < before.clusters.len(),
+        "{} → {}",
+        before.clusters.len(),
+        after.clusters.len()
+    );
+    assert_eq!(after.stats.n_after_merge, after.clusters.len());
+    assert!(m1 >= m0 + 0.1 && m1 >= 0.85, "mIoU {m0} → {m1}");
 }
 
 #[test]

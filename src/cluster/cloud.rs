@@ -175,4 +175,30 @@ mod tests {
         assert!(err.contains("kmeans.k_coarse"), "{err}");
         assert!(merge_config(&base, &serde_json::json!([1])).is_err());
     }
+
+    #[test]
+    fn overlay_reaches_nested_sections_of_any_config() {
+        use crate::splat::features::InstanceConfig;
+        let base = InstanceConfig::default();
+        let cfg: InstanceConfig = overlay_json(
+            &base,
+            &serde_json::json!({"feature_init": 0.05, "loss": {"smooth_weight": 1.0}}),
+        )
+        .unwrap();
+        assert_eq!(cfg.feature_init, 0.05);
+        assert_eq!(cfg.loss.smooth_weight, 1.0);
+        assert_eq!(cfg.loss.contrast_weight, base.loss.contrast_weight);
+        assert_eq!(cfg.feature_from, base.feature_from);
+        let err =
+            overlay_json(&base, &serde_json::json!({"loss": {"smoth_weight": 1.0}})).unwrap_err();
+        assert!(err.contains("smoth_weight"), "{err}");
+        let merge = merge_config(
+            &ClusterConfig::public_code(),
+            &serde_json::json!({"merge": {"enabled": true, "separation": 1.5}}),
+        )
+        .unwrap();
+        assert!(merge.merge.enabled);
+        assert_eq!(merge.merge.separation, 1.5);
+        assert_eq!(merge.follow, ClusterConfig::public_code().follow);
+    }
 }

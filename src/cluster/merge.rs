@@ -224,7 +224,7 @@ fn contact_counts(
                 .execute()
                 .into_iter()
                 .filter(|r| r.item as usize != i)
-                .map(|r| (r.item as u32, r.distance.sqrt()))
+                .map(|r| (r.item, r.distance.sqrt()))
                 .collect()
         })
         .collect();

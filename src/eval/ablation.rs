@@ -65,7 +65,8 @@ pub struct AblationArgs {
     /// A Gaussian farther than this (metres) from every GT surface point is not scored.
     #[arg(long, default_value_t = 0.1)]
     pub label_radius: f32,
-    /// A partial `ClusterConfig` (JSON) laid over the Control-Follow and k-means rows' config.
+    /// A partial `ClusterConfig` (JSON) laid over every row's config (the public-code rows'
+    /// included), e.g. `{"merge": {"enabled": true}}`.
     #[arg(long)]
     pub cluster_config: Option<String>,
     /// Adapter index for training.
@@ -87,11 +88,17 @@ pub struct AblationRow {
     pub n_scored: usize,
 }
 
-/// The compared configurations: (row name, config).
-pub fn methods(base: &ClusterConfig) -> Vec<(&'static str, ClusterConfig)> {
-    let seed = base.seed;
-    let base = base.clone();
-    vec![
+/// The compared configurations: (row name, config), each with `overlay` (a partial
+/// `ClusterConfig`, JSON) laid over it.
+pub fn methods(
+    seed: u64,
+    overlay: Option<&serde_json::Value>,
+) -> Result<Vec<(&'static str, ClusterConfig)>, String> {
+    let base = ClusterConfig {
+        seed,
+        ..ClusterConfig::default()
+    };
+    let rows = vec![
         (
             "k-means codebook (OpenGaussian)",
             ClusterConfig {
@@ -128,7 +135,13 @@ pub fn methods(base: &ClusterConfig) -> Vec<(&'static str, ClusterConfig)> {
                 ..ClusterConfig::public_code()
             },
         ),
-    ]
+    ];
+    rows.into_iter()
+        .map(|(name, cfg)| match overlay {
+            Some(v) => crate::cluster::cloud::merge_config(&cfg, v).map(|c| (name, c)),
+            None => Ok((name, cfg)),
+        })
+        .collect()
 }
 
 /// GT instance per Gaussian: the nearest GT point's, or [`UNLABELLED`] beyond `radius`.
@@ -345,17 +358,15 @@ pub fn run(args: AblationArgs) -> CliResult {
         args.label_radius,
     );
     let mut rows = Vec::new();
-    let mut base = ClusterConfig {
-        seed: args.seed,
-        ..ClusterConfig::default()
-    };
-    if let Some(j) = &args.cluster_config {
-        let v: serde_json::Value =
-            serde_json::from_str(j).map_err(|e| format!("--cluster-config: {e}"))?;
-        base = crate::cluster::cloud::merge_config(&base, &v)
-            .map_err(|e| format!("--cluster-config: {e}"))?;
-    }
-    for (name, cfg) in methods(&base) {
+    let overlay: Option<serde_json::Value> = args
+        .cluster_config
+        .as_deref()
+        .map(serde_json::from_str)
+        .transpose()
+        .map_err(|e| format!("--cluster-config: {e}"))?;
+    let methods =
+        methods(args.seed, overlay.as_ref()).map_err(|e| format!("--cluster-config: {e}"))?;
+    for (name, cfg) in methods {
         let t = Instant::now();
         let c = cluster_cloud(&cloud, grad.as_deref(), &cfg)?;
         let row = score(name, &gt, &c.labels, t.elapsed().as_secs_f64())?;
