@@ -183,6 +183,11 @@ pub fn sample_bilinear(img: &RgbImage, u: f64, v: f64) -> Option<[f64; 3]> {
 /// Resample a distorted image into the pinhole image with the same size and `K`: for each
 /// output pixel, normalise its centre, apply the distortion forward and sample the input
 /// bilinearly there. Images without distortion are returned unchanged.
+///
+/// Output pixels whose distorted position falls outside the photo (a strip of a few pixels
+/// along some edges for real lenses: up to 3 px on fox) take the nearest edge pixel instead of
+/// black. Black strips are not the scene: training would chase them in every view and
+/// evaluation would count them as error (on fox they cost about 1.5 dB of held-out PSNR).
 pub fn undistort(img: &RgbImage, k: &Intrinsics) -> (RgbImage, Intrinsics) {
     let pinhole = Intrinsics {
         distortion: Distortion::None,
@@ -197,9 +202,11 @@ pub fn undistort(img: &RgbImage, k: &Intrinsics) -> (RgbImage, Intrinsics) {
         let y = (j as f64 + 0.5 - k.cy) / k.fy;
         let (xd, yd) = distort_normalized(&k.distortion, x, y);
         let (u, v) = (xd * k.fx + k.cx, yd * k.fy + k.cy);
-        if let Some(c) = sample_bilinear(img, u, v) {
-            *px = Rgb([c[0].round() as u8, c[1].round() as u8, c[2].round() as u8]);
-        }
+        let (w, h) = (img.width() as f64, img.height() as f64);
+        let c = sample_bilinear(img, u, v)
+            .or_else(|| sample_bilinear(img, u.clamp(0.0, w), v.clamp(0.0, h)))
+            .unwrap_or([0.0; 3]);
+        *px = Rgb([c[0].round() as u8, c[1].round() as u8, c[2].round() as u8]);
     }
     (out, pinhole)
 }
@@ -328,6 +335,34 @@ mod tests {
                 })
                 .fold(0.0, f64::max);
             assert!(off > 5.0, "distortion too weak to test: {off}");
+        }
+    }
+
+    #[test]
+    fn undistort_extends_edges_instead_of_leaving_black_strips() {
+        // Pincushion: the corners of the pinhole image map outside the photo.
+        let k = cam(Distortion::OpenCv {
+            k1: 0.2,
+            k2: 0.0,
+            p1: -0.0017,
+            p2: -0.0024,
+        });
+        let grey = RgbImage::from_pixel(160, 120, Rgb([90, 140, 200]));
+        let (out, _) = undistort(&grey, &k);
+        // Some output pixels do fall outside (so the test exercises the extension).
+        let outside = out
+            .enumerate_pixels()
+            .filter(|(i, j, _)| {
+                let x = (*i as f64 + 0.5 - k.cx) / k.fx;
+                let y = (*j as f64 + 0.5 - k.cy) / k.fy;
+                let (xd, yd) = distort_normalized(&k.distortion, x, y);
+                let (u, v) = (xd * k.fx + k.cx, yd * k.fy + k.cy);
+                sample_bilinear(&grey, u, v).is_none()
+            })
+            .count();
+        assert!(outside > 0, "no pixel maps outside");
+        for (i, j, p) in out.enumerate_pixels() {
+            assert_eq!(*p, Rgb([90, 140, 200]), "pixel ({i}, {j})");
         }
     }
 

@@ -760,6 +760,18 @@ pub(crate) fn train_impl(
             return Err(SplatError::Cancelled { iteration: it });
         }
     }
+    // Resuming a finished run trains nothing; it still reports the held-out figures of the
+    // Gaussians it returns (the way to re-score a checkpoint after a loader change).
+    if start == cfg.iterations && start > 0 && !test_idx.is_empty() {
+        let settings = RenderSettings {
+            sh_degree: ((it - 1) / cfg.sh_increase_interval.max(1)).min(cfg.sh_degree),
+            antialias: cfg.antialias,
+            background: cfg.background,
+            feature_dim: fd,
+        };
+        let (p, s) = evaluate(ctx, &mut renderer, &scene, &test_views, &settings)?;
+        last_eval = (Some(p), Some(s));
+    }
     let elapsed = t0.elapsed().as_secs_f64();
     let feature_elapsed = feature_t0.map(|t| t.elapsed().as_secs_f64());
     let rows = scene.read_params(ctx)?;
