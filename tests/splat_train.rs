@@ -118,4 +118,27 @@ fn train_resumes_from_checkpoint_after_cancel() {
     assert_eq!(first, Some(71));
     assert_eq!(out.iterations, 120);
     assert!(out.test_psnr.unwrap() > 10.0);
+    // The latest checkpoint holds iteration 100 (the interval is 50). A run that asks for 100
+    // iterations resumes it, trains nothing and still scores the held-out views.
+    let done = TrainConfig {
+        iterations: 100,
+        ..cfg.clone()
+    };
+    let mut calls = 0;
+    let again = train(
+        &ctx,
+        &ds,
+        &images,
+        &done,
+        init(),
+        &mut |_: &TrainProgress| {
+            calls += 1;
+            true
+        },
+    )
+    .unwrap();
+    assert_eq!((again.resumed_from, again.iterations, calls), (100, 100, 0));
+    let p = again.test_psnr.expect("a finished run is scored");
+    assert!(p > 10.0, "{p}");
+    assert!(again.test_ssim.is_some());
 }

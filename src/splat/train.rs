@@ -762,7 +762,7 @@ pub(crate) fn train_impl(
     }
     // Resuming a finished run trains nothing; it still reports the held-out figures of the
     // Gaussians it returns (the way to re-score a checkpoint after a loader change).
-    if start == cfg.iterations && start > 0 && !test_idx.is_empty() {
+    if start >= cfg.iterations && start > 0 && !test_idx.is_empty() {
         let settings = RenderSettings {
             sh_degree: ((it - 1) / cfg.sh_increase_interval.max(1)).min(cfg.sh_degree),
             antialias: cfg.antialias,
