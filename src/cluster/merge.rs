@@ -47,25 +47,23 @@ pub fn merge(
     }
     let contacts = contact_counts(positions, labels, cfg);
     let mut stats = cluster_stats(features, dim, labels, k);
-    // Adjacency: per cluster, its touching clusters and their contact counts.
-    let mut adj: Vec<HashMap<u32, u64>> = vec![HashMap::new(); k];
+    // Adjacency: per cluster, its touching clusters with (contact count, separation). The
+    // separation of a pair is cached and recomputed only when one side absorbs another.
+    let mut adj: Vec<HashMap<u32, (u64, f64)>> = vec![HashMap::new(); k];
     for (&(a, b), &c) in &contacts {
-        adj[a as usize].insert(b, c);
-        adj[b as usize].insert(a, c);
+        let s = separation(&stats[a as usize], &stats[b as usize]);
+        adj[a as usize].insert(b, (c, s));
+        adj[b as usize].insert(a, (c, s));
     }
-    let mut alive = vec![true; k];
+    // owner[l] == l while cluster l is alive; a merged cluster points at its absorber.
     let mut owner: Vec<u32> = (0..k as u32).collect();
     loop {
         let mut best: Option<(f64, u32, u32)> = None;
-        for a in 0..k {
-            if !alive[a] {
-                continue;
-            }
-            for (&b, &c) in &adj[a] {
+        for (a, edges) in adj.iter().enumerate() {
+            for (&b, &(c, s)) in edges {
                 if (b as usize) <= a || c < cfg.min_contacts as u64 {
                     continue;
                 }
-                let s = separation(&stats[a], &stats[b as usize], dim);
                 let better = match best {
                     None => true,
                     Some((bs, ba, bb)) => s < bs || (s == bs && (a as u32, b) < (ba, bb)),
@@ -79,22 +77,24 @@ pub fn merge(
         if s >= cfg.separation as f64 {
             break;
         }
-        // Fold b into a.
+        // Fold b into a: sums, then contacts, then the separations of a's edges.
         let (a, b) = (a as usize, b as usize);
         let sb = std::mem::take(&mut stats[b]);
         stats[a].add(&sb);
-        alive[b] = false;
         owner[b] = a as u32;
         let nb = std::mem::take(&mut adj[b]);
         adj[a].remove(&(b as u32));
-        for (c, cnt) in nb {
-            if c as usize == a {
-                continue;
+        for (c, (cnt, _)) in nb {
+            if c as usize != a {
+                adj[c as usize].remove(&(b as u32));
+                adj[a].entry(c).or_insert((0, 0.0)).0 += cnt;
             }
-            let c_adj = &mut adj[c as usize];
-            c_adj.remove(&(b as u32));
-            *c_adj.entry(a as u32).or_insert(0) += cnt;
-            *adj[a].entry(c).or_insert(0) += cnt;
+        }
+        let neighbours: Vec<(u32, u64)> = adj[a].iter().map(|(&c, &(n, _))| (c, n)).collect();
+        for (c, cnt) in neighbours {
+            let s = separation(&stats[a], &stats[c as usize]);
+            adj[a].insert(c, (cnt, s));
+            adj[c as usize].insert(a as u32, (cnt, s));
         }
     }
     // Resolve chains (a merged cluster's owner may itself have been merged later).
@@ -190,7 +190,7 @@ fn cluster_stats(features: &[f32], dim: usize, labels: &[u32], k: usize) -> Vec<
 }
 
 /// Mean gap in pooled standard deviations along the line joining the means.
-fn separation(a: &Sums, b: &Sums, dim: usize) -> f64 {
+fn separation(a: &Sums, b: &Sums) -> f64 {
     let (ma, mb) = (a.mean(), b.mean());
     let d: Vec<f64> = ma.iter().zip(&mb).map(|(x, y)| x - y).collect();
     let len = d.iter().map(|v| v * v).sum::<f64>().sqrt();
@@ -198,7 +198,6 @@ fn separation(a: &Sums, b: &Sums, dim: usize) -> f64 {
         return 0.0;
     }
     let u: Vec<f64> = d.iter().map(|v| v / len).collect();
-    debug_assert_eq!(u.len(), dim);
     let pooled = (a.n * a.var_along(&u, &ma) + b.n * b.var_along(&u, &mb)) / (a.n + b.n);
     len / pooled.sqrt().max(1e-12)
 }
@@ -353,10 +352,10 @@ mod tests {
                 rng.random_range(-1.0..1.0),
             ]);
         }
-        let s = separation(&a, &b, 2);
+        let s = separation(&a, &b);
         // Uniform(-1, 1) has σ = 1/√3: a gap of 3 is 3√3 ≈ 5.2 σ.
         assert!((s - 3.0 * 3f64.sqrt()).abs() < 0.3, "{s}");
-        assert!((separation(&b, &a, 2) - s).abs() < 1e-9);
+        assert!((separation(&b, &a) - s).abs() < 1e-9);
         let (mut a10, mut b10) = (Sums::new(2), Sums::new(2));
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(4);
         for _ in 0..500 {
@@ -369,6 +368,6 @@ mod tests {
                 10.0 * rng.random_range(-1.0..1.0),
             ]);
         }
-        assert!((separation(&a10, &b10, 2) - s).abs() < 1e-6 * s);
+        assert!((separation(&a10, &b10) - s).abs() < 1e-6 * s);
     }
 }

@@ -275,8 +275,8 @@ fn train(args: &AblationArgs) -> Result<(GaussianCloud, Option<Vec<f32>>), BoxEr
     if let Some(j) = &args.instance {
         let v: serde_json::Value =
             serde_json::from_str(j).map_err(|e| format!("--instance: {e}"))?;
-        instance = crate::cluster::cloud::overlay_json(&instance, &v)
-            .map_err(|e| format!("--instance: {e}"))?;
+        instance =
+            crate::config::overlay_json(&instance, &v).map_err(|e| format!("--instance: {e}"))?;
     }
     let cfg = crate::splat::train::TrainConfig {
         iterations: total,

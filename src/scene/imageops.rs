@@ -184,10 +184,11 @@ pub fn sample_bilinear(img: &RgbImage, u: f64, v: f64) -> Option<[f64; 3]> {
 /// output pixel, normalise its centre, apply the distortion forward and sample the input
 /// bilinearly there. Images without distortion are returned unchanged.
 ///
-/// Output pixels whose distorted position falls outside the photo (a strip of a few pixels
-/// along some edges for real lenses: up to 3 px on fox) take the nearest edge pixel instead of
-/// black. Black strips are not the scene: training would chase them in every view and
-/// evaluation would count them as error (on fox they cost about 1.5 dB of held-out PSNR).
+/// Output pixels whose distorted position falls outside the photo (strips along some edges
+/// for real lenses: 1.6 % of fox's pixels, up to 12 px wide at full resolution) take the
+/// nearest edge pixel instead of black. Black strips are not the scene: training would chase
+/// them in every view and evaluation would count them as error (on fox, 4 dB of held-out
+/// PSNR).
 pub fn undistort(img: &RgbImage, k: &Intrinsics) -> (RgbImage, Intrinsics) {
     let pinhole = Intrinsics {
         distortion: Distortion::None,
@@ -197,15 +198,16 @@ pub fn undistort(img: &RgbImage, k: &Intrinsics) -> (RgbImage, Intrinsics) {
         return (img.clone(), pinhole);
     }
     let mut out = RgbImage::new(img.width(), img.height());
+    let (w, h) = (img.width() as f64, img.height() as f64);
     for (i, j, px) in out.enumerate_pixels_mut() {
         let x = (i as f64 + 0.5 - k.cx) / k.fx;
         let y = (j as f64 + 0.5 - k.cy) / k.fy;
         let (xd, yd) = distort_normalized(&k.distortion, x, y);
         let (u, v) = (xd * k.fx + k.cx, yd * k.fy + k.cy);
-        let (w, h) = (img.width() as f64, img.height() as f64);
-        let c = sample_bilinear(img, u, v)
-            .or_else(|| sample_bilinear(img, u.clamp(0.0, w), v.clamp(0.0, h)))
-            .unwrap_or([0.0; 3]);
+        // Clamping to the image rectangle is the identity inside it and edge extension
+        // outside; only a non-finite position (impossible for validated intrinsics) is left
+        // black.
+        let c = sample_bilinear(img, u.clamp(0.0, w), v.clamp(0.0, h)).unwrap_or([0.0; 3]);
         *px = Rgb([c[0].round() as u8, c[1].round() as u8, c[2].round() as u8]);
     }
     (out, pinhole)

@@ -378,6 +378,22 @@ fn check_instance(cfg: &TrainConfig) -> Result<(), SplatError> {
 
 /// First iteration that no longer densifies: `densify_until`, or the start of the feature phase
 /// when that freezes the geometry.
+/// SH degree in use at iteration `it` (raised every `sh_increase_interval`).
+fn sh_degree_at(cfg: &TrainConfig, it: u32) -> u32 {
+    (it.saturating_sub(1) / cfg.sh_increase_interval.max(1)).min(cfg.sh_degree)
+}
+
+/// How held-out views are rendered after iteration `it`: the training settings of that
+/// iteration with the configured (never random) background.
+fn eval_settings(cfg: &TrainConfig, it: u32, feature_dim: usize) -> RenderSettings {
+    RenderSettings {
+        sh_degree: sh_degree_at(cfg, it),
+        antialias: cfg.antialias,
+        background: cfg.background,
+        feature_dim,
+    }
+}
+
 fn densify_end(cfg: &TrainConfig, with_masks: bool) -> u32 {
     if with_masks && cfg.instance.freeze_geometry {
         cfg.densify_until.min(cfg.instance.feature_from + 1)
@@ -568,7 +584,7 @@ pub(crate) fn train_impl(
             ChaCha8Rng::seed_from_u64(cfg.seed ^ (it as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15));
         let vi = train_idx[rng.random_range(0..train_idx.len())];
         let cam = cams[vi];
-        let degree = (it.saturating_sub(1) / cfg.sh_increase_interval.max(1)).min(cfg.sh_degree);
+        let degree = sh_degree_at(cfg, it);
         let background = if cfg.random_background {
             [rng.random(), rng.random(), rng.random()]
         } else {
@@ -743,11 +759,13 @@ pub(crate) fn train_impl(
             && (it == cfg.iterations
                 || (cfg.eval_interval > 0 && it.is_multiple_of(cfg.eval_interval)));
         if eval_now {
-            let eval_settings = RenderSettings {
-                background: cfg.background,
-                ..settings.clone()
-            };
-            let (p, s) = evaluate(ctx, &mut renderer, &scene, &test_views, &eval_settings)?;
+            let (p, s) = evaluate(
+                ctx,
+                &mut renderer,
+                &scene,
+                &test_views,
+                &eval_settings(cfg, it, fd),
+            )?;
             report.test_psnr = Some(p);
             report.test_ssim = Some(s);
             last_eval = (Some(p), Some(s));
@@ -763,13 +781,13 @@ pub(crate) fn train_impl(
     // Resuming a finished run trains nothing; it still reports the held-out figures of the
     // Gaussians it returns (the way to re-score a checkpoint after a loader change).
     if start >= cfg.iterations && start > 0 && !test_idx.is_empty() {
-        let settings = RenderSettings {
-            sh_degree: ((it - 1) / cfg.sh_increase_interval.max(1)).min(cfg.sh_degree),
-            antialias: cfg.antialias,
-            background: cfg.background,
-            feature_dim: fd,
-        };
-        let (p, s) = evaluate(ctx, &mut renderer, &scene, &test_views, &settings)?;
+        let (p, s) = evaluate(
+            ctx,
+            &mut renderer,
+            &scene,
+            &test_views,
+            &eval_settings(cfg, it, fd),
+        )?;
         last_eval = (Some(p), Some(s));
     }
     let elapsed = t0.elapsed().as_secs_f64();
