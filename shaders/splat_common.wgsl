@@ -9,7 +9,8 @@
 //   dims      width, height, tiles_x, tiles_y
 //   cfg       row stride, feature dim, active SH degree, antialias flag
 //   cfg2      select mode (0 all, 1 only select_ids == value), select value, slot capacity, channels
-//   cfg3      accumulate densification statistics flag, unused ×3
+//   cfg3      accumulate densification statistics flag, scale modifier (f32 bits),
+//             opacity modifier (f32 bits), unused
 // Chunk uniform: first Gaussian of the chunk, Gaussians in the chunk.
 
 struct Camera {
@@ -31,6 +32,15 @@ struct Chunk {
     count: u32,
     pad0: u32,
     pad1: u32,
+}
+
+// Every scale and every opacity is multiplied by these (1 = as stored).
+fn scale_modifier(c: Camera) -> f32 {
+    return bitcast<f32>(c.cfg3.y);
+}
+
+fn opacity_modifier(c: Camera) -> f32 {
+    return bitcast<f32>(c.cfg3.z);
 }
 
 const INVALID: u32 = 0xffffffffu;

@@ -50,7 +50,7 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
         return;
     }
     let rq = quat_to_mat(q / qlen);
-    let s = exp(vec3<f32>(params[base + 3u], params[base + 4u], params[base + 5u]));
+    let s = exp(vec3<f32>(params[base + 3u], params[base + 4u], params[base + 5u])) * scale_modifier(cam);
     let m = mat3x3<f32>(rq[0] * s.x, rq[1] * s.y, rq[2] * s.z);
     let sigma = m * transpose(m);
     let fx = cam.intr.x;
@@ -91,7 +91,7 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
         return;
     }
     slot_of[i] = slot;
-    let opacity = sigmoid(params[base + OFF_OPACITY]) * comp;
+    let opacity = opacity_modifier(cam) * sigmoid(params[base + OFF_OPACITY]) * comp;
     geo_a[slot] = vec4<f32>(mean, conic.x, conic.y);
     geo_b[slot] = vec4<f32>(conic.z, opacity, radius, z);
     // Colour from SH, then the feature channels.

@@ -48,7 +48,7 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
     let qlen = length(q);
     let qn = q / qlen;
     let rq = quat_to_mat(qn);
-    let s = exp(vec3<f32>(params[base + 3u], params[base + 4u], params[base + 5u]));
+    let s = exp(vec3<f32>(params[base + 3u], params[base + 4u], params[base + 5u])) * scale_modifier(cam);
     let m = mat3x3<f32>(rq[0] * s.x, rq[1] * s.y, rq[2] * s.z);
     let sigma = m * transpose(m);
     let fx = cam.intr.x;
@@ -139,8 +139,9 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
     }
 
     // Opacity.
-    grads[base + OFF_OPACITY] = d_opacity * comp * sig * (1.0 - sig);
-    let d_comp = d_opacity * sig;
+    let om = opacity_modifier(cam);
+    grads[base + OFF_OPACITY] = d_opacity * om * comp * sig * (1.0 - sig);
+    let d_comp = d_opacity * om * sig;
 
     // Conic → dilated 2D covariance (a, b, c), plus the compensation term.
     let det2 = det * det;

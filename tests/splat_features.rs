@@ -20,7 +20,7 @@ use gaussiangraph::eval::oracle::{Oracle, OracleNoise};
 use gaussiangraph::perceive::{ImagePerception, MaskInfo, PerceiveError};
 use gaussiangraph::scene::{Dataset, GaussianCloud, PoseFormat, read_ply, write_ply};
 use gaussiangraph::splat::features::{
-    FeatureOutcome, InstanceConfig, grad_norm_path, save_grad_norm, train_features,
+    FeatureOutcome, InstanceConfig, Rescale, grad_norm_path, save_grad_norm, train_features,
     train_with_masks,
 };
 use gaussiangraph::splat::images::Image;
@@ -193,6 +193,7 @@ fn feature_config(iterations: u32, window: (u32, u32), loss: InstanceLoss) -> Tr
             grad_norm_from: window.0,
             grad_norm_until: window.1,
             feature_init: 0.5,
+            rescale: Rescale::default(),
         },
         ..Default::default()
     }
@@ -407,6 +408,40 @@ fn feature_training_separates_objects_with_geometry_frozen() {
     assert_eq!(back, labelled);
     let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
     assert_eq!(bits(&back.features), bits(&labelled.features));
+}
+
+/// Rendering the features with random smaller scales and opacities (the default) changes the
+/// blend weights between iterations, so each Gaussian, not only each pixel's blend, is pulled
+/// to its mask's feature. Same scene, seed and iterations, rescaling off and on: the
+/// per-Gaussian intra/inter-object ratio must fall (measured on lavapipe: 0.198 → 0.184; the
+/// effect is larger on the ablation's room, see the README).
+#[test]
+fn rescaled_feature_renders_pull_each_gaussian_to_its_object() {
+    let Some(ctx) = splat_common::gpu() else {
+        return;
+    };
+    let s = scene(&ctx, 100, 16, 48);
+    let mut ratio = Vec::new();
+    for rescale in [Rescale::off(), Rescale::default()] {
+        let mut cfg = feature_config(300, (0, 0), InstanceLoss::GaussianGraph);
+        cfg.instance.rescale = rescale;
+        let out = run(&ctx, &s, &cfg, &mut |_| true).unwrap();
+        // Geometry stays frozen: the shrinking is a render setting, not a parameter change.
+        assert_eq!(out.train.cloud.log_scales, s.cloud.log_scales);
+        assert_eq!(out.train.cloud.opacity_logits, s.cloud.opacity_logits);
+        let (intra, inter) = gaussian_separation(&out.train.cloud, &s.obj);
+        eprintln!(
+            "rescale probability {}: per-Gaussian intra {intra:.3} inter {inter:.3}",
+            rescale.probability
+        );
+        ratio.push(intra / inter);
+    }
+    assert!(
+        ratio[1] < 0.97 * ratio[0],
+        "intra/inter {:.3} with rescaling against {:.3} without",
+        ratio[1],
+        ratio[0]
+    );
 }
 
 #[test]

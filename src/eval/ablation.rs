@@ -32,6 +32,11 @@ pub struct AblationArgs {
     /// of training.
     #[arg(long)]
     pub gaussians: Option<PathBuf>,
+    /// Start the feature phase from these Gaussians' geometry and colour (an Inria .ply, e.g.
+    /// a `features.ply` written by an earlier run with RGB iterations); their features, if
+    /// any, are dropped and drawn afresh.
+    #[arg(long, conflicts_with = "gaussians")]
+    pub init: Option<PathBuf>,
     /// Where to write the trained Gaussians (`features.ply` + `features.grad_norm.npy`).
     #[arg(long)]
     pub out: Option<PathBuf>,
@@ -41,6 +46,17 @@ pub struct AblationArgs {
     /// quality and keeps the run short on a CPU adapter.
     #[arg(long, default_value_t = 0)]
     pub rgb_iterations: u32,
+    /// Without RGB training: each surface splat's scale as a multiple of the RMS distance to
+    /// its 3 nearest points.
+    #[arg(long, default_value_t = 0.5)]
+    pub splat_scale: f32,
+    /// Without RGB training: each surface splat's opacity.
+    #[arg(long, default_value_t = 0.88)]
+    pub splat_opacity: f32,
+    /// Without RGB training: each surface splat's extent along the surface normal (PCA over
+    /// 8 neighbours) as a fraction of its extent in the surface (1 = a ball, < 1 a disc).
+    #[arg(long, default_value_t = 1.0)]
+    pub splat_flatness: f32,
     /// Instance-feature iterations (geometry frozen); the Control statistic is collected over
     /// their second half.
     #[arg(long, default_value_t = 600)]
@@ -215,11 +231,29 @@ fn read_cloud(path: &Path) -> Result<(GaussianCloud, Option<Vec<f32>>), BoxError
     Ok((cloud, grad))
 }
 
-/// Small opaque splats on the sparse surface points: scale half the 3-NN RMS distance (as
-/// 3DGS's initialisation, halved), opacity 0.88, colour from the points, no higher SH.
-pub fn surface_splats(points: &[crate::scene::Point3]) -> GaussianCloud {
+/// Opaque splats on the sparse surface points: in-surface scale `scale` × the 3-NN RMS
+/// distance (3DGS's initialisation is 1×), `flatness` × that along the surface normal (PCA
+/// over 8 neighbours; 1 = isotropic), opacity `opacity`, colour from the points, no higher SH.
+pub fn surface_splats(
+    points: &[crate::scene::Point3],
+    scale: f32,
+    opacity: f32,
+    flatness: f32,
+) -> GaussianCloud {
     let xyz: Vec<[f32; 3]> = points.iter().map(|p| p.xyz.map(|v| v as f32)).collect();
     let d2 = crate::splat::densify::knn_mean_sq_dist(&xyz, 3);
+    let rotations = if flatness == 1.0 {
+        vec![[1.0, 0.0, 0.0, 0.0]; xyz.len()]
+    } else {
+        // The splat's third axis along the normal.
+        crate::cluster::fpfh::estimate_normals(&xyz, 8)
+            .iter()
+            .map(|nm| {
+                let q = glam::Quat::from_rotation_arc(glam::Vec3::Z, glam::Vec3::from(*nm));
+                [q.w, q.x, q.y, q.z]
+            })
+            .collect()
+    };
     let n = xyz.len();
     // SH degree-0 basis constant.
     const C0: f32 = 0.282_094_8;
@@ -232,12 +266,15 @@ pub fn surface_splats(points: &[crate::scene::Point3]) -> GaussianCloud {
             .collect(),
         sh_rest: Vec::new(),
         sh_degree: 0,
-        opacity_logits: vec![2.0; n],
+        opacity_logits: vec![(opacity / (1.0 - opacity)).ln(); n],
         log_scales: d2
             .iter()
-            .map(|d| [(0.5 * d.max(1e-14).sqrt()).ln(); 3])
+            .map(|d| {
+                let s = (scale * d.max(1e-14).sqrt()).ln();
+                [s, s, s + flatness.ln()]
+            })
             .collect(),
-        rotations: vec![[1.0, 0.0, 0.0, 0.0]; n],
+        rotations,
         feature_dim: 0,
         features: Vec::new(),
         cluster_ids: Vec::new(),
@@ -247,6 +284,15 @@ pub fn surface_splats(points: &[crate::scene::Point3]) -> GaussianCloud {
 /// Trains RGB then instance features on the synthetic scene with the oracle's masks.
 fn train(args: &AblationArgs) -> Result<(GaussianCloud, Option<Vec<f32>>), BoxError> {
     use crate::splat::features::{DEFAULT_FEATURE_DIM, InstanceConfig};
+    if !(args.splat_scale > 0.0 && args.splat_scale.is_finite()) {
+        return Err(format!("--splat-scale {} must be > 0", args.splat_scale).into());
+    }
+    if !(args.splat_opacity > 0.0 && args.splat_opacity < 1.0) {
+        return Err(format!("--splat-opacity {} must be in (0, 1)", args.splat_opacity).into());
+    }
+    if !(args.splat_flatness > 0.0 && args.splat_flatness <= 1.0) {
+        return Err(format!("--splat-flatness {} must be in (0, 1]", args.splat_flatness).into());
+    }
     if args.feature_iterations < 2 {
         return Err("--feature-iterations must be at least 2".into());
     }
@@ -289,8 +335,22 @@ fn train(args: &AblationArgs) -> Result<(GaussianCloud, Option<Vec<f32>>), BoxEr
         instance,
         ..Default::default()
     };
-    let init = (args.rgb_iterations == 0)
-        .then(|| crate::splat::train::Init::Cloud(surface_splats(&ds.points)));
+    let init = if let Some(path) = &args.init {
+        let (mut cloud, _) = read_cloud(path)?;
+        cloud.feature_dim = 0;
+        cloud.features.clear();
+        cloud.cluster_ids.clear();
+        Some(crate::splat::train::Init::Cloud(cloud))
+    } else {
+        (args.rgb_iterations == 0).then(|| {
+            crate::splat::train::Init::Cloud(surface_splats(
+                &ds.points,
+                args.splat_scale,
+                args.splat_opacity,
+                args.splat_flatness,
+            ))
+        })
+    };
     let ctx = crate::splat::GpuContext::new(args.adapter)?;
     eprintln!(
         "training on {}: {} views at 1/{}, {} RGB + {} feature iterations",
@@ -397,6 +457,41 @@ pub fn run(args: AblationArgs) -> CliResult {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn surface_splats_are_discs_in_the_surface_with_the_given_size_and_opacity() {
+        // A 6 × 6 grid at 0.1 m on a tilted plane with normal n.
+        let n = glam::Vec3::new(0.0, 0.6, 0.8);
+        let (u, v) = (glam::Vec3::X, n.cross(glam::Vec3::X));
+        let points: Vec<crate::scene::Point3> = (0..36)
+            .map(|i| {
+                let p = 0.1 * ((i % 6) as f32 * u + (i / 6) as f32 * v);
+                crate::scene::Point3 {
+                    xyz: p.to_array().map(|c| c as f64),
+                    rgb: [200, 100, 50],
+                }
+            })
+            .collect();
+        let c = surface_splats(&points, 0.5, 0.9, 0.1);
+        assert_eq!(c.len(), 36);
+        for i in 0..36 {
+            let s = c.log_scales[i].map(f32::exp);
+            // RMS distance to the 3 nearest grid points: between 0.1 and √2·0.1.
+            assert!((0.049..=0.0708).contains(&s[0]) && s[0] == s[1], "{s:?}");
+            assert!((s[2] - 0.1 * s[0]).abs() < 1e-6, "{s:?}");
+            let o = 1.0 / (1.0 + (-c.opacity_logits[i]).exp());
+            assert!((o - 0.9).abs() < 1e-5);
+            let [w, x, y, z] = c.rotations[i];
+            let axis = glam::Quat::from_xyzw(x, y, z, w) * glam::Vec3::Z;
+            assert!(
+                axis.dot(n).abs() > 0.999,
+                "splat {i}: thin axis {axis} against {n}"
+            );
+        }
+        let ball = surface_splats(&points, 0.5, 0.9, 1.0);
+        assert!(ball.rotations.iter().all(|q| *q == [1.0, 0.0, 0.0, 0.0]));
+        assert!(ball.log_scales.iter().all(|s| s[0] == s[2]));
+    }
 
     #[test]
     fn gaussians_take_the_nearest_gt_instance_within_the_radius() {

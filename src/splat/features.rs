@@ -13,7 +13,10 @@
 //! its gradient added to the RGB loss gradient image, then the usual backward and Adam step.
 //! Geometry and colour are frozen by default, as OpenGaussian does: their learning rates are
 //! zero (so they stay bit-identical), the RGB loss is not computed, and densification and
-//! opacity resets stop. Before the phase the feature learning rate is zero.
+//! opacity resets stop. Before the phase the feature learning rate is zero. While geometry is
+//! frozen, half of the feature iterations render with shrunken scales and opacities
+//! ([`Rescale`], OpenGaussian's trick), so that each Gaussian, not only each pixel's blend,
+//! is pulled to its mask's feature.
 //!
 //! Feature initialisation: when the initial Gaussians carry no features (sparse points,
 //! random points, or an RGB-only cloud) each feature is drawn uniformly from
@@ -50,6 +53,80 @@ pub struct InstanceConfig {
     pub grad_norm_until: u32,
     /// Half-width of the uniform random feature initialisation.
     pub feature_init: f32,
+    /// Random shrinking of the feature render (OpenGaussian's rescale), while geometry is
+    /// frozen.
+    pub rescale: Rescale,
+}
+
+/// OpenGaussian's stochastic rescaling of the feature render: on a share `probability` of the
+/// feature iterations every scale is multiplied by `max(min_scale, U)` and every opacity by
+/// `max(min_opacity, U)`, `U` uniform on [0, 1) (public code: 0.5, 0.7, 0.5).
+///
+/// Why it matters: a pixel's rendered feature is a blend `Σ w_g f_g` of the Gaussians it
+/// sees, and the mask losses only constrain the blend. Any per-Gaussian variation the blend
+/// weights cancel gets no gradient, so the random initialisation of overlapping Gaussians
+/// survives training. Changing the weights from one iteration to the next (smaller
+/// footprints, more transparency, which lets the Gaussians behind through) leaves a
+/// consistent solution only where each Gaussian itself carries its mask's feature.
+/// Only used with frozen geometry: the shrunken render is not the scene's colour image.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct Rescale {
+    /// Share of the feature iterations that render shrunken (0 = off).
+    pub probability: f32,
+    /// Lower bound of the scale factor.
+    pub min_scale: f32,
+    /// Lower bound of the opacity factor.
+    pub min_opacity: f32,
+}
+
+impl Default for Rescale {
+    fn default() -> Self {
+        Rescale {
+            probability: 0.5,
+            min_scale: 0.7,
+            min_opacity: 0.5,
+        }
+    }
+}
+
+impl Rescale {
+    /// No rescaling.
+    pub fn off() -> Rescale {
+        Rescale {
+            probability: 0.0,
+            ..Rescale::default()
+        }
+    }
+
+    /// (scale factor, opacity factor) for one iteration.
+    pub fn draw(&self, rng: &mut impl rand::Rng) -> (f32, f32) {
+        if self.probability <= 0.0 || rng.random::<f32>() >= self.probability {
+            return (1.0, 1.0);
+        }
+        let s = rng.random::<f32>().max(self.min_scale);
+        let o = rng.random::<f32>().max(self.min_opacity);
+        (s, o)
+    }
+
+    /// Refuses a probability outside [0, 1] and factors outside (0, 1].
+    pub fn validate(&self) -> Result<(), String> {
+        if !(0.0..=1.0).contains(&self.probability) {
+            return Err(format!(
+                "probability {} must be in [0, 1]",
+                self.probability
+            ));
+        }
+        for (name, v) in [
+            ("min_scale", self.min_scale),
+            ("min_opacity", self.min_opacity),
+        ] {
+            if !(v > 0.0 && v <= 1.0) {
+                return Err(format!("{name} {v} must be in (0, 1]"));
+            }
+        }
+        Ok(())
+    }
 }
 
 impl Default for InstanceConfig {
@@ -62,6 +139,7 @@ impl Default for InstanceConfig {
             grad_norm_from: 35_000,
             grad_norm_until: 40_000,
             feature_init: 0.5,
+            rescale: Rescale::default(),
         }
     }
 }
@@ -168,6 +246,49 @@ pub fn save_grad_norm(path: &Path, stat: &GradNormStat) -> Result<(), SplatError
 mod tests {
     use super::*;
     use crate::cluster::features::InstanceLoss;
+
+    #[test]
+    fn rescale_draws_within_its_bounds_at_its_rate_and_validates() {
+        use rand::SeedableRng;
+        let r = Rescale::default();
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
+        let draws: Vec<(f32, f32)> = (0..4000).map(|_| r.draw(&mut rng)).collect();
+        let shrunk: Vec<_> = draws.iter().filter(|d| **d != (1.0, 1.0)).collect();
+        let rate = shrunk.len() as f64 / draws.len() as f64;
+        assert!((rate - 0.5).abs() < 0.03, "rate {rate}");
+        assert!(
+            shrunk
+                .iter()
+                .all(|(s, o)| (0.7..1.0).contains(s) && (0.5..1.0).contains(o))
+        );
+        // max(0.7, U) sits on its floor 70 % of the time.
+        let floor = shrunk.iter().filter(|(s, _)| *s == 0.7).count() as f64 / shrunk.len() as f64;
+        assert!((floor - 0.7).abs() < 0.04, "floor share {floor}");
+        let off = Rescale::off();
+        assert!((0..100).all(|_| off.draw(&mut rng) == (1.0, 1.0)));
+        assert!(r.validate().is_ok());
+        for bad in [
+            Rescale {
+                probability: 1.5,
+                ..r
+            },
+            Rescale {
+                min_scale: 0.0,
+                ..r
+            },
+            Rescale {
+                min_opacity: 1.2,
+                ..r
+            },
+        ] {
+            assert!(bad.validate().is_err(), "{bad:?}");
+        }
+        let cfg: TrainConfig = serde_json::from_str(
+            r#"{"feature_dim": 6, "instance": {"rescale": {"probability": 0}}}"#,
+        )
+        .unwrap();
+        assert_eq!(cfg.instance.rescale, Rescale::off());
+    }
 
     #[test]
     fn instance_config_scales_the_schedule_and_parses_partial_json() {

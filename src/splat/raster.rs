@@ -166,7 +166,12 @@ fn camera_uniform(
             slot_cap.min(u32::MAX as u64) as u32,
             channels,
         ],
-        cfg3: [opts.accumulate_stats as u32, 0, 0, 0],
+        cfg3: [
+            opts.accumulate_stats as u32,
+            st.scale_modifier.to_bits(),
+            st.opacity_modifier.to_bits(),
+            0,
+        ],
     }
 }
 
@@ -707,6 +712,9 @@ mod tests {
                 antialias: aa,
                 background: [0.1, 0.2, 0.3],
                 feature_dim: fd,
+                // One scene with the feature phase's shrunken scales and opacities.
+                scale_modifier: if seed == 1 { 0.75 } else { 1.0 },
+                opacity_modifier: if seed == 1 { 0.6 } else { 1.0 },
             };
             let rows = random_rows(300, fd, seed as u64, 1.0);
             let rows32 = to_f32(&rows);
@@ -762,6 +770,8 @@ mod tests {
                 antialias: aa,
                 background: [0.3, 0.1, 0.2],
                 feature_dim: fd,
+                scale_modifier: if seed == 1 { 0.75 } else { 1.0 },
+                opacity_modifier: if seed == 1 { 0.6 } else { 1.0 },
             };
             let rows = random_rows(60, fd, 10 + seed as u64, 0.8);
             let rows32 = to_f32(&rows);

@@ -29,6 +29,11 @@ pub struct RenderSettings {
     pub background: [f32; 3],
     /// Number of feature channels carried per Gaussian.
     pub feature_dim: usize,
+    /// Every scale is multiplied by this (1 = as stored). The instance-feature phase renders
+    /// with random factors below 1 (see `crate::splat::features::Rescale`).
+    pub scale_modifier: f32,
+    /// Every opacity is multiplied by this (1 = as stored).
+    pub opacity_modifier: f32,
 }
 
 impl Default for RenderSettings {
@@ -38,6 +43,8 @@ impl Default for RenderSettings {
             antialias: false,
             background: [0.0; 3],
             feature_dim: 0,
+            scale_modifier: 1.0,
+            opacity_modifier: 1.0,
         }
     }
 }
@@ -182,10 +189,11 @@ fn project_state(row: &[f64], cam: &Camera, st: &RenderSettings) -> Option<ProjS
     }
     let qn = [q[0] / qlen, q[1] / qlen, q[2] / qlen, q[3] / qlen];
     let rq = quat_to_mat(qn);
+    let ks = st.scale_modifier as f64;
     let s = [
-        row[LOG_SCALE].exp(),
-        row[LOG_SCALE + 1].exp(),
-        row[LOG_SCALE + 2].exp(),
+        row[LOG_SCALE].exp() * ks,
+        row[LOG_SCALE + 1].exp() * ks,
+        row[LOG_SCALE + 2].exp() * ks,
     ];
     let mut m = rq;
     for r in m.iter_mut() {
@@ -283,7 +291,7 @@ fn project_state(row: &[f64], cam: &Camera, st: &RenderSettings) -> Option<ProjS
         out: Projected {
             mean,
             conic,
-            opacity: sig * comp,
+            opacity: st.opacity_modifier as f64 * sig * comp,
             depth: z,
             radius,
             rect,
@@ -518,9 +526,10 @@ fn project_backward(
     }
     g[FEAT..FEAT + st.feature_dim].copy_from_slice(&d_color[3..3 + st.feature_dim]);
 
-    // Opacity: sigmoid(logit) * compensation.
-    g[OPACITY] = d_opacity * s.comp * s.sig * (1.0 - s.sig);
-    let d_comp = d_opacity * s.sig;
+    // Opacity: modifier * sigmoid(logit) * compensation.
+    let om = st.opacity_modifier as f64;
+    g[OPACITY] = d_opacity * om * s.comp * s.sig * (1.0 - s.sig);
+    let d_comp = d_opacity * om * s.sig;
 
     // Conic = inverse of the dilated 2D covariance (a, b, c).
     let (a, b, c) = (s.a0 + DILATION, s.b, s.c0 + DILATION);
@@ -691,11 +700,23 @@ mod tests {
     /// Central differences of the weighted image sum against the analytic gradient, for every
     /// parameter of every Gaussian. Returns (max abs error, max abs gradient).
     fn check_fd(antialias: bool, feature_dim: usize, seed: u64) -> (f64, f64) {
+        check_fd_with(antialias, feature_dim, seed, (1.0, 1.0))
+    }
+
+    /// [`check_fd`] with (scale, opacity) modifiers.
+    fn check_fd_with(
+        antialias: bool,
+        feature_dim: usize,
+        seed: u64,
+        (scale_modifier, opacity_modifier): (f32, f32),
+    ) -> (f64, f64) {
         let st = RenderSettings {
             sh_degree: 3,
             antialias,
             background: [0.2, 0.3, 0.4],
             feature_dim,
+            scale_modifier,
+            opacity_modifier,
         };
         let cam = test_camera();
         let rows = random_rows(6, feature_dim, seed);
@@ -739,6 +760,32 @@ mod tests {
         let (err, g) = check_fd(true, 2, 2);
         assert!(g > 1e-3);
         assert!(err < 1e-3);
+    }
+
+    #[test]
+    fn reference_backward_with_scale_and_opacity_modifiers_matches_finite_differences() {
+        let (err, g) = check_fd_with(true, 3, 5, (0.7, 0.6));
+        assert!(g > 1e-3);
+        assert!(err < 1e-3);
+    }
+
+    #[test]
+    fn modifiers_shrink_the_footprint_and_the_opacity() {
+        let cam = test_camera();
+        let rows = random_rows(1, 0, 3);
+        let plain = RenderSettings::default();
+        let p = project(&rows, &cam, &plain).expect("visible");
+        let scaled = RenderSettings {
+            scale_modifier: 0.5,
+            opacity_modifier: 0.5,
+            ..Default::default()
+        };
+        let q = project(&rows, &cam, &scaled).expect("visible");
+        assert!((q.opacity - 0.5 * p.opacity).abs() < 1e-12);
+        // The conic is the inverse covariance: halving the scales (a quarter of Σ, plus the
+        // fixed dilation) makes it larger.
+        assert!(q.conic[0] > 2.0 * p.conic[0] && q.conic[2] > 2.0 * p.conic[2]);
+        assert!(q.radius <= p.radius);
     }
 
     #[test]

@@ -115,6 +115,7 @@ pub fn render_cloud(
         antialias: opts.antialias,
         background: opts.background,
         feature_dim: cloud.feature_dim,
+        ..Default::default()
     };
     r.forward(
         ctx,

@@ -353,6 +353,9 @@ fn check_instance(cfg: &TrainConfig) -> Result<(), SplatError> {
     if !(ic.feature_init.is_finite() && ic.feature_init >= 0.0) {
         return bad(format!("feature_init {} must be ≥ 0", ic.feature_init));
     }
+    ic.rescale
+        .validate()
+        .map_err(|m| SplatError::invalid("instance.rescale", m))?;
     let l = &ic.loss;
     if !(l.smooth_weight >= 0.0 && l.contrast_weight >= 0.0 && l.contrast_eps >= 0.0) {
         return bad("loss weights and contrast_eps must be ≥ 0".into());
@@ -391,6 +394,7 @@ fn eval_settings(cfg: &TrainConfig, it: u32, feature_dim: usize) -> RenderSettin
         antialias: cfg.antialias,
         background: cfg.background,
         feature_dim,
+        ..Default::default()
     }
 }
 
@@ -590,18 +594,29 @@ pub(crate) fn train_impl(
         } else {
             cfg.background
         };
+        let feature_phase = with_masks && it > ic.feature_from;
+        let frozen = feature_phase && ic.freeze_geometry;
+        // With geometry frozen nothing but the features sees this render, so it may shrink.
+        let (scale_modifier, opacity_modifier) = if frozen {
+            let mut rr = ChaCha8Rng::seed_from_u64(
+                cfg.seed ^ 0x0005_CA1E ^ (it as u64).wrapping_mul(0xA24B_AED4_963E_E407),
+            );
+            ic.rescale.draw(&mut rr)
+        } else {
+            (1.0, 1.0)
+        };
         let settings = RenderSettings {
             sh_degree: degree,
             antialias: cfg.antialias,
             background,
             feature_dim: fd,
+            scale_modifier,
+            opacity_modifier,
         };
         let opts = RenderOptions {
             settings: settings.clone(),
             ..Default::default()
         };
-        let feature_phase = with_masks && it > ic.feature_from;
-        let frozen = feature_phase && ic.freeze_geometry;
         if feature_phase && feature_t0.is_none() {
             feature_t0 = Some(Instant::now());
         }
