@@ -40,12 +40,20 @@ pub struct AblationArgs {
     /// Where to write the trained Gaussians (`features.ply` + `features.grad_norm.npy`).
     #[arg(long)]
     pub out: Option<PathBuf>,
-    /// RGB iterations before the feature phase. 0 (the default): no RGB training; the
-    /// Gaussians are the scene's sparse surface points as small opaque splats (scale half the
-    /// mean distance to 3 neighbours), which isolates the clustering from reconstruction
-    /// quality and keeps the run short on a CPU adapter.
-    #[arg(long, default_value_t = 0)]
+    /// RGB iterations before the feature phase (300). From the surface splats (`--rgb-init
+    /// splats`, below) without densification they close the splats' gaps (held-out PSNR
+    /// 13 → 25 dB on `room`) while keeping one Gaussian per surface point; 0 trains the
+    /// features on the splats as they are.
+    #[arg(long, default_value_t = 300)]
     pub rgb_iterations: u32,
+    /// What the RGB phase starts from: `splats` (the surface splats below) or `points` (3DGS's
+    /// initialisation of the sparse points, with densification).
+    #[arg(long, value_enum, default_value_t = RgbInit::Splats)]
+    pub rgb_init: RgbInit,
+    /// Last densification iteration of the RGB phase (default: none from `splats`, the whole
+    /// phase from `points`).
+    #[arg(long)]
+    pub densify_until: Option<u32>,
     /// Without RGB training: each surface splat's scale as a multiple of the RMS distance to
     /// its 3 nearest points.
     #[arg(long, default_value_t = 0.5)]
@@ -90,6 +98,15 @@ pub struct AblationArgs {
     pub adapter: Option<usize>,
 }
 
+/// The Gaussians the RGB phase of the ablation starts from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum RgbInit {
+    /// The surface splats (`surface_splats`), one per sparse point.
+    Splats,
+    /// 3DGS's initialisation of the sparse points (`reconstruct`'s).
+    Points,
+}
+
 /// One row of the table.
 #[derive(Debug, Clone, serde::Serialize)]
 pub struct AblationRow {
@@ -102,6 +119,16 @@ pub struct AblationRow {
     pub seconds: f64,
     pub n_gaussians: usize,
     pub n_scored: usize,
+}
+
+/// The merge stage of the "+ merge" rows: on, at separation 3 (best of 2, 2.5, 3 and 4 on
+/// the trained `room` features; 4 chains the room into 6 clusters).
+pub fn ablation_merge() -> crate::cluster::MergeConfig {
+    crate::cluster::MergeConfig {
+        enabled: true,
+        separation: 3.0,
+        ..Default::default()
+    }
 }
 
 /// The compared configurations: (row name, config), each with `overlay` (a partial
@@ -148,6 +175,23 @@ pub fn methods(
             ClusterConfig {
                 seed,
                 sampling: Sampling::Fps,
+                ..ClusterConfig::public_code()
+            },
+        ),
+        (
+            "Control-Follow + FPFH, public-code settings + merge",
+            ClusterConfig {
+                seed,
+                merge: ablation_merge(),
+                ..ClusterConfig::public_code()
+            },
+        ),
+        (
+            "Control-Follow + FPS, public-code settings + merge",
+            ClusterConfig {
+                seed,
+                sampling: Sampling::Fps,
+                merge: ablation_merge(),
                 ..ClusterConfig::public_code()
             },
         ),
@@ -330,7 +374,13 @@ fn train(args: &AblationArgs) -> Result<(GaussianCloud, Option<Vec<f32>>), BoxEr
         sh_degree: 1,
         feature_dim: DEFAULT_FEATURE_DIM,
         feature_lr: args.feature_lr,
-        densify_until: from,
+        densify_until: args
+            .densify_until
+            .unwrap_or(match args.rgb_init {
+                RgbInit::Splats => 0,
+                RgbInit::Points => from,
+            })
+            .min(from),
         seed: args.seed,
         instance,
         ..Default::default()
@@ -342,7 +392,7 @@ fn train(args: &AblationArgs) -> Result<(GaussianCloud, Option<Vec<f32>>), BoxEr
         cloud.cluster_ids.clear();
         Some(crate::splat::train::Init::Cloud(cloud))
     } else {
-        (args.rgb_iterations == 0).then(|| {
+        (args.rgb_iterations == 0 || args.rgb_init == RgbInit::Splats).then(|| {
             crate::splat::train::Init::Cloud(surface_splats(
                 &ds.points,
                 args.splat_scale,

@@ -1,0 +1,122 @@
+//! `gaussiangraph eval clusters`: the ablation table in one command, end to end on the `tiny`
+//! synthetic scene (RGB phase from the surface splats, feature phase, seven clustering rows),
+//! the reuse of its `features.ply`, and its refusals of bad flags.
+
+#[path = "common/eval.rs"]
+mod eval_common;
+#[path = "common/splat.rs"]
+mod splat_common;
+
+use std::process::{Command, Output};
+
+fn eval_clusters(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_gaussiangraph"))
+        .args(["eval", "clusters"])
+        .args(args)
+        .output()
+        .expect("binary runs")
+}
+
+/// The JSON rows of stdout (one per method).
+fn rows(out: &Output) -> Vec<serde_json::Value> {
+    String::from_utf8_lossy(&out.stdout)
+        .lines()
+        .filter(|l| l.starts_with('{'))
+        .map(|l| serde_json::from_str(l).expect("a JSON row"))
+        .collect()
+}
+
+#[test]
+fn eval_clusters_trains_clusters_and_scores_every_method() {
+    if splat_common::gpu().is_none() {
+        return;
+    }
+    let (dir, synth) = eval_common::synth_tiny(3);
+    let out_dir = tempfile::tempdir().unwrap();
+    let gt = dir.path().to_str().unwrap();
+    let out = eval_clusters(&[
+        "--gt",
+        gt,
+        "--out",
+        out_dir.path().to_str().unwrap(),
+        "--downscale",
+        "2",
+        "--rgb-iterations",
+        "30",
+        "--feature-iterations",
+        "40",
+    ]);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{stderr}");
+    assert!(
+        stderr.contains("30 RGB + 40 feature iterations"),
+        "{stderr}"
+    );
+    let r = rows(&out);
+    let methods: Vec<&str> = r.iter().map(|v| v["method"].as_str().unwrap()).collect();
+    assert_eq!(methods.len(), 7, "{methods:?}");
+    assert!(methods[0].starts_with("k-means"));
+    assert!(methods[5].ends_with("+ merge") && methods[6].ends_with("+ merge"));
+    let n_objects = synth.scene.objects.len() as u64;
+    let n_gt = r[0]["n_gt"].as_u64().unwrap();
+    assert!(
+        n_gt > 1 && n_gt <= n_objects,
+        "{n_gt} GT objects scored of {n_objects}"
+    );
+    for v in &r {
+        let miou = v["miou"].as_f64().unwrap();
+        assert!((0.0..=1.0).contains(&miou), "{v}");
+        assert_eq!(v["n_gt"].as_u64().unwrap(), n_gt, "{v}");
+        // The RGB phase does not densify: one Gaussian per sparse point.
+        assert_eq!(v["n_gaussians"], r[0]["n_gaussians"]);
+        assert!(v["n_scored"].as_u64().unwrap() > 0);
+    }
+    let table = String::from_utf8_lossy(&out.stdout);
+    assert!(table.contains("| method | instance mIoU |"), "{table}");
+
+    // The written features re-cluster to the same table without training.
+    let ply = out_dir.path().join("features.ply");
+    assert!(ply.exists() && out_dir.path().join("features.grad_norm.npy").exists());
+    let again = eval_clusters(&["--gt", gt, "--gaussians", ply.to_str().unwrap()]);
+    assert!(again.status.success());
+    let r2 = rows(&again);
+    for (a, b) in r.iter().zip(&r2) {
+        assert_eq!(a["method"], b["method"]);
+        assert_eq!(a["miou"], b["miou"], "{a} / {b}");
+    }
+}
+
+#[test]
+fn eval_clusters_refuses_bad_flags_before_training() {
+    let (dir, _) = eval_common::synth_tiny(4);
+    let gt = dir.path().to_str().unwrap();
+    for (flags, needle) in [
+        (vec!["--splat-opacity", "1.5"], "--splat-opacity"),
+        (vec!["--splat-scale", "0"], "--splat-scale"),
+        (vec!["--splat-flatness", "2"], "--splat-flatness"),
+        (vec!["--feature-iterations", "1"], "--feature-iterations"),
+        (vec!["--rgb-init", "mesh"], "--rgb-init"),
+    ] {
+        let mut args = vec!["--gt", gt];
+        args.extend(flags.iter().copied());
+        let out = eval_clusters(&args);
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success(), "{flags:?} was accepted");
+        assert!(stderr.contains(needle), "{flags:?}: {stderr}");
+    }
+    // Refused by the training configuration's check, which needs an adapter to be reached.
+    if splat_common::gpu().is_some() {
+        let out = eval_clusters(&[
+            "--gt",
+            gt,
+            "--instance",
+            r#"{"rescale": {"probability": 2}}"#,
+        ]);
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success());
+        assert!(
+            stderr.contains("rescale") && stderr.contains("probability"),
+            "{stderr}"
+        );
+    }
+}
