@@ -96,6 +96,7 @@ fn eval_clusters_refuses_bad_flags_before_training() {
         (vec!["--splat-flatness", "2"], "--splat-flatness"),
         (vec!["--feature-iterations", "1"], "--feature-iterations"),
         (vec!["--rgb-init", "mesh"], "--rgb-init"),
+        (vec!["--feature-dim", "17"], "--feature-dim"),
     ] {
         let mut args = vec!["--gt", gt];
         args.extend(flags.iter().copied());

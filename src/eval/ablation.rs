@@ -69,6 +69,9 @@ pub struct AblationArgs {
     /// their second half.
     #[arg(long, default_value_t = 600)]
     pub feature_iterations: u32,
+    /// Instance-feature channels (the paper's 6; at most 16).
+    #[arg(long, default_value_t = crate::splat::features::DEFAULT_FEATURE_DIM)]
+    pub feature_dim: usize,
     /// Image scale 1/N for training.
     #[arg(long, default_value_t = 2)]
     pub downscale: u32,
@@ -327,7 +330,7 @@ pub fn surface_splats(
 
 /// Trains RGB then instance features on the synthetic scene with the oracle's masks.
 fn train(args: &AblationArgs) -> Result<(GaussianCloud, Option<Vec<f32>>), BoxError> {
-    use crate::splat::features::{DEFAULT_FEATURE_DIM, InstanceConfig};
+    use crate::splat::features::InstanceConfig;
     if !(args.splat_scale > 0.0 && args.splat_scale.is_finite()) {
         return Err(format!("--splat-scale {} must be > 0", args.splat_scale).into());
     }
@@ -336,6 +339,14 @@ fn train(args: &AblationArgs) -> Result<(GaussianCloud, Option<Vec<f32>>), BoxEr
     }
     if !(args.splat_flatness > 0.0 && args.splat_flatness <= 1.0) {
         return Err(format!("--splat-flatness {} must be in (0, 1]", args.splat_flatness).into());
+    }
+    if !(1..=crate::splat::layout::MAX_FEATURES).contains(&args.feature_dim) {
+        return Err(format!(
+            "--feature-dim {} must be in 1..={}",
+            args.feature_dim,
+            crate::splat::layout::MAX_FEATURES
+        )
+        .into());
     }
     if args.feature_iterations < 2 {
         return Err("--feature-iterations must be at least 2".into());
@@ -372,7 +383,7 @@ fn train(args: &AblationArgs) -> Result<(GaussianCloud, Option<Vec<f32>>), BoxEr
         iterations: total,
         downscale: args.downscale,
         sh_degree: 1,
-        feature_dim: DEFAULT_FEATURE_DIM,
+        feature_dim: args.feature_dim,
         feature_lr: args.feature_lr,
         densify_until: args
             .densify_until
