@@ -54,14 +54,14 @@ pub struct AblationArgs {
     /// phase from `points`).
     #[arg(long)]
     pub densify_until: Option<u32>,
-    /// Without RGB training: each surface splat's scale as a multiple of the RMS distance to
+    /// Each surface splat's scale as a multiple of the RMS distance to
     /// its 3 nearest points.
     #[arg(long, default_value_t = 0.5)]
     pub splat_scale: f32,
-    /// Without RGB training: each surface splat's opacity.
+    /// Each surface splat's opacity.
     #[arg(long, default_value_t = 0.88)]
     pub splat_opacity: f32,
-    /// Without RGB training: each surface splat's extent along the surface normal (PCA over
+    /// Each surface splat's extent along the surface normal (PCA over
     /// 8 neighbours) as a fraction of its extent in the surface (1 = a ball, < 1 a disc).
     #[arg(long, default_value_t = 1.0)]
     pub splat_flatness: f32,
