@@ -68,7 +68,10 @@ fn eval_clusters_trains_clusters_and_scores_every_method() {
         assert!((0.0..=1.0).contains(&miou), "{v}");
         assert_eq!(v["n_gt"].as_u64().unwrap(), n_gt, "{v}");
         // The RGB phase does not densify: one Gaussian per sparse point.
-        assert_eq!(v["n_gaussians"], r[0]["n_gaussians"]);
+        assert_eq!(
+            v["n_gaussians"].as_u64().unwrap(),
+            synth.sparse_points as u64
+        );
         assert!(v["n_scored"].as_u64().unwrap() > 0);
     }
     let table = String::from_utf8_lossy(&out.stdout);

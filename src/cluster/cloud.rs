@@ -75,8 +75,7 @@ pub struct ClusterArgs {
 }
 
 pub fn cli(args: ClusterArgs) -> crate::cli::CliResult {
-    let bytes = std::fs::read(&args.ply).map_err(|e| format!("{}: {e}", args.ply.display()))?;
-    let mut cloud = crate::scene::read_ply(&bytes, &args.ply.display().to_string())?;
+    let mut cloud = crate::splat::cli::read_ply_file(&args.ply)?;
     let grad_path = args
         .grad_norm
         .clone()

@@ -269,8 +269,7 @@ pub fn score(
 type BoxError = Box<dyn std::error::Error + Send + Sync>;
 
 fn read_cloud(path: &Path) -> Result<(GaussianCloud, Option<Vec<f32>>), BoxError> {
-    let bytes = std::fs::read(path).map_err(|e| format!("{}: {e}", path.display()))?;
-    let cloud = crate::scene::read_ply(&bytes, &path.display().to_string())?;
+    let cloud = crate::splat::cli::read_ply_file(path)?;
     let grad = crate::cluster::cloud::read_grad_norm(
         &crate::splat::features::grad_norm_path(path),
         cloud.len(),
@@ -397,7 +396,7 @@ fn train(args: &AblationArgs) -> Result<(GaussianCloud, Option<Vec<f32>>), BoxEr
         ..Default::default()
     };
     let init = if let Some(path) = &args.init {
-        let (mut cloud, _) = read_cloud(path)?;
+        let mut cloud = crate::splat::cli::read_ply_file(path)?;
         cloud.feature_dim = 0;
         cloud.features.clear();
         cloud.cluster_ids.clear();

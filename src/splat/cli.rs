@@ -158,7 +158,10 @@ fn load_dataset(root: &std::path::Path) -> Result<crate::scene::Dataset, BoxErro
     Ok(ds)
 }
 
-fn read_ply_file(path: &std::path::Path) -> Result<crate::scene::GaussianCloud, BoxError> {
+/// Read a Gaussian .ply from `path`; errors name the file.
+pub(crate) fn read_ply_file(
+    path: &std::path::Path,
+) -> Result<crate::scene::GaussianCloud, BoxError> {
     let bytes = std::fs::read(path).map_err(|e| format!("{}: {e}", path.display()))?;
     Ok(crate::scene::read_ply(&bytes, &path.display().to_string())?)
 }

@@ -62,13 +62,13 @@ pub struct InstanceConfig {
 /// feature iterations every scale is multiplied by `max(min_scale, U)` and every opacity by
 /// `max(min_opacity, U)`, `U` uniform on [0, 1) (public code: 0.5, 0.7, 0.5).
 ///
-/// Why it matters: a pixel's rendered feature is a blend `Σ w_g f_g` of the Gaussians it
-/// sees, and the mask losses only constrain the blend. Any per-Gaussian variation the blend
-/// weights cancel gets no gradient, so the random initialisation of overlapping Gaussians
-/// survives training. Changing the weights from one iteration to the next (smaller
-/// footprints, more transparency, which lets the Gaussians behind through) leaves a
-/// consistent solution only where each Gaussian itself carries its mask's feature.
-/// Only used with frozen geometry: the shrunken render is not the scene's colour image.
+/// The idea: a pixel's rendered feature is a blend `Σ w_g f_g` of the Gaussians it sees, and
+/// the mask losses only constrain the blend, so per-Gaussian variation that the weights cancel
+/// gets no gradient. Changing the weights from one iteration to the next (smaller footprints,
+/// more transparency) leaves a consistent solution only where each Gaussian carries its mask's
+/// feature. Measured: a small gain on the opaque three-object test scene, 2–4 mIoU points on
+/// the ablation's room (README, Instance features). Only used with frozen geometry: the
+/// shrunken render is not the scene's colour image.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct Rescale {
@@ -101,7 +101,7 @@ impl Rescale {
 
     /// (scale factor, opacity factor) for one iteration.
     pub fn draw(&self, rng: &mut impl rand::Rng) -> (f32, f32) {
-        if self.probability <= 0.0 || rng.random::<f32>() >= self.probability {
+        if rng.random::<f32>() >= self.probability {
             return (1.0, 1.0);
         }
         let s = rng.random::<f32>().max(self.min_scale);

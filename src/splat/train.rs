@@ -379,8 +379,6 @@ fn check_instance(cfg: &TrainConfig) -> Result<(), SplatError> {
     Ok(())
 }
 
-/// First iteration that no longer densifies: `densify_until`, or the start of the feature phase
-/// when that freezes the geometry.
 /// SH degree in use at iteration `it` (raised every `sh_increase_interval`).
 fn sh_degree_at(cfg: &TrainConfig, it: u32) -> u32 {
     (it.saturating_sub(1) / cfg.sh_increase_interval.max(1)).min(cfg.sh_degree)
@@ -398,6 +396,8 @@ fn eval_settings(cfg: &TrainConfig, it: u32, feature_dim: usize) -> RenderSettin
     }
 }
 
+/// First iteration that no longer densifies: `densify_until`, or the start of the feature phase
+/// when that freezes the geometry.
 fn densify_end(cfg: &TrainConfig, with_masks: bool) -> u32 {
     if with_masks && cfg.instance.freeze_geometry {
         cfg.densify_until.min(cfg.instance.feature_from + 1)
@@ -577,6 +577,16 @@ pub(crate) fn train_impl(
         };
     let test_views: Vec<(Camera, &Image)> =
         test_idx.iter().map(|&i| (cams[i], &images[i])).collect();
+    // Held-out (PSNR, SSIM) of `scene` after iteration `it`.
+    let score_held_out = |renderer: &mut Renderer, scene: &GpuScene, it: u32| {
+        evaluate(
+            ctx,
+            renderer,
+            scene,
+            &test_views,
+            &eval_settings(cfg, it, fd),
+        )
+    };
     let densify_stop = densify_end(cfg, with_masks);
     let mut feature_iterations = 0u32;
     let mut feature_losses: Vec<f64> = Vec::new();
@@ -774,13 +784,7 @@ pub(crate) fn train_impl(
             && (it == cfg.iterations
                 || (cfg.eval_interval > 0 && it.is_multiple_of(cfg.eval_interval)));
         if eval_now {
-            let (p, s) = evaluate(
-                ctx,
-                &mut renderer,
-                &scene,
-                &test_views,
-                &eval_settings(cfg, it, fd),
-            )?;
+            let (p, s) = score_held_out(&mut renderer, &scene, it)?;
             report.test_psnr = Some(p);
             report.test_ssim = Some(s);
             last_eval = (Some(p), Some(s));
@@ -796,13 +800,7 @@ pub(crate) fn train_impl(
     // Resuming a finished run trains nothing; it still reports the held-out figures of the
     // Gaussians it returns (the way to re-score a checkpoint after a loader change).
     if start >= cfg.iterations && start > 0 && !test_idx.is_empty() {
-        let (p, s) = evaluate(
-            ctx,
-            &mut renderer,
-            &scene,
-            &test_views,
-            &eval_settings(cfg, it, fd),
-        )?;
+        let (p, s) = score_held_out(&mut renderer, &scene, it)?;
         last_eval = (Some(p), Some(s));
     }
     let elapsed = t0.elapsed().as_secs_f64();
