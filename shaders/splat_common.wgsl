@@ -10,7 +10,7 @@
 //   cfg       row stride, feature dim, active SH degree, antialias flag
 //   cfg2      select mode (0 all, 1 only select_ids == value), select value, slot capacity, channels
 //   cfg3      accumulate densification statistics flag, scale modifier (f32 bits),
-//             opacity modifier (f32 bits), unused
+//             opacity modifier (f32 bits), depth threshold τ (f32 bits; 0 = expected depth)
 // Chunk uniform: first Gaussian of the chunk, Gaussians in the chunk.
 
 struct Camera {

@@ -3,7 +3,9 @@
 // Bindings: 0 uniform Camera (dims, background),
 //   1 geo_a, 2 geo_b, 3 colors (read, per slot), 4 isect_vals (read: slots sorted by tile, then
 //   depth), 5 ranges (read, per tile [start, end)),
-//   6 out_img (write: CHANNELS colour/feature planes, then expected depth, then alpha; planar
+//   6 out_img (write: CHANNELS colour/feature planes, then expected depth (with a threshold
+//   τ = bitcast(cfg3.w) > 0: z of the splat at which transmittance first falls below τ, else
+//   0), then alpha; planar
 //   width × height each), 7 final_t (write, per pixel transmittance), 8 last_idx (write, per
 //   pixel: 1 + index within its tile's range of the last Gaussian composited, 0 if none).
 // Threads: one 64-thread workgroup per 16×16 tile; thread t owns the 4 pixels
@@ -64,6 +66,8 @@ fn main(
     var t = vec4<f32>(1.0);
     var acc: array<vec4<f32>, CHANNELS>;
     var depth = vec4<f32>(0.0);
+    let tau = bitcast<f32>(cam.cfg3.w);
+    let thresholded = tau > 0.0;
     var last = vec4<u32>(0u);
     if lid == 0u {
         atomicStore(&n_done, 0u);
@@ -116,7 +120,12 @@ fn main(
             for (var c = 0u; c < CHANNELS; c++) {
                 acc[c] += s_c[j * CHANNELS + c] * wgt;
             }
-            depth += gb.w * wgt;
+            if thresholded {
+                let crossed = contrib & (t >= vec4<f32>(tau)) & (next_t < vec4<f32>(tau));
+                depth = select(depth, vec4<f32>(gb.w), crossed);
+            } else {
+                depth += gb.w * wgt;
+            }
             t = select(t, next_t, contrib);
             last = select(last, vec4<u32>(seen), contrib);
             if all(done) {

@@ -631,6 +631,7 @@ impl App {
                 background: req.background,
                 antialias: req.antialias,
                 max_sh_degree: None,
+                depth_threshold: None,
             };
             let img =
                 crate::splat::render::render_cloud(&ctx, &cloud, &camera, &opts).map_err(|e| {

@@ -25,6 +25,71 @@ pub fn cluster_cloud(
     )
 }
 
+/// The views of the consensus stage: every dataset view `masks` has masks for, its camera at
+/// the downscale `cfg.max_side` asks for, the surface depth of `cloud` rendered there (the
+/// depth where the transmittance falls below `cfg.surface_transmittance`), and the
+/// mask map at `cfg.mask_level` (clamped to the view's coarsest) resampled to that size.
+/// Views without masks are left out. The Gaussians are uploaded once, without their features
+/// or higher SH bands (depth and alpha do not depend on them).
+pub fn consensus_views(
+    ctx: &crate::splat::GpuContext,
+    cloud: &GaussianCloud,
+    dataset: &crate::scene::Dataset,
+    masks: &dyn crate::cluster::features::MaskSource,
+    cfg: &super::consensus::ConsensusConfig,
+) -> Result<Vec<super::consensus::ConsensusView>, crate::splat::SplatError> {
+    use crate::splat::SplatError;
+    use crate::splat::camera::Camera;
+    let cams: Vec<Camera> = dataset
+        .views
+        .iter()
+        .map(|v| Camera::from_view(v, cfg.downscale(v.intrinsics.width, v.intrinsics.height)))
+        .collect();
+    let bare = GaussianCloud {
+        sh_rest: Vec::new(),
+        sh_degree: 0,
+        feature_dim: 0,
+        features: Vec::new(),
+        cluster_ids: Vec::new(),
+        ..cloud.clone()
+    };
+    let mut out = Vec::new();
+    crate::splat::render::render_cloud_views(
+        ctx,
+        &bare,
+        &cams,
+        &crate::splat::render::CloudRenderOptions {
+            depth_threshold: Some(cfg.surface_transmittance),
+            ..Default::default()
+        },
+        |i, r| {
+            let name = || dataset.views[i].name.clone();
+            let Some(p) = masks.masks(i).map_err(|e| SplatError::Masks {
+                view: name(),
+                message: e.to_string(),
+            })?
+            else {
+                return Ok(());
+            };
+            let cam = cams[i];
+            let mut vm =
+                crate::cluster::features::ViewMasks::from_perception(&p, cam.width, cam.height)
+                    .map_err(|e| SplatError::Masks {
+                        view: name(),
+                        message: e.to_string(),
+                    })?;
+            let level = (cfg.mask_level as usize).min(vm.levels.len() - 1);
+            out.push(super::consensus::ConsensusView {
+                camera: cam,
+                depth: super::consensus::ConsensusView::surface_depth(r.depth()),
+                masks: vm.levels.swap_remove(level),
+            });
+            Ok(())
+        },
+    )?;
+    Ok(out)
+}
+
 /// The Control statistic at `path` (a 1-D `.npy`, as `splat::features::save_grad_norm`
 /// writes it), or `None` when the file does not exist; its length must be `n`.
 pub fn read_grad_norm(path: &std::path::Path, n: usize) -> Result<Option<Vec<f32>>, String> {
@@ -72,6 +137,13 @@ pub struct ClusterArgs {
     /// Start from the public code's settings (`ClusterConfig::public_code()`).
     #[arg(long)]
     pub public_code: bool,
+    /// A scene folder of the daemon (`<data>/scenes/<id>`, with `input/` and the `perceive`
+    /// job's `perception/`): run the consensus stage over its views and masks.
+    #[arg(long)]
+    pub scene: Option<std::path::PathBuf>,
+    /// Adapter index for the consensus stage's depth renders.
+    #[arg(long)]
+    pub adapter: Option<usize>,
 }
 
 pub fn cli(args: ClusterArgs) -> crate::cli::CliResult {
@@ -97,7 +169,34 @@ pub fn cli(args: ClusterArgs) -> crate::cli::CliResult {
         }
         None => base,
     };
-    let c = cluster_cloud(&cloud, grad.as_deref(), &cfg)?;
+    let mut c = cluster_cloud(&cloud, grad.as_deref(), &cfg)?;
+    if let Some(dir) = &args.scene {
+        if !cfg.consensus.enabled {
+            return Err("--scene: the consensus stage is disabled in the config".into());
+        }
+        let dataset = crate::scene::load_dataset(
+            &dir.join("input"),
+            &crate::scene::LoadOptions {
+                strict: false,
+                decode_images: false,
+            },
+        )?;
+        let masks = crate::jobs::perceive::StoredMasks::open(dir, &dataset)?.ok_or_else(|| {
+            format!(
+                "{}: no perception/index.json (run a perceive job first)",
+                dir.display()
+            )
+        })?;
+        let ctx = crate::splat::GpuContext::new(args.adapter)?;
+        let views = consensus_views(&ctx, &cloud, &dataset, &masks, &cfg.consensus)?;
+        let input = super::ClusterInput {
+            positions: &cloud.positions,
+            features: &cloud.features,
+            feature_dim: cloud.feature_dim,
+            grad_norm: grad.as_deref(),
+        };
+        c = super::apply_consensus(&input, c, &views, &cfg.consensus)?;
+    }
     cloud.cluster_ids = c.labels.clone();
     let out = crate::scene::try_write_ply(&cloud)?;
     let tmp = args.out.with_extension("ply.tmp");

@@ -22,6 +22,7 @@
 pub mod bench;
 pub mod birch;
 pub mod cloud;
+pub mod consensus;
 pub mod control;
 pub mod features;
 pub mod follow;
@@ -345,6 +346,8 @@ pub struct ClusterConfig {
     pub refine: RefineConfig,
     pub merge: MergeConfig,
     pub kmeans: KmeansConfig,
+    /// Relabelling by the masks across views ([`consensus`]), after either method.
+    pub consensus: consensus::ConsensusConfig,
 }
 
 impl Default for ClusterConfig {
@@ -362,6 +365,7 @@ impl Default for ClusterConfig {
             refine: RefineConfig::default(),
             merge: MergeConfig::default(),
             kmeans: KmeansConfig::default(),
+            consensus: consensus::ConsensusConfig::default(),
         }
     }
 }
@@ -369,7 +373,8 @@ impl Default for ClusterConfig {
 impl ClusterConfig {
     /// The authors' public code, as far as it differs from the defaults: FPFH over every
     /// Gaussian at voxel 0.02 / radius 0.1 ranked by histogram mass, BIRCH threshold
-    /// (feature std + xyz std) / 2 with w = 1 and no global step, min-max normalised follow.
+    /// (feature std + xyz std) / 2 with w = 1 and no global step, min-max normalised follow,
+    /// and none of the later stages (refine, merge, consensus).
     pub fn public_code() -> Self {
         ClusterConfig {
             feature_weight: Some(1.0),
@@ -396,6 +401,10 @@ impl ClusterConfig {
             merge: MergeConfig {
                 enabled: false,
                 ..MergeConfig::default()
+            },
+            consensus: consensus::ConsensusConfig {
+                enabled: false,
+                ..Default::default()
             },
             ..ClusterConfig::default()
         }
@@ -495,7 +504,7 @@ impl ClusterConfig {
         if self.kmeans.iterations == 0 {
             return bad("kmeans.iterations", "must be at least 1");
         }
-        Ok(())
+        self.consensus.validate()
     }
 }
 
@@ -586,6 +595,7 @@ pub struct ClusterInfo {
 
 /// Counts and seconds per stage. Stages a method does not run stay 0.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
 pub struct ClusterStats {
     pub n_gaussians: usize,
     pub n_stable: usize,
@@ -610,11 +620,18 @@ pub struct ClusterStats {
     pub seconds_refine: f64,
     pub seconds_merge: f64,
     pub seconds_kmeans: f64,
+    /// The consensus stage: views it read (0 = not run), clusters after it, Gaussians it
+    /// moved, and its time (the depth renders not included).
+    pub consensus_views: usize,
+    pub n_after_consensus: usize,
+    pub consensus_changed: usize,
+    pub consensus_seen: usize,
+    pub seconds_consensus: f64,
     pub seconds_total: f64,
 }
 
 /// Labels per Gaussian plus a row per cluster.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 pub struct Clustering {
     pub labels: Vec<u32>,
     pub clusters: Vec<ClusterInfo>,
@@ -728,6 +745,35 @@ pub fn cluster(input: &ClusterInput<'_>, cfg: &ClusterConfig) -> Result<Clusteri
     };
     let (labels, clusters) = finish(input, labels);
     stats.seconds_total = t0.elapsed().as_secs_f64();
+    Ok(Clustering {
+        labels,
+        clusters,
+        stats,
+    })
+}
+
+/// `clustering` (of `input`) relabelled by mask consensus over `views` ([`consensus`]), with
+/// the clusters renumbered and their rows recomputed; a no-op when the stage is disabled or
+/// there are no views.
+pub fn apply_consensus(
+    input: &ClusterInput<'_>,
+    clustering: Clustering,
+    views: &[consensus::ConsensusView],
+    cfg: &consensus::ConsensusConfig,
+) -> Result<Clustering, ClusterError> {
+    if !cfg.enabled || views.is_empty() {
+        return Ok(clustering);
+    }
+    let t = Instant::now();
+    let (labels, st) = consensus::relabel(input.positions, &clustering.labels, views, cfg)?;
+    let (labels, clusters) = finish(input, labels);
+    let mut stats = clustering.stats;
+    stats.consensus_views = st.views;
+    stats.consensus_changed = st.changed;
+    stats.consensus_seen = st.seen;
+    stats.n_after_consensus = clusters.len();
+    stats.seconds_consensus = t.elapsed().as_secs_f64();
+    stats.seconds_total += stats.seconds_consensus;
     Ok(Clustering {
         labels,
         clusters,

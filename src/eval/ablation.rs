@@ -16,6 +16,7 @@ use kiddo::{ImmutableKdTree, SquaredEuclidean};
 
 use crate::cli::CliResult;
 use crate::cluster::cloud::cluster_cloud;
+use crate::cluster::consensus::{ConsensusConfig, ConsensusView};
 use crate::cluster::{ClusterConfig, Method, Sampling};
 use crate::scene::GaussianCloud;
 
@@ -140,18 +141,33 @@ pub fn methods(
     seed: u64,
     overlay: Option<&serde_json::Value>,
 ) -> Result<Vec<(&'static str, ClusterConfig)>, String> {
+    let off = ConsensusConfig {
+        enabled: false,
+        ..ConsensusConfig::default()
+    };
+    let on = ConsensusConfig::default();
     let base = ClusterConfig {
         seed,
+        consensus: off.clone(),
         ..ClusterConfig::default()
     };
+    let kmeans = ClusterConfig {
+        method: Method::Kmeans,
+        ..base.clone()
+    };
+    let public = |sampling: Sampling, merge: bool, consensus: &ConsensusConfig| ClusterConfig {
+        seed,
+        sampling,
+        merge: if merge {
+            ablation_merge()
+        } else {
+            ClusterConfig::public_code().merge
+        },
+        consensus: consensus.clone(),
+        ..ClusterConfig::public_code()
+    };
     let rows = vec![
-        (
-            "k-means codebook (OpenGaussian)",
-            ClusterConfig {
-                method: Method::Kmeans,
-                ..base.clone()
-            },
-        ),
+        ("k-means codebook (OpenGaussian)", kmeans.clone()),
         (
             "Control-Follow + FPFH",
             ClusterConfig {
@@ -168,35 +184,34 @@ pub fn methods(
         ),
         (
             "Control-Follow + FPFH, public-code settings",
-            ClusterConfig {
-                seed,
-                ..ClusterConfig::public_code()
-            },
+            public(Sampling::Fpfh, false, &off),
         ),
         (
             "Control-Follow + FPS, public-code settings",
-            ClusterConfig {
-                seed,
-                sampling: Sampling::Fps,
-                ..ClusterConfig::public_code()
-            },
+            public(Sampling::Fps, false, &off),
         ),
         (
             "Control-Follow + FPFH, public-code settings + merge",
-            ClusterConfig {
-                seed,
-                merge: ablation_merge(),
-                ..ClusterConfig::public_code()
-            },
+            public(Sampling::Fpfh, true, &off),
         ),
         (
             "Control-Follow + FPS, public-code settings + merge",
+            public(Sampling::Fps, true, &off),
+        ),
+        (
+            "k-means codebook + consensus",
             ClusterConfig {
-                seed,
-                sampling: Sampling::Fps,
-                merge: ablation_merge(),
-                ..ClusterConfig::public_code()
+                consensus: on.clone(),
+                ..kmeans
             },
+        ),
+        (
+            "Control-Follow + FPFH, public-code settings + consensus",
+            public(Sampling::Fpfh, false, &on),
+        ),
+        (
+            "Control-Follow + FPS, public-code settings + consensus",
+            public(Sampling::Fps, false, &on),
         ),
     ];
     rows.into_iter()
@@ -327,9 +342,8 @@ pub fn surface_splats(
     }
 }
 
-/// Trains RGB then instance features on the synthetic scene with the oracle's masks.
-fn train(args: &AblationArgs) -> Result<(GaussianCloud, Option<Vec<f32>>), BoxError> {
-    use crate::splat::features::InstanceConfig;
+/// Refuses flag values no run can use, before anything is loaded or trained.
+fn check_flags(args: &AblationArgs) -> Result<(), BoxError> {
     if !(args.splat_scale > 0.0 && args.splat_scale.is_finite()) {
         return Err(format!("--splat-scale {} must be > 0", args.splat_scale).into());
     }
@@ -350,18 +364,17 @@ fn train(args: &AblationArgs) -> Result<(GaussianCloud, Option<Vec<f32>>), BoxEr
     if args.feature_iterations < 2 {
         return Err("--feature-iterations must be at least 2".into());
     }
-    let ds = crate::scene::load_dataset(&args.gt, &crate::scene::LoadOptions::default())?;
-    let noise = match &args.noise {
-        Some(j) => serde_json::from_str(j).map_err(|e| format!("--noise: {e}"))?,
-        None => crate::eval::oracle::OracleNoise::none(),
-    };
-    let oracle = crate::eval::oracle::Oracle::from_dir(
-        &args.gt,
-        &crate::cluster::features::ConstantEmbedder,
-        noise,
-        args.seed,
-    )?;
-    let masks = crate::cluster::features::PerceptionMasks::new(&oracle, &ds);
+    Ok(())
+}
+
+/// Trains RGB then instance features on the synthetic scene with the oracle's masks.
+fn train(
+    args: &AblationArgs,
+    ctx: &crate::splat::GpuContext,
+    ds: &crate::scene::Dataset,
+    masks: &dyn crate::cluster::features::MaskSource,
+) -> Result<(GaussianCloud, Option<Vec<f32>>), BoxError> {
+    use crate::splat::features::InstanceConfig;
     let (from, total) = (
         args.rgb_iterations,
         args.rgb_iterations + args.feature_iterations,
@@ -411,7 +424,6 @@ fn train(args: &AblationArgs) -> Result<(GaussianCloud, Option<Vec<f32>>), BoxEr
             ))
         })
     };
-    let ctx = crate::splat::GpuContext::new(args.adapter)?;
     eprintln!(
         "training on {}: {} views at 1/{}, {} RGB + {} feature iterations",
         ctx.adapter_name(),
@@ -422,7 +434,7 @@ fn train(args: &AblationArgs) -> Result<(GaussianCloud, Option<Vec<f32>>), BoxEr
     );
     let t = Instant::now();
     let mut last = Instant::now();
-    let out = crate::splat::features::train_features(&ctx, &ds, &masks, init, &cfg, &mut |p| {
+    let out = crate::splat::features::train_features(ctx, ds, masks, init, &cfg, &mut |p| {
         if last.elapsed().as_secs() >= 30 || p.iteration == p.total {
             last = Instant::now();
             eprintln!(
@@ -460,9 +472,32 @@ fn train(args: &AblationArgs) -> Result<(GaussianCloud, Option<Vec<f32>>), BoxEr
 /// `gaussiangraph eval clusters`: prints the table (markdown on stderr's neighbour, stdout)
 /// and one JSON row per method.
 pub fn run(args: AblationArgs) -> CliResult {
+    check_flags(&args)?;
+    let overlay: Option<serde_json::Value> = args
+        .cluster_config
+        .as_deref()
+        .map(serde_json::from_str)
+        .transpose()
+        .map_err(|e| format!("--cluster-config: {e}"))?;
+    let methods =
+        methods(args.seed, overlay.as_ref()).map_err(|e| format!("--cluster-config: {e}"))?;
+    let ds = crate::scene::load_dataset(&args.gt, &crate::scene::LoadOptions::default())?;
+    let noise = match &args.noise {
+        Some(j) => serde_json::from_str(j).map_err(|e| format!("--noise: {e}"))?,
+        None => crate::eval::oracle::OracleNoise::none(),
+    };
+    let oracle = crate::eval::oracle::Oracle::from_dir(
+        &args.gt,
+        &crate::cluster::features::ConstantEmbedder,
+        noise,
+        args.seed,
+    )?;
+    let masks = crate::cluster::features::PerceptionMasks::new(&oracle, &ds);
+    // Training and the consensus stage's depth renders.
+    let ctx = crate::splat::GpuContext::new(args.adapter)?;
     let (cloud, grad) = match &args.gaussians {
         Some(p) => read_cloud(p)?,
-        None => train(&args)?,
+        None => train(&args, &ctx, &ds, &masks)?,
     };
     if cloud.feature_dim == 0 {
         return Err("the Gaussians have no instance features (feat_*)".into());
@@ -478,17 +513,36 @@ pub fn run(args: AblationArgs) -> CliResult {
         args.label_radius,
     );
     let mut rows = Vec::new();
-    let overlay: Option<serde_json::Value> = args
-        .cluster_config
-        .as_deref()
-        .map(serde_json::from_str)
-        .transpose()
-        .map_err(|e| format!("--cluster-config: {e}"))?;
-    let methods =
-        methods(args.seed, overlay.as_ref()).map_err(|e| format!("--cluster-config: {e}"))?;
+    // The consensus views, rendered once per (max_side, mask level, transmittance) asked for.
+    let mut views: Option<(ConsensusConfig, Vec<ConsensusView>)> = None;
+    let input = crate::cluster::ClusterInput {
+        positions: &cloud.positions,
+        features: &cloud.features,
+        feature_dim: cloud.feature_dim,
+        grad_norm: grad.as_deref().filter(|g| !g.is_empty()),
+    };
     for (name, cfg) in methods {
         let t = Instant::now();
-        let c = cluster_cloud(&cloud, grad.as_deref(), &cfg)?;
+        let mut c = cluster_cloud(&cloud, grad.as_deref(), &cfg)?;
+        if cfg.consensus.enabled {
+            let cc = &cfg.consensus;
+            let same = |a: &ConsensusConfig| {
+                (a.max_side, a.mask_level, a.surface_transmittance)
+                    == (cc.max_side, cc.mask_level, cc.surface_transmittance)
+            };
+            if !views.as_ref().is_some_and(|(a, _)| same(a)) {
+                let tv = Instant::now();
+                let v = crate::cluster::cloud::consensus_views(&ctx, &cloud, &ds, &masks, cc)?;
+                eprintln!(
+                    "consensus: {} views rendered in {:.1} s",
+                    v.len(),
+                    tv.elapsed().as_secs_f64()
+                );
+                views = Some((cc.clone(), v));
+            }
+            let v = views.as_ref().map(|(_, v)| v.as_slice()).unwrap_or(&[]);
+            c = crate::cluster::apply_consensus(&input, c, v, cc)?;
+        }
         let row = score(name, &gt, &c.labels, t.elapsed().as_secs_f64())?;
         println!("{}", serde_json::to_string(&row)?);
         rows.push(row);

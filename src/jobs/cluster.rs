@@ -22,6 +22,62 @@ use crate::store::{BlobRow, ClusterRow, Store};
 
 pub struct ClusterJob;
 
+/// The consensus stage over the scene's views and stored masks: `Ok(None)` when it ran,
+/// `Ok(Some(why))` when the scene lacks what it needs (its images or perception results).
+fn consensus(
+    ctx: &JobContext,
+    cloud: &crate::scene::GaussianCloud,
+    grad_norm: Option<&[f32]>,
+    cfg: &ClusterConfig,
+    clustering: &mut crate::cluster::Clustering,
+) -> Result<Option<String>, JobError> {
+    let scene_dir = ctx.scene_dir();
+    let input = scene_dir.join("input");
+    if !input.is_dir() {
+        return Ok(Some(
+            "the scene has no images (it was uploaded as Gaussians)".into(),
+        ));
+    }
+    let dataset = crate::scene::load_dataset(
+        &input,
+        &crate::scene::LoadOptions {
+            strict: false,
+            decode_images: false,
+        },
+    )
+    .map_err(|e| JobError::User(e.to_string()))?;
+    let Some(masks) = super::perceive::StoredMasks::open(&scene_dir, &dataset)
+        .map_err(|e| JobError::User(e.to_string()))?
+    else {
+        return Ok(Some("the scene has no perception results".into()));
+    };
+    ctx.progress(
+        0.6,
+        "consensus",
+        format!("rendering depth in {} views", dataset.views.len()),
+        serde_json::Value::Null,
+    );
+    let gpu = ctx.gpu()?;
+    let views =
+        crate::cluster::cloud::consensus_views(&gpu, cloud, &dataset, &masks, &cfg.consensus)
+            .map_err(|e| match e {
+                crate::splat::SplatError::Masks { .. }
+                | crate::splat::SplatError::InvalidInput { .. } => JobError::User(e.to_string()),
+                e => JobError::Transient(e.to_string()),
+            })?;
+    ctx.check()?;
+    let input = crate::cluster::ClusterInput {
+        positions: &cloud.positions,
+        features: &cloud.features,
+        feature_dim: cloud.feature_dim,
+        grad_norm: grad_norm.filter(|g| !g.is_empty()),
+    };
+    *clustering =
+        crate::cluster::apply_consensus(&input, std::mem::take(clustering), &views, &cfg.consensus)
+            .map_err(|e| JobError::User(e.to_string()))?;
+    Ok(None)
+}
+
 impl JobKind for ClusterJob {
     fn name(&self) -> &'static str {
         "cluster"
@@ -76,8 +132,14 @@ impl JobKind for ClusterJob {
             serde_json::Value::Null,
         );
         ctx.check()?;
-        let clustering = cluster_cloud(&cloud, grad_norm.as_deref(), &cfg)
+        let mut clustering = cluster_cloud(&cloud, grad_norm.as_deref(), &cfg)
             .map_err(|e| JobError::User(e.to_string()))?;
+        ctx.check()?;
+        let consensus_skipped = if cfg.consensus.enabled {
+            consensus(ctx, &cloud, grad_norm.as_deref(), &cfg, &mut clustering)?
+        } else {
+            Some("disabled".to_string())
+        };
         ctx.check()?;
         ctx.progress(0.9, "store", "writing cluster ids", serde_json::Value::Null);
         cloud.cluster_ids = clustering.labels.clone();
@@ -119,6 +181,7 @@ impl JobKind for ClusterJob {
             "n_clusters": rows.len(),
             "largest_cluster": rows.first().map(|r| r.size).unwrap_or(0),
             "grad_norm": grad_norm.is_some(),
+            "consensus_skipped": consensus_skipped,
             "stats": clustering.stats,
             "seconds": started.elapsed().as_secs_f64(),
         }))

@@ -76,6 +76,50 @@ impl PerceptionIndex {
     }
 }
 
+/// A scene's stored perception results as the mask source of `dataset`'s views (the
+/// `reconstruct` job's instance features and the `cluster` job's consensus stage read it);
+/// views the index does not list have no masks.
+pub struct StoredMasks<'a> {
+    scene_dir: std::path::PathBuf,
+    by_name: std::collections::HashMap<String, String>,
+    dataset: &'a crate::scene::Dataset,
+}
+
+impl<'a> StoredMasks<'a> {
+    /// `None` when the scene was never perceived.
+    pub fn open(
+        scene_dir: &Path,
+        dataset: &'a crate::scene::Dataset,
+    ) -> Result<Option<StoredMasks<'a>>, PerceiveError> {
+        Ok(PerceptionIndex::read(scene_dir)?.map(|index| StoredMasks {
+            scene_dir: scene_dir.to_path_buf(),
+            by_name: index
+                .images
+                .into_iter()
+                .map(|e| (e.image, e.path))
+                .collect(),
+            dataset,
+        }))
+    }
+}
+
+impl crate::cluster::features::MaskSource for StoredMasks<'_> {
+    fn masks(
+        &self,
+        view: usize,
+    ) -> Result<Option<crate::perceive::ImagePerception>, PerceiveError> {
+        let Some(v) = self.dataset.views.get(view) else {
+            return Ok(None);
+        };
+        match self.by_name.get(&v.name) {
+            Some(rel) => {
+                crate::perceive::pipeline::load_cached(&self.scene_dir.join(rel)).map(Some)
+            }
+            None => Ok(None),
+        }
+    }
+}
+
 #[derive(Default)]
 pub struct PerceiveJob {
     /// The loaded models and the settings they were loaded from.

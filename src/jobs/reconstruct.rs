@@ -203,7 +203,7 @@ impl JobKind for ReconstructJob {
         };
         let with_masks = wants_instance_masks(&ctx.job.params).map_err(JobError::User)?;
         let result = if with_masks {
-            let index = super::perceive::PerceptionIndex::read(&scene_dir)
+            let masks = super::perceive::StoredMasks::open(&scene_dir, &dataset)
                 .map_err(|e| JobError::User(e.to_string()))?
                 .ok_or_else(|| {
                     JobError::User(
@@ -211,25 +211,6 @@ impl JobKind for ReconstructJob {
                             .into(),
                     )
                 })?;
-            let by_name: std::collections::HashMap<&str, &str> = index
-                .images
-                .iter()
-                .map(|e| (e.image.as_str(), e.path.as_str()))
-                .collect();
-            let masks = |view: usize| -> Result<
-                Option<crate::perceive::ImagePerception>,
-                crate::perceive::PerceiveError,
-            > {
-                let Some(v) = dataset.views.get(view) else {
-                    return Ok(None);
-                };
-                match by_name.get(v.name.as_str()) {
-                    Some(rel) => {
-                        crate::perceive::pipeline::load_cached(&scene_dir.join(rel)).map(Some)
-                    }
-                    None => Ok(None),
-                }
-            };
             crate::splat::features::train_features(
                 &gpu,
                 &dataset,

@@ -170,7 +170,7 @@ fn camera_uniform(
             opts.accumulate_stats as u32,
             st.scale_modifier.to_bits(),
             st.opacity_modifier.to_bits(),
-            0,
+            st.depth_threshold.unwrap_or(0.0).to_bits(),
         ],
     }
 }
@@ -715,6 +715,8 @@ mod tests {
                 // One scene with the feature phase's shrunken scales and opacities.
                 scale_modifier: if seed == 1 { 0.75 } else { 1.0 },
                 opacity_modifier: if seed == 1 { 0.6 } else { 1.0 },
+                // One with the median depth plane.
+                depth_threshold: (seed == 2).then_some(0.5),
             };
             let rows = random_rows(300, fd, seed as u64, 1.0);
             let rows32 = to_f32(&rows);
@@ -736,7 +738,22 @@ mod tests {
                 let ch = st.channels();
                 let mut max_err: f64 = 0.0;
                 let mut sum_err = 0.0;
+                if st.depth_threshold.is_some() {
+                    // The median is one splat's z: a pixel whose transmittance sits at ½ within
+                    // f32 rounding may pick the neighbouring splat, so count such pixels.
+                    let plane = ch * hw..(ch + 1) * hw;
+                    let off = plane
+                        .clone()
+                        .filter(|&i| (gpu[i] as f64 - cpu.data[i]).abs() > 1e-3)
+                        .count();
+                    let hit = plane.clone().filter(|&i| cpu.data[i] > 0.0).count();
+                    assert!(hit > hw / 10, "median depth set on {hit} of {hw} pixels");
+                    assert!(off * 200 <= hw, "{off} of {hw} median depths differ");
+                }
                 for i in 0..(ch + 2) * hw {
+                    if st.depth_threshold.is_some() && i / hw == ch {
+                        continue;
+                    }
                     // Depth plane is in scene units (~3); compare relative to that scale.
                     let scale = if i / hw == ch { 4.0 } else { 1.0 };
                     let e = (gpu[i] as f64 - cpu.data[i]).abs() / scale;

@@ -7,7 +7,7 @@
 //! a 3σ radius, 16×16 tile culling (a Gaussian only reaches pixels of tiles its radius
 //! rectangle touches), depth-ordered front-to-back compositing with alpha clamped to 0.99,
 //! contributions under 1/255 skipped and termination once transmittance would drop under 1e-4.
-//! Outputs per pixel: `channels` colour/feature values, expected depth, alpha.
+//! Outputs per pixel: `channels` colour/feature values, expected (or median) depth, alpha.
 
 // Index loops mirror the matrix formulas they implement; iterators would hide them.
 #![allow(clippy::needless_range_loop)]
@@ -34,6 +34,11 @@ pub struct RenderSettings {
     pub scale_modifier: f32,
     /// Every opacity is multiplied by this (1 = as stored).
     pub opacity_modifier: f32,
+    /// `Some(τ)`: the depth plane holds the camera z of the Gaussian at which the transmittance
+    /// first falls below τ (0 where it never does; τ = ½ is the median depth) instead of the
+    /// expected depth. A surface depth that does not blend a front object into what is behind
+    /// it, for visibility tests; forward only (depth is never differentiated). τ ∈ (0, 1).
+    pub depth_threshold: Option<f32>,
 }
 
 impl Default for RenderSettings {
@@ -45,6 +50,7 @@ impl Default for RenderSettings {
             feature_dim: 0,
             scale_modifier: 1.0,
             opacity_modifier: 1.0,
+            depth_threshold: None,
         }
     }
 }
@@ -390,7 +396,15 @@ pub fn render(params: &[f64], cam: &Camera, st: &RenderSettings) -> RefImage {
                 for c in 0..ch {
                     data[c * hw + pix] += pr.color[c] * alpha * t;
                 }
-                data[ch * hw + pix] += pr.depth * alpha * t;
+                match st.depth_threshold {
+                    None => data[ch * hw + pix] += pr.depth * alpha * t,
+                    Some(tau) => {
+                        let tau = tau as f64;
+                        if t >= tau && t * (1.0 - alpha) < tau {
+                            data[ch * hw + pix] = pr.depth;
+                        }
+                    }
+                }
             }
             for c in 0..3 {
                 data[c * hw + pix] += t_final * st.background[c] as f64;

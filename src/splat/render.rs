@@ -33,6 +33,9 @@ pub struct CloudRenderOptions {
     pub antialias: bool,
     /// Render with at most this SH degree (default: the cloud's).
     pub max_sh_degree: Option<u32>,
+    /// The depth plane holds the depth where transmittance falls below this
+    /// ([`RenderSettings::depth_threshold`]) instead of the expected depth.
+    pub depth_threshold: Option<f32>,
 }
 
 /// A rendered image: `channels` planes (RGB then features), then depth, then alpha.
@@ -49,7 +52,9 @@ impl Rendered {
         let hw = (self.width * self.height) as usize;
         &self.data[k * hw..(k + 1) * hw]
     }
-    /// Expected depth per pixel (camera z, weighted by alpha; divide by alpha for a surface).
+    /// Expected depth per pixel (camera z, weighted by alpha; divide by alpha for a surface),
+    /// or with [`CloudRenderOptions::depth_threshold`] the depth of the splat where the
+    /// transmittance falls below it (0 = none).
     pub fn depth(&self) -> &[f32] {
         self.plane(self.channels)
     }
@@ -84,6 +89,23 @@ pub fn render_cloud(
     cam: &Camera,
     opts: &CloudRenderOptions,
 ) -> Result<Rendered, SplatError> {
+    let mut out = None;
+    render_cloud_views(ctx, cloud, std::slice::from_ref(cam), opts, |_, r| {
+        out = Some(r);
+        Ok(())
+    })?;
+    Ok(out.expect("one camera, one render"))
+}
+
+/// Render `cloud` from each of `cams` in turn, uploading the Gaussians once; `each` gets the
+/// camera's index and its image (and may stop the loop with an error).
+pub fn render_cloud_views(
+    ctx: &GpuContext,
+    cloud: &GaussianCloud,
+    cams: &[Camera],
+    opts: &CloudRenderOptions,
+    mut each: impl FnMut(usize, Rendered) -> Result<(), SplatError>,
+) -> Result<(), SplatError> {
     let rows = layout::rows_from_cloud(cloud);
     let scene = GpuScene::new(ctx, &rows, cloud.feature_dim, None)?;
     let select = match &opts.subset {
@@ -115,24 +137,31 @@ pub fn render_cloud(
         antialias: opts.antialias,
         background: opts.background,
         feature_dim: cloud.feature_dim,
+        depth_threshold: opts.depth_threshold,
         ..Default::default()
     };
-    r.forward(
-        ctx,
-        &scene,
-        cam,
-        &RenderOptions {
-            settings,
-            select,
-            accumulate_stats: false,
-        },
-    )?;
-    Ok(Rendered {
-        width: cam.width,
-        height: cam.height,
-        channels: 3 + cloud.feature_dim,
-        data: r.read_image(ctx)?,
-    })
+    for (i, cam) in cams.iter().enumerate() {
+        r.forward(
+            ctx,
+            &scene,
+            cam,
+            &RenderOptions {
+                settings: settings.clone(),
+                select,
+                accumulate_stats: false,
+            },
+        )?;
+        each(
+            i,
+            Rendered {
+                width: cam.width,
+                height: cam.height,
+                channels: 3 + cloud.feature_dim,
+                data: r.read_image(ctx)?,
+            },
+        )?;
+    }
+    Ok(())
 }
 
 #[cfg(test)]

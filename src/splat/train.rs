@@ -622,6 +622,7 @@ pub(crate) fn train_impl(
             feature_dim: fd,
             scale_modifier,
             opacity_modifier,
+            depth_threshold: None,
         };
         let opts = RenderOptions {
             settings: settings.clone(),
