@@ -548,6 +548,22 @@ async fn perceive_reconstruct_with_instance_features_then_cluster() {
         body["error"]["message"].as_str().unwrap().contains("jion"),
         "{body}"
     );
+    let (status, body) = submit(
+        &d.http,
+        &d.base,
+        &scene,
+        "cluster",
+        serde_json::json!({"consensus": {"depth_tolerance": 0}}),
+    )
+    .await;
+    assert_eq!(status, 400, "{body}");
+    assert!(
+        body["error"]["message"]
+            .as_str()
+            .unwrap()
+            .contains("consensus.depth_tolerance"),
+        "{body}"
+    );
 
     let (job, _) = run_job(
         &d,
@@ -580,6 +596,14 @@ async fn perceive_reconstruct_with_instance_features_then_cluster() {
     let k = job["metrics"]["n_clusters"].as_u64().unwrap();
     assert!(k > 1, "{job}");
     assert_eq!(job["metrics"]["grad_norm"], true);
+    // The consensus stage ran over the views with the stored oracle masks, and the cluster
+    // count it reports is the one stored.
+    let stats = &job["metrics"]["stats"];
+    assert!(job["metrics"]["consensus_skipped"].is_null(), "{job}");
+    assert!(stats["consensus_views"].as_u64().unwrap() > 1, "{job}");
+    assert!(stats["consensus_seen"].as_u64().unwrap() > n / 2, "{job}");
+    assert_eq!(stats["n_after_consensus"].as_u64().unwrap(), k, "{job}");
+    assert!(k <= stats["n_after_merge"].as_u64().unwrap(), "{job}");
     let rows = get_json(&d.http, d.url(&format!("/v1/scenes/{scene}/clusters"))).await;
     let rows = rows["clusters"].as_array().unwrap().clone();
     assert_eq!(rows.len() as u64, k);
@@ -629,5 +653,15 @@ async fn perceive_reconstruct_with_instance_features_then_cluster() {
     .await;
     assert_eq!(job["state"], "succeeded", "{job}");
     assert!(job["metrics"]["n_clusters"].as_u64().unwrap() <= 8, "{job}");
+    let (job, _) = run_job(
+        &d,
+        &scene,
+        "cluster",
+        serde_json::json!({"consensus": {"enabled": false}}),
+    )
+    .await;
+    assert_eq!(job["state"], "succeeded", "{job}");
+    assert_eq!(job["metrics"]["consensus_skipped"], "disabled", "{job}");
+    assert_eq!(job["metrics"]["stats"]["consensus_views"], 0, "{job}");
     d.stop().await;
 }

@@ -509,7 +509,8 @@ mod tests {
         // Second, view 2's mask holds {b0, b1, c0} (1,1,2): c0 moves to 1, b0 keeps 1 (a vote
         // for 0 against a vote for 1 plus its own half), c1, seen nowhere, keeps 2.
         let (w, h) = (60, 10);
-        let positions: Vec<[f32; 3]> = (0..7).map(|i| [-0.6 + 0.2 * i as f32, 0.0, 2.0]).collect();
+        // A third of a pixel off the pixel edges, so f32 and f64 projections agree.
+        let positions: Vec<[f32; 3]> = (0..7).map(|i| [-0.59 + 0.2 * i as f32, 0.0, 2.0]).collect();
         let px: Vec<usize> = positions.iter().map(|&p| pixel(w, h, p)).collect();
         let mk = |members: &[usize], id: i32| {
             let mut m = vec![-1; (w * h) as usize];
@@ -548,7 +549,7 @@ mod tests {
         // only 2 of them (share 2/3 < 0.8). Every cluster has 10 Gaussians seen per view.
         let (w, h) = (100, 10);
         let positions: Vec<[f32; 3]> = (0..40)
-            .map(|i| [-0.9 + 0.045 * i as f32, 0.0, 2.0])
+            .map(|i| [-0.894 + 0.045 * i as f32, 0.0, 2.0])
             .collect();
         let labels: Vec<u32> = (0..40).map(|i| i / 10).collect();
         let px: Vec<usize> = positions.iter().map(|&p| pixel(w, h, p)).collect();

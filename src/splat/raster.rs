@@ -789,6 +789,7 @@ mod tests {
                 feature_dim: fd,
                 scale_modifier: if seed == 1 { 0.75 } else { 1.0 },
                 opacity_modifier: if seed == 1 { 0.6 } else { 1.0 },
+                depth_threshold: None,
             };
             let rows = random_rows(60, fd, 10 + seed as u64, 0.8);
             let rows32 = to_f32(&rows);

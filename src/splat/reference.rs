@@ -694,6 +694,51 @@ mod tests {
         rows
     }
 
+    #[test]
+    fn thresholded_depth_is_the_z_of_the_splat_where_transmittance_crosses() {
+        // Two large splats on the optical axis at z = 2 (front) and z = 3 (back), opacity
+        // `front` and 0.95. At the centre pixel the transmittance after the front one is
+        // 1 − front: below ½ the median is the front splat, above it the back one.
+        let cam = Camera::look_at(DVec3::ZERO, DVec3::Z, DVec3::NEG_Y, 40.0, 9, 9).unwrap();
+        let scene = |front: f32| {
+            let mut c = crate::scene::GaussianCloud {
+                sh_degree: 0,
+                ..Default::default()
+            };
+            for (z, o) in [(2.0f32, front), (3.0, 0.95)] {
+                c.positions.push([0.0, 0.0, z]);
+                c.normals.push([0.0; 3]);
+                c.log_scales.push([1.0f32.ln(); 3]);
+                c.rotations.push([1.0, 0.0, 0.0, 0.0]);
+                c.opacity_logits.push((o / (1.0 - o)).ln());
+                c.sh_dc.push([0.0; 3]);
+            }
+            super::super::layout::rows_from_cloud(&c)
+                .iter()
+                .map(|&v| v as f64)
+                .collect::<Vec<f64>>()
+        };
+        let centre = (4 * 9 + 4) as usize;
+        let depth_at = |front: f32, tau: Option<f32>| {
+            let st = RenderSettings {
+                sh_degree: 0,
+                depth_threshold: tau,
+                ..Default::default()
+            };
+            let img = render(&scene(front), &cam, &st);
+            img.data[3 * 81 + centre]
+        };
+        assert!((depth_at(0.8, Some(0.5)) - 2.0).abs() < 1e-9);
+        assert!((depth_at(0.3, Some(0.5)) - 3.0).abs() < 1e-9);
+        // τ = 0.8: the front splat at 0.3 already brings 1 below 0.8.
+        assert!((depth_at(0.3, Some(0.8)) - 2.0).abs() < 1e-9);
+        // τ = 0.01: after both, 0.7 · 0.05 = 0.035 > 0.01, so no splat crosses it.
+        assert_eq!(depth_at(0.3, Some(0.01)), 0.0);
+        // The expected depth lies between the two.
+        let e = depth_at(0.3, None);
+        assert!(e > 0.3 * 2.0 && e < 2.0 * 0.3 + 3.0 * 0.7, "{e}");
+    }
+
     fn test_camera() -> Camera {
         Camera::look_at(
             DVec3::new(0.4, -0.3, -3.0),
@@ -731,6 +776,7 @@ mod tests {
             feature_dim,
             scale_modifier,
             opacity_modifier,
+            depth_threshold: None,
         };
         let cam = test_camera();
         let rows = random_rows(6, feature_dim, seed);
