@@ -107,4 +107,20 @@ fn cluster_cli_labels_two_objects_and_refuses_bad_input() {
     std::fs::write(&plain, gaussiangraph::scene::write_ply(&no_feat)).unwrap();
     let err = fail(&[plain.as_os_str()]);
     assert!(err.contains("feature"), "{err}");
+    // --scene: a folder without images, one without perception results, and consensus off.
+    let scene = dir.path().join("scene");
+    let err = fail(&[input.as_os_str(), "--scene".as_ref(), scene.as_os_str()]);
+    assert!(err.contains("input"), "{err}");
+    let opts =
+        gaussiangraph::eval::synth::SynthOptions::new("tiny", 1, &scene.join("input")).unwrap();
+    gaussiangraph::eval::synth::synthesize(&opts).expect("synthesis");
+    let err = fail(&[input.as_os_str(), "--scene".as_ref(), scene.as_os_str()]);
+    assert!(err.contains("perception/index.json"), "{err}");
+    let err = fail(&[
+        input.as_os_str(),
+        "--scene".as_ref(),
+        scene.as_os_str(),
+        "--public-code".as_ref(),
+    ]);
+    assert!(err.contains("consensus stage is disabled"), "{err}");
 }

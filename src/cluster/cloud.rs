@@ -13,16 +13,28 @@ pub fn cluster_cloud(
     grad_norm: Option<&[f32]>,
     cfg: &ClusterConfig,
 ) -> Result<Clustering, ClusterError> {
-    let grad_norm = grad_norm.filter(|g| !g.is_empty());
-    super::cluster(
-        &ClusterInput {
-            positions: &cloud.positions,
-            features: &cloud.features,
-            feature_dim: cloud.feature_dim,
-            grad_norm,
-        },
-        cfg,
-    )
+    super::cluster(&input_of(cloud, grad_norm), cfg)
+}
+
+/// `clustering` of `cloud` relabelled by the consensus stage over `views`
+/// ([`super::apply_consensus`]; a no-op when `cfg` disables it).
+pub fn consensus_cloud(
+    cloud: &GaussianCloud,
+    grad_norm: Option<&[f32]>,
+    clustering: Clustering,
+    views: &[super::consensus::ConsensusView],
+    cfg: &super::consensus::ConsensusConfig,
+) -> Result<Clustering, ClusterError> {
+    super::apply_consensus(&input_of(cloud, grad_norm), clustering, views, cfg)
+}
+
+fn input_of<'a>(cloud: &'a GaussianCloud, grad_norm: Option<&'a [f32]>) -> ClusterInput<'a> {
+    ClusterInput {
+        positions: &cloud.positions,
+        features: &cloud.features,
+        feature_dim: cloud.feature_dim,
+        grad_norm: grad_norm.filter(|g| !g.is_empty()),
+    }
 }
 
 /// The views of the consensus stage: every dataset view `masks` has masks for, its camera at
@@ -169,33 +181,38 @@ pub fn cli(args: ClusterArgs) -> crate::cli::CliResult {
         }
         None => base,
     };
-    let mut c = cluster_cloud(&cloud, grad.as_deref(), &cfg)?;
-    if let Some(dir) = &args.scene {
-        if !cfg.consensus.enabled {
-            return Err("--scene: the consensus stage is disabled in the config".into());
+    // The consensus stage's inputs are checked before clustering.
+    let dataset = match &args.scene {
+        Some(dir) => {
+            if !cfg.consensus.enabled {
+                return Err("--scene: the consensus stage is disabled in the config".into());
+            }
+            Some(crate::scene::load_dataset(
+                &dir.join("input"),
+                &crate::scene::LoadOptions {
+                    strict: false,
+                    decode_images: false,
+                },
+            )?)
         }
-        let dataset = crate::scene::load_dataset(
-            &dir.join("input"),
-            &crate::scene::LoadOptions {
-                strict: false,
-                decode_images: false,
-            },
-        )?;
-        let masks = crate::jobs::perceive::StoredMasks::open(dir, &dataset)?.ok_or_else(|| {
-            format!(
-                "{}: no perception/index.json (run a perceive job first)",
-                dir.display()
-            )
-        })?;
+        None => None,
+    };
+    let masks = match (&args.scene, &dataset) {
+        (Some(dir), Some(ds)) => Some(
+            crate::jobs::perceive::StoredMasks::open(dir, ds)?.ok_or_else(|| {
+                format!(
+                    "{}: no perception/index.json (run a perceive job first)",
+                    dir.display()
+                )
+            })?,
+        ),
+        _ => None,
+    };
+    let mut c = cluster_cloud(&cloud, grad.as_deref(), &cfg)?;
+    if let (Some(ds), Some(masks)) = (&dataset, &masks) {
         let ctx = crate::splat::GpuContext::new(args.adapter)?;
-        let views = consensus_views(&ctx, &cloud, &dataset, &masks, &cfg.consensus)?;
-        let input = super::ClusterInput {
-            positions: &cloud.positions,
-            features: &cloud.features,
-            feature_dim: cloud.feature_dim,
-            grad_norm: grad.as_deref(),
-        };
-        c = super::apply_consensus(&input, c, &views, &cfg.consensus)?;
+        let views = consensus_views(&ctx, &cloud, ds, masks, &cfg.consensus)?;
+        c = consensus_cloud(&cloud, grad.as_deref(), c, &views, &cfg.consensus)?;
     }
     cloud.cluster_ids = c.labels.clone();
     let out = crate::scene::try_write_ply(&cloud)?;

@@ -515,12 +515,6 @@ pub fn run(args: AblationArgs) -> CliResult {
     let mut rows = Vec::new();
     // The consensus views, rendered once per (max_side, mask level, transmittance) asked for.
     let mut views: Option<(ConsensusConfig, Vec<ConsensusView>)> = None;
-    let input = crate::cluster::ClusterInput {
-        positions: &cloud.positions,
-        features: &cloud.features,
-        feature_dim: cloud.feature_dim,
-        grad_norm: grad.as_deref().filter(|g| !g.is_empty()),
-    };
     for (name, cfg) in methods {
         let t = Instant::now();
         let mut c = cluster_cloud(&cloud, grad.as_deref(), &cfg)?;
@@ -541,7 +535,7 @@ pub fn run(args: AblationArgs) -> CliResult {
                 views = Some((cc.clone(), v));
             }
             let v = views.as_ref().map(|(_, v)| v.as_slice()).unwrap_or(&[]);
-            c = crate::cluster::apply_consensus(&input, c, v, cc)?;
+            c = crate::cluster::cloud::consensus_cloud(&cloud, grad.as_deref(), c, v, cc)?;
         }
         let row = score(name, &gt, &c.labels, t.elapsed().as_secs_f64())?;
         println!("{}", serde_json::to_string(&row)?);

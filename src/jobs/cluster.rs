@@ -66,15 +66,14 @@ fn consensus(
                 e => JobError::Transient(e.to_string()),
             })?;
     ctx.check()?;
-    let input = crate::cluster::ClusterInput {
-        positions: &cloud.positions,
-        features: &cloud.features,
-        feature_dim: cloud.feature_dim,
-        grad_norm: grad_norm.filter(|g| !g.is_empty()),
-    };
-    *clustering =
-        crate::cluster::apply_consensus(&input, std::mem::take(clustering), &views, &cfg.consensus)
-            .map_err(|e| JobError::User(e.to_string()))?;
+    *clustering = crate::cluster::cloud::consensus_cloud(
+        cloud,
+        grad_norm,
+        std::mem::take(clustering),
+        &views,
+        &cfg.consensus,
+    )
+    .map_err(|e| JobError::User(e.to_string()))?;
     Ok(None)
 }
 
