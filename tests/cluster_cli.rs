@@ -112,7 +112,7 @@ fn cluster_cli_labels_two_objects_and_refuses_bad_input() {
     let err = fail(&[input.as_os_str(), "--scene".as_ref(), scene.as_os_str()]);
     assert!(err.contains("input"), "{err}");
     let opts =
-        gaussiangraph::eval::synth::SynthOptions::new("tiny", 1, &scene.join("input")).unwrap();
+        gaussiangraph::eval::synth::SynthOptions::new("tiny", 1, scene.join("input")).unwrap();
     gaussiangraph::eval::synth::synthesize(&opts).expect("synthesis");
     let err = fail(&[input.as_os_str(), "--scene".as_ref(), scene.as_os_str()]);
     assert!(err.contains("perception/index.json"), "{err}");
