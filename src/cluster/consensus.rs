@@ -32,6 +32,13 @@
 //!    its own label counting half a vote more (so ties keep it). Gaussians seen nowhere keep
 //!    their label.
 //! 4. Rounds repeat until no label changes or `rounds` is reached.
+//! 5. Fill (`fill_neighbours`, 8; 0 = off): a Gaussian seen in no view (under furniture,
+//!    inside an object, behind everything) takes the most common label of its
+//!    `fill_neighbours` nearest seen Gaussians in XYZ (ties: the lower label). Its features
+//!    were trained, if at all, through the gaps of what hides it, so its neighbours' verdict
+//!    is the better guess: on the trained rooms of the README's ablation about 3–5 % of the
+//!    Gaussians are visible in no view, and filling them adds 0–0.8 points of instance mIoU
+//!    to the Control-Follow rows and 0.8–2.5 to the k-means one.
 //!
 //! A label can only spread to Gaussians that share masks with it, so the stage merges the
 //! pieces of one object and moves halos to the object they are seen on, but never splits a
@@ -72,6 +79,9 @@ pub struct ConsensusConfig {
     pub join_share: Option<f32>,
     pub min_seen: usize,
     pub min_views: u32,
+    /// Gaussians seen in no view take the most common label of this many nearest seen ones
+    /// (0 = they keep theirs).
+    pub fill_neighbours: usize,
     /// Views are rendered at 1/N with the smallest N that keeps the longer side at most this.
     pub max_side: u32,
 }
@@ -88,6 +98,7 @@ impl Default for ConsensusConfig {
             join_share: Some(0.8),
             min_seen: 10,
             min_views: 3,
+            fill_neighbours: 8,
             max_side: 640,
         }
     }
@@ -168,6 +179,8 @@ pub struct ConsensusStats {
     pub rounds: u32,
     /// Cluster pairs joined before the rounds.
     pub joins: usize,
+    /// Gaussians seen nowhere that took their seen neighbours' label.
+    pub filled: usize,
 }
 
 /// (Gaussian, mask id) pairs of one view, sorted by mask id then Gaussian.
@@ -308,6 +321,44 @@ fn join_by_masks(
     (out, joins)
 }
 
+/// Step 5: the most common label among the `k` nearest `seen` Gaussians of each `unseen` one
+/// (ties: the lower label).
+fn fill_unseen(
+    positions: &[[f32; 3]],
+    labels: &[u32],
+    seen: &[usize],
+    unseen: &[usize],
+    k: usize,
+) -> Vec<u32> {
+    use kiddo::{ImmutableKdTree, SquaredEuclidean};
+    let pts: Vec<[f32; 3]> = seen.iter().map(|&g| positions[g]).collect();
+    let tree: ImmutableKdTree<f32, 3> =
+        ImmutableKdTree::new_from_slice(&pts).expect("a k-d tree over finite points");
+    let kq = std::num::NonZero::new(k.min(seen.len())).expect("k ≥ 1 and a seen Gaussian");
+    unseen
+        .par_iter()
+        .map(|&g| {
+            let mut near: Vec<u32> = tree
+                .query(&positions[g])
+                .nearest_n::<SquaredEuclidean<f32>>(kq)
+                .execute()
+                .into_iter()
+                .map(|r| labels[seen[r.item as usize]])
+                .collect();
+            near.sort_unstable();
+            let (mut best, mut best_n, mut i) = (labels[g], 0, 0);
+            while i < near.len() {
+                let j = i + near[i..].partition_point(|&l| l == near[i]);
+                if j - i > best_n {
+                    (best, best_n) = (near[i], j - i);
+                }
+                i = j;
+            }
+            best
+        })
+        .collect()
+}
+
 /// Relabels `labels` (one per position) by mask consensus over `views`. Returns the new labels
 /// (the same label values, some Gaussians moved to another) and what was done.
 pub fn relabel(
@@ -395,6 +446,15 @@ pub fn relabel(
             break;
         }
     }
+    if cfg.fill_neighbours > 0 && n_seen > 0 && n_seen < positions.len() {
+        let unseen: Vec<usize> = (0..positions.len()).filter(|&g| n_views[g] == 0).collect();
+        let seen_idx: Vec<usize> = (0..positions.len()).filter(|&g| n_views[g] > 0).collect();
+        let filled = fill_unseen(positions, &cur, &seen_idx, &unseen, cfg.fill_neighbours);
+        for (&g, l) in unseen.iter().zip(filled) {
+            stats.filled += usize::from(cur[g] != l);
+            cur[g] = l;
+        }
+    }
     stats.changed = cur.iter().zip(labels).filter(|(a, b)| a != b).count();
     Ok((cur, stats))
 }
@@ -445,7 +505,7 @@ mod tests {
     }
 
     #[test]
-    fn hidden_gaussians_do_not_vote_and_keep_their_label() {
+    fn hidden_gaussians_do_not_vote_and_are_filled_from_seen_neighbours() {
         // Gaussians 0..4 on the surface at z = 2 (label 0), Gaussian 5 behind it at z = 3
         // with label 1, projecting into the same mask.
         let (w, h) = (40, 20);
@@ -458,9 +518,17 @@ mod tests {
             depth: vec![2.0; (w * h) as usize],
             masks: vec![0; (w * h) as usize],
         };
-        let (out, st) = relabel(&positions, &labels, &[view], &ConsensusConfig::default()).unwrap();
+        let keep = ConsensusConfig {
+            fill_neighbours: 0,
+            ..Default::default()
+        };
+        let (out, st) = relabel(&positions, &labels, std::slice::from_ref(&view), &keep).unwrap();
         assert_eq!(out, labels);
         assert_eq!((st.seen, st.changed), (5, 0));
+        // With the fill, the hidden Gaussian takes the label of its seen neighbours.
+        let (out, st) = relabel(&positions, &labels, &[view], &ConsensusConfig::default()).unwrap();
+        assert_eq!(out, vec![0; 6]);
+        assert_eq!((st.filled, st.changed), (1, 1));
     }
 
     #[test]
@@ -525,7 +593,11 @@ mod tests {
         };
         // Gaussians: 0,1,2 = a (label 0), 3 = b0, 4 = b1 (label 1), 5, 6 = c (label 2).
         let labels = vec![0, 0, 0, 1, 1, 2, 2];
-        let cfg = ConsensusConfig::default();
+        // Without the fill, so the unseen keep their labels.
+        let cfg = ConsensusConfig {
+            fill_neighbours: 0,
+            ..Default::default()
+        };
         let views = [mk(&[0, 1, 2, 3], 0), mk(&[3, 5, 6], 1)];
         let (out, st) = relabel(&positions, &labels, &views, &cfg).unwrap();
         assert_eq!(out, vec![0, 0, 0, 0, 1, 2, 2]);

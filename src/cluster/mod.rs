@@ -626,6 +626,8 @@ pub struct ClusterStats {
     pub n_after_consensus: usize,
     pub consensus_changed: usize,
     pub consensus_seen: usize,
+    /// Gaussians seen in no view that took their seen neighbours' label.
+    pub consensus_filled: usize,
     pub seconds_consensus: f64,
     pub seconds_total: f64,
 }
@@ -771,6 +773,7 @@ pub fn apply_consensus(
     stats.consensus_views = st.views;
     stats.consensus_changed = st.changed;
     stats.consensus_seen = st.seen;
+    stats.consensus_filled = st.filled;
     stats.n_after_consensus = clusters.len();
     stats.seconds_consensus = t.elapsed().as_secs_f64();
     stats.seconds_total += stats.seconds_consensus;
