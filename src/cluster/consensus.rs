@@ -27,8 +27,12 @@
 //!    clusters of the k-means codebook are joined to their neighbours (0.85 → 0.68 mIoU on
 //!    `room`), while from 3 views up the result hardly depends on the values.
 //! 3. Each round: every mask `(v, m)` takes the label most of its seen Gaussians carry (ties:
-//!    the lower label) when that label holds at least `min_share` of them; every seen Gaussian
-//!    of that mask casts one vote for it. Every Gaussian then takes the label with most votes,
+//!    the lower label) when that label holds at least `min_share` of them, and when at least
+//!    `focus` (0.4) of that label's Gaussians seen in view `v` lie in `m`; every seen Gaussian
+//!    of that mask casts one vote for it. The focus gate keeps an impure cluster (one spread
+//!    over several objects' masks in a view) from taking over every mask it dominates: without
+//!    it the paper-default clustering of the `cluster` job's test scene, 8 impure clusters,
+//!    ended as one. Every Gaussian then takes the label with most votes,
 //!    its own label counting half a vote more (so ties keep it). Gaussians seen nowhere keep
 //!    their label.
 //! 4. Rounds repeat until no label changes or `rounds` is reached.
@@ -70,6 +74,10 @@ pub struct ConsensusConfig {
     /// A mask votes only when its majority label holds at least this share of its seen
     /// Gaussians (0 = always).
     pub min_share: f32,
+    /// … and when at least this share of that label's Gaussians seen in the view lie in the
+    /// mask. A cluster spread over several masks of one view holds several objects; letting
+    /// it vote would spread it further (0 = always).
+    pub focus: f32,
     /// At most this many rounds.
     pub rounds: u32,
     /// Before the rounds, join two clusters when, over the views that see at least
@@ -94,6 +102,7 @@ impl Default for ConsensusConfig {
             surface_transmittance: 0.6,
             mask_level: 1,
             min_share: 0.0,
+            focus: 0.4,
             rounds: 10,
             join_share: Some(0.8),
             min_seen: 10,
@@ -120,6 +129,9 @@ impl ConsensusConfig {
         }
         if !(0.0..=1.0).contains(&self.min_share) {
             return bad("consensus.min_share", "must lie in [0, 1]");
+        }
+        if !(0.0..=1.0).contains(&self.focus) {
+            return bad("consensus.focus", "must lie in [0, 1]");
         }
         if self.join_share.is_some_and(|s| !(s > 0.0 && s <= 1.0)) {
             return bad("consensus.join_share", "must lie in (0, 1]");
@@ -220,8 +232,13 @@ fn seen_in_view(positions: &[[f32; 3]], view: &ConsensusView, tol: f32) -> Vec<(
 
 /// The majority label of each mask run in `pairs` (sorted by mask): for every pair, the label
 /// its mask votes for, or `u32::MAX` when the mask does not vote.
-fn mask_votes(pairs: &[(u32, u32)], labels: &[u32], min_share: f32) -> Vec<u32> {
+fn mask_votes(pairs: &[(u32, u32)], labels: &[u32], min_share: f32, focus: f32) -> Vec<u32> {
     let mut out = vec![u32::MAX; pairs.len()];
+    // Seen Gaussians per label in this view.
+    let mut per_label: Vec<u32> = pairs.iter().map(|&(g, _)| labels[g as usize]).collect();
+    per_label.sort_unstable();
+    let in_view =
+        |l: u32| per_label.partition_point(|&x| x <= l) - per_label.partition_point(|&x| x < l);
     let mut start = 0;
     let mut counts: Vec<u32> = Vec::new();
     while start < pairs.len() {
@@ -239,7 +256,9 @@ fn mask_votes(pairs: &[(u32, u32)], labels: &[u32], min_share: f32) -> Vec<u32> 
             }
             i = j;
         }
-        if best_n as f32 >= min_share * (end - start) as f32 {
+        if best_n as f32 >= min_share * (end - start) as f32
+            && best_n as f32 >= focus * in_view(best) as f32
+        {
             out[start..end].fill(best);
         }
         start = end;
@@ -407,7 +426,7 @@ pub fn relabel(
         let mut votes: Vec<(u32, u32)> = seen
             .par_iter()
             .flat_map_iter(|pairs| {
-                let v = mask_votes(pairs, &cur, cfg.min_share);
+                let v = mask_votes(pairs, &cur, cfg.min_share, cfg.focus);
                 pairs
                     .iter()
                     .zip(v)
@@ -662,6 +681,45 @@ mod tests {
         assert_eq!(join_by_masks(&seen, &labels, 0.8, 11, 3).1, 0);
         let (_, st) = relabel(&positions, &labels, &views, &only_joins).unwrap();
         assert_eq!(st.joins, 1);
+    }
+
+    #[test]
+    fn a_cluster_spread_over_several_masks_does_not_take_them_over() {
+        // Label 0 holds 6 Gaussians in mask 0 and 6 in mask 1 (two objects); label 1 holds 4
+        // in mask 0, label 2 holds 4 in mask 1. Label 0 is the majority of both masks, but only
+        // half of its seen Gaussians lie in either: at focus 0.6 it votes nowhere and the pure
+        // labels take their masks; at focus 0 it swallows them.
+        let (w, h) = (100, 10);
+        let positions: Vec<[f32; 3]> = (0..20)
+            .map(|i| [-0.894 + 0.09 * i as f32, 0.0, 2.0])
+            .collect();
+        let labels: Vec<u32> = (0..20)
+            .map(|i| match i {
+                0..6 | 10..16 => 0,
+                6..10 => 1,
+                _ => 2,
+            })
+            .collect();
+        let masks: Vec<i32> = (0..w * h).map(|p| ((p % w) >= w / 2) as i32).collect();
+        let view = ConsensusView {
+            camera: camera(w, h, DVec3::ZERO),
+            depth: vec![2.0; (w * h) as usize],
+            masks,
+        };
+        let cfg = |focus: f32| ConsensusConfig {
+            focus,
+            join_share: None,
+            ..Default::default()
+        };
+        let views = std::slice::from_ref(&view);
+        let (out, _) = relabel(&positions, &labels, views, &cfg(0.0)).unwrap();
+        assert_eq!(out, vec![0; 20]);
+        let (out, st) = relabel(&positions, &labels, views, &cfg(0.6)).unwrap();
+        assert_eq!(
+            out, labels,
+            "nothing votes for 0; the pure masks' majority is 0"
+        );
+        assert_eq!(st.changed, 0);
     }
 
     #[test]
