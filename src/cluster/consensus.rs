@@ -307,15 +307,26 @@ fn join_by_masks(
             dominant
         })
         .collect();
+    // Candidate pairs: those sharing a dominant mask in some view (few), with that count;
+    // then, per candidate, the views that see both (each view's list is sorted by label).
     let mut pairs: BTreeMap<(u32, u32), (u32, u32)> = BTreeMap::new();
     for dominant in &per_view {
-        for (a, &(la, ma)) in dominant.iter().enumerate() {
-            for &(lb, mb) in &dominant[a + 1..] {
-                let e = pairs.entry((la, lb)).or_default();
-                e.0 += 1;
-                e.1 += u32::from(ma == mb);
+        let mut by_mask: Vec<(u32, u32)> = dominant.iter().map(|&(l, m)| (m, l)).collect();
+        by_mask.sort_unstable();
+        let mut i = 0;
+        while i < by_mask.len() {
+            let j = i + by_mask[i..].partition_point(|p| p.0 == by_mask[i].0);
+            for a in i..j {
+                for b in a + 1..j {
+                    pairs.entry((by_mask[a].1, by_mask[b].1)).or_default().1 += 1;
+                }
             }
+            i = j;
         }
+    }
+    let has = |d: &[(u32, u32)], l: u32| d.binary_search_by_key(&l, |p| p.0).is_ok();
+    for (&(a, b), e) in pairs.iter_mut() {
+        e.0 = per_view.iter().filter(|d| has(d, a) && has(d, b)).count() as u32;
     }
     let k = labels.iter().map(|&l| l as usize + 1).max().unwrap_or(0);
     let mut parent: Vec<u32> = (0..k as u32).collect();
