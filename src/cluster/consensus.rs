@@ -32,9 +32,8 @@
 //!    of that mask casts one vote for it. The focus gate keeps an impure cluster (one spread
 //!    over several objects' masks in a view) from taking over every mask it dominates: without
 //!    it the paper-default clustering of the `cluster` job's test scene, 8 impure clusters,
-//!    ended as one. Every Gaussian then takes the label with most votes,
-//!    its own label counting half a vote more (so ties keep it). Gaussians seen nowhere keep
-//!    their label.
+//!    ended as one. Every seen Gaussian then takes the label with most votes, its own label
+//!    counting half a vote more (so ties keep it); Gaussians seen nowhere are left to step 5.
 //! 4. Rounds repeat until no label changes or `rounds` is reached.
 //! 5. Fill (`fill_neighbours`, 8; 0 = off): a Gaussian seen in no view (under furniture,
 //!    inside an object, behind everything) takes the most common label of its
@@ -61,7 +60,7 @@ use crate::splat::camera::Camera;
 #[serde(deny_unknown_fields, default)]
 pub struct ConsensusConfig {
     /// Run the stage where views and masks are at hand (the `cluster` job of a scene with
-    /// perception results, `eval clusters`, `cluster --dataset`). Without them it is skipped
+    /// perception results, `eval clusters`, `cluster --scene`). Without them it is skipped
     /// and the stats say so (`consensus_views` 0).
     pub enabled: bool,
     /// A Gaussian is seen when `|z − d| ≤ depth_tolerance · d` (relative, so scale-free).
@@ -199,9 +198,6 @@ pub struct ConsensusStats {
 fn seen_in_view(positions: &[[f32; 3]], view: &ConsensusView, tol: f32) -> Vec<(u32, u32)> {
     let cam = &view.camera;
     let (w, h) = (cam.width as usize, cam.height as usize);
-    if view.depth.len() != w * h || view.masks.len() != w * h {
-        return Vec::new();
-    }
     let r = cam.rotation;
     let t = cam.translation;
     let mut out: Vec<(u32, u32)> = positions
@@ -403,6 +399,21 @@ pub fn relabel(
             field: "consensus",
             message: format!("{} labels for {} Gaussians", labels.len(), positions.len()),
         });
+    }
+    for (i, v) in views.iter().enumerate() {
+        let hw = (v.camera.width * v.camera.height) as usize;
+        if v.depth.len() != hw || v.masks.len() != hw {
+            return Err(ClusterError::Config {
+                field: "consensus",
+                message: format!(
+                    "view {i}: {} depths and {} mask ids for a {}×{} camera",
+                    v.depth.len(),
+                    v.masks.len(),
+                    v.camera.width,
+                    v.camera.height
+                ),
+            });
+        }
     }
     let seen: Vec<Vec<(u32, u32)>> = views
         .iter()
@@ -750,6 +761,16 @@ mod tests {
         assert!(e.to_string().contains("consensus.depth_tolerance"), "{e}");
         let e = relabel(&[[0.0; 3]], &[0, 1], &[], &ConsensusConfig::default()).unwrap_err();
         assert!(e.to_string().contains("2 labels for 1 Gaussians"), "{e}");
+        let short = ConsensusView {
+            camera: camera(4, 2, DVec3::ZERO),
+            depth: vec![1.0; 8],
+            masks: vec![0; 7],
+        };
+        let e = relabel(&[[0.0; 3]], &[0], &[short], &ConsensusConfig::default()).unwrap_err();
+        assert!(
+            e.to_string().contains("view 0: 8 depths and 7 mask ids"),
+            "{e}"
+        );
         for (cfg, key) in [
             (
                 ConsensusConfig {
