@@ -1,5 +1,6 @@
 //! `gaussiangraph cluster PLY`: the offline CLI over the job's function, on a file of two
-//! well separated objects with distinct instance features; and its refusals.
+//! well separated objects with distinct instance features; its refusals; and the consensus
+//! stage over a daemon scene folder (`--scene`) built by hand with the exact oracle's masks.
 
 use std::process::Command;
 
@@ -123,4 +124,93 @@ fn cluster_cli_labels_two_objects_and_refuses_bad_input() {
         "--public-code".as_ref(),
     ]);
     assert!(err.contains("consensus stage is disabled"), "{err}");
+}
+
+#[path = "common/splat.rs"]
+mod splat_common;
+
+/// A daemon scene folder by hand: the tiny synthetic room as `input/`, the exact oracle's
+/// masks cached and indexed under `perception/` as the `perceive` job writes them.
+fn oracle_scene(root: &std::path::Path) -> gaussiangraph::scene::Dataset {
+    use gaussiangraph::perceive::PerceptionSource;
+    let input = root.join("input");
+    let opts = gaussiangraph::eval::synth::SynthOptions::new("tiny", 2, &input).unwrap();
+    gaussiangraph::eval::synth::synthesize(&opts).expect("synthesis");
+    let ds = gaussiangraph::scene::load_dataset(&input, &Default::default()).unwrap();
+    let oracle = gaussiangraph::eval::oracle::Oracle::from_dir(
+        &input,
+        &gaussiangraph::cluster::features::ConstantEmbedder,
+        gaussiangraph::eval::oracle::OracleNoise::none(),
+        0,
+    )
+    .unwrap();
+    let cache = root.join("perception").join("cache");
+    let mut images = Vec::new();
+    for (i, v) in ds.views.iter().enumerate() {
+        let bytes = std::fs::read(ds.image_path(v)).unwrap();
+        let p = oracle.perceive(&v.name, &bytes).unwrap();
+        let key = format!("view{i}");
+        gaussiangraph::perceive::pipeline::save_cached(&cache, &key, &p).unwrap();
+        images.push(gaussiangraph::jobs::perceive::IndexEntry {
+            image: v.name.clone(),
+            path: format!("perception/cache/{key}.json"),
+            key,
+        });
+    }
+    let index = gaussiangraph::jobs::perceive::PerceptionIndex {
+        source: "oracle".into(),
+        fingerprint: "test".into(),
+        images,
+    };
+    std::fs::write(
+        root.join("perception").join("index.json"),
+        serde_json::to_vec(&index).unwrap(),
+    )
+    .unwrap();
+    ds
+}
+
+#[test]
+fn cluster_cli_runs_the_consensus_stage_over_a_scene_folder() {
+    if splat_common::gpu().is_none() {
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let scene = dir.path().join("scene");
+    let ds = oracle_scene(&scene);
+    // Opaque splats on the scene's surface points, all with one feature plus noise: the
+    // features say nothing, so what the masks say decides.
+    let mut cloud = gaussiangraph::eval::ablation::surface_splats(&ds.points, 0.5, 0.95, 1.0);
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(9);
+    cloud.feature_dim = 2;
+    cloud.features = (0..2 * cloud.len()).map(|_| rng.random::<f32>()).collect();
+    let ply = dir.path().join("splats.ply");
+    std::fs::write(&ply, gaussiangraph::scene::write_ply(&cloud)).unwrap();
+    let out = dir.path().join("out.ply");
+    let r = Command::new(env!("CARGO_BIN_EXE_gaussiangraph"))
+        .arg("cluster")
+        .arg(&ply)
+        .arg("--out")
+        .arg(&out)
+        .arg("--scene")
+        .arg(&scene)
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&r.stderr);
+    assert!(r.status.success(), "{stderr}");
+    let stats: serde_json::Value = serde_json::from_slice(&r.stdout).unwrap();
+    assert_eq!(
+        stats["consensus_views"].as_u64().unwrap(),
+        ds.views.len() as u64,
+        "{stats}"
+    );
+    let n = cloud.len() as u64;
+    assert!(stats["consensus_seen"].as_u64().unwrap() > n / 2, "{stats}");
+    assert!(
+        stats["n_after_consensus"].as_u64().unwrap() <= stats["n_after_merge"].as_u64().unwrap(),
+        "{stats}"
+    );
+    let labelled =
+        gaussiangraph::scene::read_ply(&std::fs::read(&out).unwrap(), "out.ply").unwrap();
+    assert_eq!(labelled.cluster_ids.len() as u64, n);
 }
