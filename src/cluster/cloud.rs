@@ -41,7 +41,7 @@ fn input_of<'a>(cloud: &'a GaussianCloud, grad_norm: Option<&'a [f32]>) -> Clust
 /// the downscale `cfg.max_side` asks for, the surface depth of `cloud` rendered there (the
 /// depth where the transmittance falls below `cfg.surface_transmittance`), and the
 /// mask map at `cfg.mask_level` (clamped to the view's coarsest) resampled to that size.
-/// Views without masks are left out. The Gaussians are uploaded once, without their features
+/// Views without masks are left out (and not rendered). The Gaussians are uploaded once, without their features
 /// or higher SH bands (depth and alpha do not depend on them).
 pub fn consensus_views(
     ctx: &crate::splat::GpuContext,
@@ -52,20 +52,41 @@ pub fn consensus_views(
 ) -> Result<Vec<super::consensus::ConsensusView>, crate::splat::SplatError> {
     use crate::splat::SplatError;
     use crate::splat::camera::Camera;
-    let cams: Vec<Camera> = dataset
-        .views
-        .iter()
-        .map(|v| Camera::from_view(v, cfg.downscale(v.intrinsics.width, v.intrinsics.height)))
-        .collect();
+    // Masks first, so that only views with masks are rendered.
+    let mut cams: Vec<Camera> = Vec::new();
+    let mut maps: Vec<Vec<i32>> = Vec::new();
+    for (i, v) in dataset.views.iter().enumerate() {
+        let bad = |e: crate::perceive::PerceiveError| SplatError::Masks {
+            view: v.name.clone(),
+            message: e.to_string(),
+        };
+        let Some(p) = masks.masks(i).map_err(bad)? else {
+            continue;
+        };
+        let cam = Camera::from_view(v, cfg.downscale(v.intrinsics.width, v.intrinsics.height));
+        let mut vm =
+            crate::cluster::features::ViewMasks::from_perception(&p, cam.width, cam.height)
+                .map_err(bad)?;
+        let level = (cfg.mask_level as usize).min(vm.levels.len() - 1);
+        maps.push(vm.levels.swap_remove(level));
+        cams.push(cam);
+    }
+    // Depth and alpha depend on geometry and opacity only: no features, no higher SH bands.
     let bare = GaussianCloud {
+        positions: cloud.positions.clone(),
+        normals: cloud.normals.clone(),
+        sh_dc: cloud.sh_dc.clone(),
         sh_rest: Vec::new(),
         sh_degree: 0,
+        opacity_logits: cloud.opacity_logits.clone(),
+        log_scales: cloud.log_scales.clone(),
+        rotations: cloud.rotations.clone(),
         feature_dim: 0,
         features: Vec::new(),
         cluster_ids: Vec::new(),
-        ..cloud.clone()
     };
-    let mut out = Vec::new();
+    let mut out = Vec::with_capacity(cams.len());
+    let mut maps = maps.into_iter();
     crate::splat::render::render_cloud_views(
         ctx,
         &bare,
@@ -75,26 +96,10 @@ pub fn consensus_views(
             ..Default::default()
         },
         |i, r| {
-            let name = || dataset.views[i].name.clone();
-            let Some(p) = masks.masks(i).map_err(|e| SplatError::Masks {
-                view: name(),
-                message: e.to_string(),
-            })?
-            else {
-                return Ok(());
-            };
-            let cam = cams[i];
-            let mut vm =
-                crate::cluster::features::ViewMasks::from_perception(&p, cam.width, cam.height)
-                    .map_err(|e| SplatError::Masks {
-                        view: name(),
-                        message: e.to_string(),
-                    })?;
-            let level = (cfg.mask_level as usize).min(vm.levels.len() - 1);
             out.push(super::consensus::ConsensusView {
-                camera: cam,
+                camera: cams[i],
                 depth: super::consensus::ConsensusView::surface_depth(r.depth()),
-                masks: vm.levels.swap_remove(level),
+                masks: maps.next().expect("one mask map per camera"),
             });
             Ok(())
         },
@@ -212,6 +217,13 @@ pub fn cli(args: ClusterArgs) -> crate::cli::CliResult {
     if let (Some(ds), Some(masks)) = (&dataset, &masks) {
         let ctx = crate::splat::GpuContext::new(args.adapter)?;
         let views = consensus_views(&ctx, &cloud, ds, masks, &cfg.consensus)?;
+        if views.is_empty() {
+            return Err(format!(
+                "--scene: no view of {} has masks in its perception results",
+                ds.root.display()
+            )
+            .into());
+        }
         c = consensus_cloud(&cloud, grad.as_deref(), c, &views, &cfg.consensus)?;
     }
     cloud.cluster_ids = c.labels.clone();

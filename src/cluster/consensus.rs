@@ -172,7 +172,13 @@ impl ConsensusView {
     pub fn surface_depth(plane: &[f32]) -> Vec<f32> {
         plane
             .iter()
-            .map(|&d| if d > 0.0 { d } else { f32::NAN })
+            .map(|&d| {
+                if d > 0.0 && d.is_finite() {
+                    d
+                } else {
+                    f32::NAN
+                }
+            })
             .collect()
     }
 }
@@ -216,7 +222,7 @@ fn seen_in_view(positions: &[[f32; 3]], view: &ConsensusView, tol: f32) -> Vec<(
             let px = v as usize * w + u as usize;
             let m = view.masks[px];
             let d = view.depth[px] as f64;
-            if m < 0 || d.is_nan() || (q.z - d).abs() > tol as f64 * d {
+            if m < 0 || !d.is_finite() || (q.z - d).abs() > tol as f64 * d {
                 return None;
             }
             Some((m as u32, g as u32))
@@ -359,7 +365,7 @@ fn fill_unseen(
     use kiddo::{ImmutableKdTree, SquaredEuclidean};
     let pts: Vec<[f32; 3]> = seen.iter().map(|&g| positions[g]).collect();
     let tree: ImmutableKdTree<f32, 3> =
-        ImmutableKdTree::new_from_slice(&pts).expect("a k-d tree over finite points");
+        ImmutableKdTree::new_from_slice(&pts).expect("a k-d tree over the seen Gaussians");
     let kq = std::num::NonZero::new(k.min(seen.len())).expect("k ≥ 1 and a seen Gaussian");
     unseen
         .par_iter()
@@ -401,7 +407,7 @@ pub fn relabel(
         });
     }
     for (i, v) in views.iter().enumerate() {
-        let hw = (v.camera.width * v.camera.height) as usize;
+        let hw = v.camera.width as usize * v.camera.height as usize;
         if v.depth.len() != hw || v.masks.len() != hw {
             return Err(ClusterError::Config {
                 field: "consensus",
@@ -709,8 +715,8 @@ mod tests {
     fn a_cluster_spread_over_several_masks_does_not_take_them_over() {
         // Label 0 holds 6 Gaussians in mask 0 and 6 in mask 1 (two objects); label 1 holds 4
         // in mask 0, label 2 holds 4 in mask 1. Label 0 is the majority of both masks, but only
-        // half of its seen Gaussians lie in either: at focus 0.6 it votes nowhere and the pure
-        // labels take their masks; at focus 0 it swallows them.
+        // half of its seen Gaussians lie in either: at focus 0.6 neither mask votes and nothing
+        // moves; at focus 0 it swallows labels 1 and 2.
         let (w, h) = (100, 10);
         let positions: Vec<[f32; 3]> = (0..20)
             .map(|i| [-0.894 + 0.09 * i as f32, 0.0, 2.0])

@@ -493,11 +493,17 @@ pub fn run(args: AblationArgs) -> CliResult {
         args.seed,
     )?;
     let masks = crate::cluster::features::PerceptionMasks::new(&oracle, &ds);
-    // Training and the consensus stage's depth renders.
-    let ctx = crate::splat::GpuContext::new(args.adapter)?;
+    // The GPU, for training and the consensus stage's depth renders, opened on first use.
+    let gpu = std::cell::OnceCell::new();
+    let ctx = || -> Result<&crate::splat::GpuContext, BoxError> {
+        if gpu.get().is_none() {
+            let _ = gpu.set(crate::splat::GpuContext::new(args.adapter)?);
+        }
+        Ok(gpu.get().expect("opened"))
+    };
     let (cloud, grad) = match &args.gaussians {
         Some(p) => read_cloud(p)?,
-        None => train(&args, &ctx, &ds, &masks)?,
+        None => train(&args, ctx()?, &ds, &masks)?,
     };
     if cloud.feature_dim == 0 {
         return Err("the Gaussians have no instance features (feat_*)".into());
@@ -516,17 +522,16 @@ pub fn run(args: AblationArgs) -> CliResult {
     // The consensus views, rendered once per (max_side, mask level, transmittance) asked for.
     let mut views: Option<(ConsensusConfig, Vec<ConsensusView>)> = None;
     for (name, cfg) in methods {
-        let t = Instant::now();
-        let mut c = cluster_cloud(&cloud, grad.as_deref(), &cfg)?;
-        if cfg.consensus.enabled {
-            let cc = &cfg.consensus;
+        // Seconds: clustering and relabelling; the depth renders are reported apart.
+        let cc = &cfg.consensus;
+        if cc.enabled {
             let same = |a: &ConsensusConfig| {
                 (a.max_side, a.mask_level, a.surface_transmittance)
                     == (cc.max_side, cc.mask_level, cc.surface_transmittance)
             };
             if !views.as_ref().is_some_and(|(a, _)| same(a)) {
                 let tv = Instant::now();
-                let v = crate::cluster::cloud::consensus_views(&ctx, &cloud, &ds, &masks, cc)?;
+                let v = crate::cluster::cloud::consensus_views(ctx()?, &cloud, &ds, &masks, cc)?;
                 eprintln!(
                     "consensus: {} views rendered in {:.1} s",
                     v.len(),
@@ -534,6 +539,10 @@ pub fn run(args: AblationArgs) -> CliResult {
                 );
                 views = Some((cc.clone(), v));
             }
+        }
+        let t = Instant::now();
+        let mut c = cluster_cloud(&cloud, grad.as_deref(), &cfg)?;
+        if cc.enabled {
             let v = views.as_ref().map(|(_, v)| v.as_slice()).unwrap_or(&[]);
             c = crate::cluster::cloud::consensus_cloud(&cloud, grad.as_deref(), c, v, cc)?;
         }

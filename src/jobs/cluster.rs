@@ -23,7 +23,8 @@ use crate::store::{BlobRow, ClusterRow, Store};
 pub struct ClusterJob;
 
 /// The consensus stage over the scene's views and stored masks: `Ok(None)` when it ran,
-/// `Ok(Some(why))` when the scene lacks what it needs (its images or perception results).
+/// `Ok(Some(why))` when the scene or the machine lacks what it needs (images, perception
+/// results, a view with masks, a GPU adapter for the depth renders).
 fn consensus(
     ctx: &JobContext,
     cloud: &crate::scene::GaussianCloud,
@@ -51,6 +52,12 @@ fn consensus(
     else {
         return Ok(Some("the scene has no perception results".into()));
     };
+    if super::adapter_count() == 0 {
+        return Ok(Some(
+            "no GPU adapter for the depth renders (install a Vulkan driver, e.g. Mesa's lavapipe)"
+                .into(),
+        ));
+    }
     ctx.progress(
         0.6,
         "consensus",
@@ -66,6 +73,11 @@ fn consensus(
                 e => JobError::Transient(e.to_string()),
             })?;
     ctx.check()?;
+    if views.is_empty() {
+        return Ok(Some(
+            "no view of the scene has masks in its perception results".into(),
+        ));
+    }
     *clustering = crate::cluster::cloud::consensus_cloud(
         cloud,
         grad_norm,

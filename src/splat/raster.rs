@@ -388,6 +388,14 @@ impl Renderer {
                 ),
             ));
         }
+        if let Some(tau) = opts.settings.depth_threshold
+            && !(tau > 0.0 && tau < 1.0)
+        {
+            return Err(SplatError::invalid(
+                "depth_threshold",
+                format!("{tau} is not in (0, 1)"),
+            ));
+        }
         self.frame = None;
         self.ensure_pixels(ctx, cam)?;
         self.ensure_slots(

@@ -230,5 +230,25 @@ mod tests {
             ..Default::default()
         };
         assert!(render_cloud(&ctx, &c, &cam, &bad).is_err());
+        // The thresholded depth: τ must lie in (0, 1); at ½ the depth under a Gaussian's
+        // centre is its camera z (3, both opaque splats at z = 3).
+        for tau in [0.0, 1.0, f32::NAN] {
+            let bad = CloudRenderOptions {
+                depth_threshold: Some(tau),
+                ..Default::default()
+            };
+            let e = render_cloud(&ctx, &c, &cam, &bad).unwrap_err();
+            assert!(e.to_string().contains("depth_threshold"), "{e}");
+        }
+        let median = CloudRenderOptions {
+            depth_threshold: Some(0.5),
+            ..Default::default()
+        };
+        let m = render_cloud(&ctx, &c, &cam, &median).unwrap();
+        assert!(
+            (m.depth()[right] - 3.0).abs() < 1e-4,
+            "{}",
+            m.depth()[right]
+        );
     }
 }
