@@ -44,6 +44,15 @@ fn two_objects(n: usize) -> GaussianCloud {
     c
 }
 
+/// `gaussiangraph cluster ARGS…`.
+fn cluster(args: &[&std::ffi::OsStr]) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_gaussiangraph"))
+        .arg("cluster")
+        .args(args)
+        .output()
+        .unwrap()
+}
+
 #[test]
 fn cluster_cli_labels_two_objects_and_refuses_bad_input() {
     let dir = tempfile::tempdir().unwrap();
@@ -51,13 +60,7 @@ fn cluster_cli_labels_two_objects_and_refuses_bad_input() {
     let cloud = two_objects(2000);
     std::fs::write(&input, gaussiangraph::scene::write_ply(&cloud)).unwrap();
     let out = dir.path().join("clustered.ply");
-    let run = Command::new(env!("CARGO_BIN_EXE_gaussiangraph"))
-        .arg("cluster")
-        .arg(&input)
-        .arg("--out")
-        .arg(&out)
-        .output()
-        .unwrap();
+    let run = cluster(&[input.as_os_str(), "--out".as_ref(), out.as_os_str()]);
     assert!(
         run.status.success(),
         "{}",
@@ -81,11 +84,7 @@ fn cluster_cli_labels_two_objects_and_refuses_bad_input() {
 
     // A typo in the config, a missing statistic file, and a file without features.
     let fail = |args: &[&std::ffi::OsStr]| {
-        let r = Command::new(env!("CARGO_BIN_EXE_gaussiangraph"))
-            .arg("cluster")
-            .args(args)
-            .output()
-            .unwrap();
+        let r = cluster(args);
         assert!(!r.status.success());
         String::from_utf8_lossy(&r.stderr).to_string()
     };
@@ -187,15 +186,13 @@ fn cluster_cli_runs_the_consensus_stage_over_a_scene_folder() {
     let ply = dir.path().join("splats.ply");
     std::fs::write(&ply, gaussiangraph::scene::write_ply(&cloud)).unwrap();
     let out = dir.path().join("out.ply");
-    let r = Command::new(env!("CARGO_BIN_EXE_gaussiangraph"))
-        .arg("cluster")
-        .arg(&ply)
-        .arg("--out")
-        .arg(&out)
-        .arg("--scene")
-        .arg(&scene)
-        .output()
-        .unwrap();
+    let r = cluster(&[
+        ply.as_os_str(),
+        "--out".as_ref(),
+        out.as_os_str(),
+        "--scene".as_ref(),
+        scene.as_os_str(),
+    ]);
     let stderr = String::from_utf8_lossy(&r.stderr);
     assert!(r.status.success(), "{stderr}");
     let stats: serde_json::Value = serde_json::from_slice(&r.stdout).unwrap();

@@ -535,35 +535,20 @@ async fn perceive_reconstruct_with_instance_features_then_cluster() {
     assert_eq!(job["state"], "failed", "{job}");
     assert!(job["error"].as_str().unwrap().contains("perceive"), "{job}");
     // Bad cluster params are refused at submission, naming the key.
-    let (status, body) = submit(
-        &d.http,
-        &d.base,
-        &scene,
-        "cluster",
-        serde_json::json!({"follow": {"jion": 1.0}}),
-    )
-    .await;
-    assert_eq!(status, 400, "{body}");
-    assert!(
-        body["error"]["message"].as_str().unwrap().contains("jion"),
-        "{body}"
-    );
-    let (status, body) = submit(
-        &d.http,
-        &d.base,
-        &scene,
-        "cluster",
-        serde_json::json!({"consensus": {"depth_tolerance": 0}}),
-    )
-    .await;
-    assert_eq!(status, 400, "{body}");
-    assert!(
-        body["error"]["message"]
-            .as_str()
-            .unwrap()
-            .contains("consensus.depth_tolerance"),
-        "{body}"
-    );
+    for (params, key) in [
+        (serde_json::json!({"follow": {"jion": 1.0}}), "jion"),
+        (
+            serde_json::json!({"consensus": {"depth_tolerance": 0}}),
+            "consensus.depth_tolerance",
+        ),
+    ] {
+        let (status, body) = submit(&d.http, &d.base, &scene, "cluster", params).await;
+        assert_eq!(status, 400, "{body}");
+        assert!(
+            body["error"]["message"].as_str().unwrap().contains(key),
+            "{body}"
+        );
+    }
 
     let (job, _) = run_job(
         &d,

@@ -192,13 +192,7 @@ pub fn cli(args: ClusterArgs) -> crate::cli::CliResult {
             if !cfg.consensus.enabled {
                 return Err("--scene: the consensus stage is disabled in the config".into());
             }
-            Some(crate::scene::load_dataset(
-                &dir.join("input"),
-                &crate::scene::LoadOptions {
-                    strict: false,
-                    decode_images: false,
-                },
-            )?)
+            Some(crate::jobs::load_scene_input(dir)?)
         }
         None => None,
     };

@@ -200,6 +200,24 @@ pub struct ConsensusStats {
     pub filled: usize,
 }
 
+/// The most common value of a sorted sequence and its count (ties: the first, i.e. the lower
+/// value); `None` when empty.
+fn mode(sorted: impl IntoIterator<Item = u32>) -> Option<(u32, usize)> {
+    let mut best: Option<(u32, usize)> = None;
+    let mut run = (0, 0);
+    for v in sorted {
+        run = if run.1 > 0 && run.0 == v {
+            (v, run.1 + 1)
+        } else {
+            (v, 1)
+        };
+        if best.is_none_or(|b| run.1 > b.1) {
+            best = Some(run);
+        }
+    }
+    best
+}
+
 /// (Gaussian, mask id) pairs of one view, sorted by mask id then Gaussian.
 fn seen_in_view(positions: &[[f32; 3]], view: &ConsensusView, tol: f32) -> Vec<(u32, u32)> {
     let cam = &view.camera;
@@ -243,27 +261,17 @@ fn mask_votes(pairs: &[(u32, u32)], labels: &[u32], min_share: f32, focus: f32) 
         |l: u32| per_label.partition_point(|&x| x <= l) - per_label.partition_point(|&x| x < l);
     let mut start = 0;
     let mut counts: Vec<u32> = Vec::new();
-    while start < pairs.len() {
-        let m = pairs[start].1;
-        let end = start + pairs[start..].partition_point(|p| p.1 == m);
+    for mask in pairs.chunk_by(|a, b| a.1 == b.1) {
         counts.clear();
-        counts.extend(pairs[start..end].iter().map(|&(g, _)| labels[g as usize]));
+        counts.extend(mask.iter().map(|&(g, _)| labels[g as usize]));
         counts.sort_unstable();
-        let (mut best, mut best_n) = (u32::MAX, 0usize);
-        let mut i = 0;
-        while i < counts.len() {
-            let j = i + counts[i..].partition_point(|&l| l == counts[i]);
-            if j - i > best_n {
-                (best, best_n) = (counts[i], j - i);
-            }
-            i = j;
-        }
-        if best_n as f32 >= min_share * (end - start) as f32
+        let (best, best_n) = mode(counts.iter().copied()).expect("a run is never empty");
+        if best_n as f32 >= min_share * mask.len() as f32
             && best_n as f32 >= focus * in_view(best) as f32
         {
-            out[start..end].fill(best);
+            out[start..start + mask.len()].fill(best);
         }
-        start = end;
+        start += mask.len();
     }
     out
 }
@@ -288,25 +296,13 @@ fn join_by_masks(
                 .map(|&(g, m)| (labels[g as usize], m))
                 .collect();
             lm.sort_unstable();
-            let mut dominant = Vec::new();
-            let mut i = 0;
-            while i < lm.len() {
-                let l = lm[i].0;
-                let end = i + lm[i..].partition_point(|p| p.0 == l);
-                if end - i >= min_seen {
-                    let (mut best, mut best_n, mut j) = (0, 0, i);
-                    while j < end {
-                        let k = j + lm[j..end].partition_point(|p| p.1 == lm[j].1);
-                        if k - j > best_n {
-                            (best, best_n) = (lm[j].1, k - j);
-                        }
-                        j = k;
-                    }
-                    dominant.push((l, best));
-                }
-                i = end;
-            }
-            dominant
+            lm.chunk_by(|a, b| a.0 == b.0)
+                .filter(|run| run.len() >= min_seen)
+                .map(|run| {
+                    let (mask, _) = mode(run.iter().map(|p| p.1)).expect("a run is never empty");
+                    (run[0].0, mask)
+                })
+                .collect::<Vec<_>>()
         })
         .collect();
     // Candidate pairs: those sharing a dominant mask in some view (few), with that count;
@@ -315,15 +311,12 @@ fn join_by_masks(
     for dominant in &per_view {
         let mut by_mask: Vec<(u32, u32)> = dominant.iter().map(|&(l, m)| (m, l)).collect();
         by_mask.sort_unstable();
-        let mut i = 0;
-        while i < by_mask.len() {
-            let j = i + by_mask[i..].partition_point(|p| p.0 == by_mask[i].0);
-            for a in i..j {
-                for b in a + 1..j {
-                    pairs.entry((by_mask[a].1, by_mask[b].1)).or_default().1 += 1;
+        for group in by_mask.chunk_by(|a, b| a.0 == b.0) {
+            for (a, &(_, la)) in group.iter().enumerate() {
+                for &(_, lb) in &group[a + 1..] {
+                    pairs.entry((la, lb)).or_default().1 += 1;
                 }
             }
-            i = j;
         }
     }
     let has = |d: &[(u32, u32)], l: u32| d.binary_search_by_key(&l, |p| p.0).is_ok();
@@ -378,15 +371,7 @@ fn fill_unseen(
                 .map(|r| labels[seen[r.item as usize]])
                 .collect();
             near.sort_unstable();
-            let (mut best, mut best_n, mut i) = (labels[g], 0, 0);
-            while i < near.len() {
-                let j = i + near[i..].partition_point(|&l| l == near[i]);
-                if j - i > best_n {
-                    (best, best_n) = (near[i], j - i);
-                }
-                i = j;
-            }
-            best
+            mode(near).map_or(labels[g], |(l, _)| l)
         })
         .collect()
 }
@@ -465,27 +450,21 @@ pub fn relabel(
             .collect();
         votes.par_sort_unstable();
         let mut next = cur.clone();
-        let mut i = 0;
-        while i < votes.len() {
-            let g = votes[i].0;
-            let end = i + votes[i..].partition_point(|p| p.0 == g);
-            let own = cur[g as usize];
+        for of_g in votes.chunk_by(|a, b| a.0 == b.0) {
+            let g = of_g[0].0 as usize;
+            let own = cur[g];
             // Doubled counts, so the own label's half vote stays an integer.
-            let (mut best, mut best_n) = (own, 1u64);
-            let mut j = i;
-            while j < end {
-                let l = votes[j].1;
-                let k = j + votes[j..end].partition_point(|p| p.1 == l);
-                let n = 2 * (k - j) as u64 + u64::from(l == own);
+            let (mut best, mut best_n) = (own, 1usize);
+            for run in of_g.chunk_by(|a, b| a.1 == b.1) {
+                let l = run[0].1;
+                let n = 2 * run.len() + usize::from(l == own);
                 // Labels come in increasing order, so among equal counts the lower one stays;
                 // the own label's count is odd and every other's even, so it never ties.
                 if n > best_n {
                     (best, best_n) = (l, n);
                 }
-                j = k;
             }
-            next[g as usize] = best;
-            i = end;
+            next[g] = best;
         }
         let changed = next.iter().zip(&cur).filter(|(a, b)| a != b).count();
         cur = next;
@@ -525,6 +504,15 @@ mod tests {
         }
     }
 
+    /// A view from `camera(w, h, shift)` onto a flat surface at z = 2 with these mask ids.
+    fn flat_view(w: u32, h: u32, shift: DVec3, masks: Vec<i32>) -> ConsensusView {
+        ConsensusView {
+            camera: camera(w, h, shift),
+            depth: vec![2.0; (w * h) as usize],
+            masks,
+        }
+    }
+
     /// Pixel of a world point for `camera(w, h, 0)`.
     fn pixel(w: u32, h: u32, p: [f32; 3]) -> usize {
         let u = w as f32 * p[0] / p[2] + w as f32 / 2.0;
@@ -540,11 +528,7 @@ mod tests {
             .map(|i| [-0.4 + 0.08 * i as f32, 0.0, 2.0])
             .collect();
         let labels = vec![0, 0, 0, 0, 0, 0, 1, 1, 1, 1];
-        let view = ConsensusView {
-            camera: camera(w, h, DVec3::ZERO),
-            depth: vec![2.0; (w * h) as usize],
-            masks: vec![3; (w * h) as usize],
-        };
+        let view = flat_view(w, h, DVec3::ZERO, vec![3; (w * h) as usize]);
         let (out, st) = relabel(&positions, &labels, &[view], &ConsensusConfig::default()).unwrap();
         assert_eq!(out, vec![0; 10]);
         assert_eq!((st.views, st.seen, st.changed), (1, 10, 4));
@@ -560,11 +544,7 @@ mod tests {
             (0..5).map(|i| [-0.2 + 0.1 * i as f32, 0.0, 2.0]).collect();
         positions.push([0.0, 0.0, 3.0]);
         let labels = vec![0, 0, 0, 0, 0, 1];
-        let view = ConsensusView {
-            camera: camera(w, h, DVec3::ZERO),
-            depth: vec![2.0; (w * h) as usize],
-            masks: vec![0; (w * h) as usize],
-        };
+        let view = flat_view(w, h, DVec3::ZERO, vec![0; (w * h) as usize]);
         let keep = ConsensusConfig {
             fill_neighbours: 0,
             ..Default::default()
@@ -596,15 +576,8 @@ mod tests {
         positions.push([0.35, 0.02, 2.0]);
         labels.push(0);
         let masks: Vec<i32> = (0..w * h).map(|p| ((p % w) >= w / 2) as i32).collect();
-        let view = |dx: f64| {
-            // A sideways shift small enough to keep every point in its half.
-            let cam = camera(w, h, DVec3::new(dx, 0.0, 0.0));
-            ConsensusView {
-                camera: cam,
-                depth: vec![2.0; (w * h) as usize],
-                masks: masks.clone(),
-            }
-        };
+        // A sideways shift small enough to keep every point in its half.
+        let view = |dx: f64| flat_view(w, h, DVec3::new(dx, 0.0, 0.0), masks.clone());
         let views = [view(0.0), view(0.01)];
         let (out, st) = relabel(&positions, &labels, &views, &ConsensusConfig::default()).unwrap();
         let mut want = labels.clone();
@@ -632,11 +605,7 @@ mod tests {
             for &g in members {
                 m[px[g]] = id;
             }
-            ConsensusView {
-                camera: camera(w, h, DVec3::ZERO),
-                depth: vec![2.0; (w * h) as usize],
-                masks: m,
-            }
+            flat_view(w, h, DVec3::ZERO, m)
         };
         // Gaussians: 0,1,2 = a (label 0), 3 = b0, 4 = b1 (label 1), 5, 6 = c (label 2).
         let labels = vec![0, 0, 0, 1, 1, 2, 2];
@@ -682,11 +651,7 @@ mod tests {
                     _ => 2,
                 };
             }
-            ConsensusView {
-                camera: camera(w, h, DVec3::ZERO),
-                depth: vec![2.0; (w * h) as usize],
-                masks: m,
-            }
+            flat_view(w, h, DVec3::ZERO, m)
         };
         let views = [view(true), view(true), view(false)];
         let only_joins = ConsensusConfig {
@@ -729,11 +694,7 @@ mod tests {
             })
             .collect();
         let masks: Vec<i32> = (0..w * h).map(|p| ((p % w) >= w / 2) as i32).collect();
-        let view = ConsensusView {
-            camera: camera(w, h, DVec3::ZERO),
-            depth: vec![2.0; (w * h) as usize],
-            masks,
-        };
+        let view = flat_view(w, h, DVec3::ZERO, masks);
         let cfg = |focus: f32| ConsensusConfig {
             focus,
             join_share: None,

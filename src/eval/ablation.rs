@@ -522,7 +522,6 @@ pub fn run(args: AblationArgs) -> CliResult {
     // The consensus views, rendered once per (max_side, mask level, transmittance) asked for.
     let mut views: Option<(ConsensusConfig, Vec<ConsensusView>)> = None;
     for (name, cfg) in methods {
-        // Seconds: clustering and relabelling; the depth renders are reported apart.
         let cc = &cfg.consensus;
         if cc.enabled {
             let same = |a: &ConsensusConfig| {
@@ -540,6 +539,7 @@ pub fn run(args: AblationArgs) -> CliResult {
                 views = Some((cc.clone(), v));
             }
         }
+        // Seconds: clustering and relabelling; the depth renders are reported apart.
         let t = Instant::now();
         let mut c = cluster_cloud(&cloud, grad.as_deref(), &cfg)?;
         if cc.enabled {

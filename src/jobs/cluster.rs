@@ -33,20 +33,12 @@ fn consensus(
     clustering: &mut crate::cluster::Clustering,
 ) -> Result<Option<String>, JobError> {
     let scene_dir = ctx.scene_dir();
-    let input = scene_dir.join("input");
-    if !input.is_dir() {
+    if !scene_dir.join("input").is_dir() {
         return Ok(Some(
             "the scene has no images (it was uploaded as Gaussians)".into(),
         ));
     }
-    let dataset = crate::scene::load_dataset(
-        &input,
-        &crate::scene::LoadOptions {
-            strict: false,
-            decode_images: false,
-        },
-    )
-    .map_err(|e| JobError::User(e.to_string()))?;
+    let dataset = super::load_scene_input(&scene_dir).map_err(|e| JobError::User(e.to_string()))?;
     let Some(masks) = super::perceive::StoredMasks::open(&scene_dir, &dataset)
         .map_err(|e| JobError::User(e.to_string()))?
     else {

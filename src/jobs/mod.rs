@@ -82,6 +82,20 @@ impl std::fmt::Debug for Registry {
 }
 
 /// Retry delay after `attempts` attempts: `base · 2^(attempts−1)`, capped at five minutes.
+/// A scene folder's `input/` dataset as the GPU jobs read it: cameras and points, images
+/// checked lazily (not decoded here), unknown files tolerated.
+pub fn load_scene_input(
+    scene_dir: &std::path::Path,
+) -> Result<crate::scene::Dataset, crate::scene::SceneError> {
+    crate::scene::load_dataset(
+        &scene_dir.join("input"),
+        &crate::scene::LoadOptions {
+            strict: false,
+            decode_images: false,
+        },
+    )
+}
+
 pub fn backoff_ms(base_ms: u64, attempts: u32) -> u64 {
     let exp = attempts.saturating_sub(1).min(20);
     base_ms.saturating_mul(1u64 << exp).min(300_000)

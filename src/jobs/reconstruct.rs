@@ -22,7 +22,6 @@ use std::path::PathBuf;
 use std::time::Instant;
 
 use super::{JobContext, JobError, JobKind};
-use crate::scene::LoadOptions;
 use crate::splat::SplatError;
 use crate::splat::train::{TrainConfig, TrainProgress};
 use crate::store::{BlobRow, Store};
@@ -143,20 +142,13 @@ impl JobKind for ReconstructJob {
         let mut cfg =
             merge_config(&ctx.settings.reconstruct, &ctx.job.params).map_err(JobError::User)?;
         let scene_dir = ctx.scene_dir();
-        let input = scene_dir.join("input");
-        if !input.is_dir() {
+        if !scene_dir.join("input").is_dir() {
             return Err(JobError::User(
                 "the scene has no images to reconstruct from (it was uploaded as Gaussians)".into(),
             ));
         }
-        let dataset = crate::scene::load_dataset(
-            &input,
-            &LoadOptions {
-                strict: false,
-                decode_images: false,
-            },
-        )
-        .map_err(|e| JobError::User(e.to_string()))?;
+        let dataset =
+            super::load_scene_input(&scene_dir).map_err(|e| JobError::User(e.to_string()))?;
         let ck_dir: PathBuf = scene_dir.join("splat").join(&ctx.job.id);
         cfg.checkpoint_dir = Some(ck_dir.clone());
         if cfg.checkpoint_interval == 0 {
