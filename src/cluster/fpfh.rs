@@ -77,7 +77,7 @@ pub fn voxel_downsample(points: &[[f32; 3]], idx: &[usize], voxel: f32) -> Vec<u
 /// Number of occupied voxels of edge `voxel` over `points[idx]` (per-thread sets of voxel
 /// keys, united: no sort of the whole index).
 pub fn voxel_count(points: &[[f32; 3]], idx: &[usize], voxel: f32) -> usize {
-    use std::collections::HashSet;
+    use rustc_hash::FxHashSet as HashSet;
     if idx.is_empty() {
         return 0;
     }
@@ -88,7 +88,7 @@ pub fn voxel_count(points: &[[f32; 3]], idx: &[usize], voxel: f32) -> usize {
                 .map(|&i| voxel_key(points[i], lo, voxel))
                 .collect::<HashSet<u64>>()
         })
-        .reduce(HashSet::new, |mut a, mut b| {
+        .reduce(HashSet::default, |mut a, mut b| {
             if a.len() < b.len() {
                 std::mem::swap(&mut a, &mut b);
             }

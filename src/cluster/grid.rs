@@ -1,17 +1,13 @@
-//! A uniform grid over 3-D points for fixed-radius and k-nearest searches (FPFH's neighbour
-//! lists, the merge stage's contacts).
+//! A uniform grid over 3-D points for fixed-radius searches (FPFH's neighbour lists).
 //!
 //! Points are bucketed by cubic cells and sorted by cell key (x, y, z packed high to low), so
 //! the three cells along z of one (x, y) column are one contiguous run; a query visits the
 //! 27 cells around its own with nine binary searches. Every point within one cell edge of a
-//! query lies in those cells, so a radius search with radius ≤ the edge is complete, and a
-//! k-nearest search is complete when its k-th distance is within the edge; otherwise the
-//! caller falls back to a tree. Answers are sorted by (distance, index), so ties go to the
-//! lower index and the result does not depend on the order cells are visited in.
+//! query lies in those cells, so a radius search with radius ≤ the edge is complete.
 
 use rayon::prelude::*;
 
-use super::fpfh::{d2, voxel_key};
+use super::fpfh::voxel_key;
 
 /// Points bucketed by cubic cells of a fixed edge.
 #[derive(Debug, Clone)]
@@ -88,45 +84,18 @@ impl CellGrid {
             }
         }
     }
-
-    /// The `k` nearest points to `points[i]` other than `i` among the 27 cells, as (index,
-    /// squared distance) by increasing (distance, index), and whether that is the true answer
-    /// (the k-th lies within [`CellGrid::reach`], or every point was seen).
-    pub fn nearest_k(
-        &self,
-        points: &[[f32; 3]],
-        i: usize,
-        k: usize,
-        cand: &mut Vec<(f32, u32)>,
-    ) -> bool {
-        let p = points[i];
-        cand.clear();
-        self.for_each_near(p, |j| {
-            if j as usize != i {
-                cand.push((d2(p, points[j as usize]), j));
-            }
-        });
-        let by = |a: &(f32, u32), b: &(f32, u32)| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1));
-        if cand.len() > k {
-            cand.select_nth_unstable_by(k, by);
-            cand.truncate(k);
-        }
-        cand.sort_unstable_by(by);
-        let r = self.reach();
-        cand.len() + 1 == points.len()
-            || (cand.len() == k && cand.last().is_some_and(|e| e.0 <= r * r))
-    }
 }
 
 #[cfg(test)]
 mod tests {
+    use super::super::fpfh::d2;
     use super::*;
     use rand::{Rng, SeedableRng};
 
     #[test]
-    fn grid_nearest_k_is_exact_when_it_says_so() {
+    fn grid_radius_search_sees_every_point_within_its_reach() {
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(2);
-        // A dense patch and a sparse one, so some queries fall short of k in their cells.
+        // A dense patch and a sparse one, and a duplicate point.
         let mut pts: Vec<[f32; 3]> = (0..3000)
             .map(|_| [rng.random::<f32>(), rng.random::<f32>(), 0.0])
             .collect();
@@ -139,24 +108,27 @@ mod tests {
         }));
         pts.push(pts[10]);
         let grid = CellGrid::new(&pts, 0.05);
-        let mut cand = Vec::new();
-        let (mut exact, mut short) = (0, 0);
-        for i in 0..pts.len() {
-            let complete = grid.nearest_k(&pts, i, 8, &mut cand);
-            let mut all: Vec<(f32, u32)> = (0..pts.len())
-                .filter(|&j| j != i)
-                .map(|j| (d2(pts[i], pts[j]), j as u32))
-                .collect();
-            all.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
-            all.truncate(8);
-            if complete {
-                assert_eq!(cand, all, "point {i}");
-                exact += 1;
-            } else {
-                short += 1;
-            }
-        }
-        assert!(exact > 2500 && short > 0, "{exact} exact, {short} short");
         assert!(grid.reach() < 0.05 * 1.0001 && grid.reach() >= 0.05 * 0.9999);
+        let r2 = grid.reach() * grid.reach();
+        let mut hits = 0;
+        for (i, &p) in pts.iter().enumerate().step_by(7) {
+            let mut near = Vec::new();
+            grid.for_each_near(p, |j| {
+                if d2(p, pts[j as usize]) <= r2 {
+                    near.push(j);
+                }
+            });
+            near.sort_unstable();
+            let want: Vec<u32> = (0..pts.len() as u32)
+                .filter(|&j| d2(p, pts[j as usize]) <= r2)
+                .collect();
+            assert_eq!(near, want, "point {i}");
+            hits += want.len();
+        }
+        assert!(
+            hits > 3000,
+            "{hits} neighbours in all: the searches were not trivial"
+        );
+        assert!(grid.occupied() > 100);
     }
 }

@@ -8,10 +8,11 @@
 //! Gaussian of one mask towards one mean), while two different objects that touch differ by
 //! the contrastive margin. So the rule, the mirror image of [`super::refine`]'s split test:
 //!
-//! 1. Contact graph: each Gaussian (at most `max_queries` of them, evenly strided) looks up its
-//!    `neighbours` nearest Gaussians in XYZ; a neighbour within `radius` (default: 3 × the
-//!    median nearest-neighbour distance) carrying another label is one contact between the two
-//!    clusters. Pairs with at least `min_contacts` contacts touch.
+//! 1. Contact graph: over an evenly strided sample of at most `max_queries` Gaussians, each
+//!    sampled Gaussian looks up its `neighbours` nearest in the sample (XYZ); a neighbour
+//!    within `radius` (default: 3 × the sample's median nearest-neighbour distance) carrying
+//!    another label is one contact between the two clusters. Pairs with at least
+//!    `min_contacts` contacts touch.
 //! 2. Separation of two clusters A, B: the distance between their mean features divided by
 //!    the pooled standard deviation of their features along the line joining the means
 //!    (`sqrt((n_A σ_A² + n_B σ_B²) / (n_A + n_B))`, σ² = dᵀΣd / |d|² from each cluster's
@@ -24,14 +25,13 @@
 //! The result depends only on the input and the config: per-thread contact maps are summed in
 //! a fixed order and ties break by the lower label pair.
 
-use std::collections::HashMap;
+use rustc_hash::FxHashMap as HashMap;
 use std::num::NonZero;
 
 use kiddo::{ImmutableKdTree, SquaredEuclidean};
 use rayon::prelude::*;
 
 use super::MergeConfig;
-use super::grid::CellGrid;
 
 /// Merged labels, dense `0..k` in order of first appearance.
 pub fn merge(
@@ -50,7 +50,7 @@ pub fn merge(
     let mut stats = cluster_stats(features, dim, labels, k);
     // Adjacency: per cluster, its touching clusters with (contact count, separation). The
     // separation of a pair is cached and recomputed only when one side absorbs another.
-    let mut adj: Vec<HashMap<u32, (u64, f64)>> = vec![HashMap::new(); k];
+    let mut adj: Vec<HashMap<u32, (u64, f64)>> = vec![HashMap::default(); k];
     for (&(a, b), &c) in &contacts {
         let s = separation(&stats[a as usize], &stats[b as usize]);
         adj[a as usize].insert(b, (c, s));
@@ -169,7 +169,7 @@ fn cluster_stats(features: &[f32], dim: usize, labels: &[u32], k: usize) -> Vec<
         .par_chunks(CHUNK)
         .enumerate()
         .map(|(c, ls)| {
-            let mut part: HashMap<u32, Sums> = HashMap::new();
+            let mut part: HashMap<u32, Sums> = HashMap::default();
             for (r, &l) in ls.iter().enumerate() {
                 let i = c * CHUNK + r;
                 part.entry(l)
@@ -204,6 +204,14 @@ fn separation(a: &Sums, b: &Sums) -> f64 {
 }
 
 /// Contacts between clusters: (lower label, higher label) → count.
+///
+/// The contact graph is a k-nearest-neighbour graph over an evenly strided sample of at most
+/// `max_queries` Gaussians (all of them below that count): each sampled Gaussian looks up its
+/// `neighbours` nearest among the sample. Searching the sample rather than the whole cloud
+/// keeps the cost at O(m log m) for m samples whatever the cloud's size and density (a scan
+/// packs a near wall with far more points per cell than a far one); the sample is a thinner
+/// copy of the same surfaces, so the default radius (3 × the sample's median nearest-neighbour
+/// distance) scales with it, and two clusters that touch still meet along their border.
 fn contact_counts(
     positions: &[[f32; 3]],
     labels: &[u32],
@@ -211,35 +219,27 @@ fn contact_counts(
 ) -> HashMap<(u32, u32), u64> {
     let n = positions.len();
     let stride = n.div_ceil(cfg.max_queries.max(1)).max(1);
-    let queries: Vec<usize> = (0..n).step_by(stride).collect();
-    let k = cfg.neighbours.min(n - 1);
-    // Neighbours of every query (self excluded), with distances: from a grid whose cells hold
-    // about 2 (k + 1) points, so the 27 cells around a query almost always contain its k
-    // nearest; a query whose k-th lies beyond the grid's reach asks a k-d tree instead.
-    let grid = CellGrid::new(positions, knn_cell(positions, k));
-    let tree: std::sync::OnceLock<ImmutableKdTree<f32, 3>> = std::sync::OnceLock::new();
-    let kq = NonZero::new((k + 1).min(n)).expect("k ≥ 1");
-    let found: Vec<Vec<(u32, f32)>> = queries
+    let sample: Vec<[f32; 3]> = positions.iter().step_by(stride).copied().collect();
+    let m = sample.len();
+    let k = cfg.neighbours.min(m.saturating_sub(1));
+    if k == 0 {
+        return HashMap::default();
+    }
+    let tree: ImmutableKdTree<f32, 3> =
+        ImmutableKdTree::new_from_slice(&sample).expect("a k-d tree over finite points");
+    let kq = NonZero::new(k + 1).expect("k + 1 ≥ 1");
+    // Neighbours of every sample (itself excluded) by increasing (distance, index).
+    let found: Vec<Vec<(u32, f32)>> = sample
         .par_iter()
-        .map_init(Vec::new, |cand, &i| {
-            if grid.nearest_k(positions, i, k, cand) {
-                return cand.iter().map(|&(d, j)| (j, d.sqrt())).collect();
-            }
-            let tree = tree.get_or_init(|| {
-                ImmutableKdTree::new_from_slice(positions).expect("a k-d tree over finite points")
-            });
+        .enumerate()
+        .map(|(i, p)| {
             let mut all: Vec<(f32, u32)> = tree
-                .query(&positions[i])
+                .query(p)
                 .nearest_n::<SquaredEuclidean<f32>>(kq)
                 .execute()
                 .into_iter()
                 .filter(|r| r.item as usize != i)
-                .map(|r| {
-                    (
-                        super::fpfh::d2(positions[i], positions[r.item as usize]),
-                        r.item,
-                    )
-                })
+                .map(|r| (super::fpfh::d2(*p, sample[r.item as usize]), r.item as u32))
                 .collect();
             all.sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
             all.truncate(k);
@@ -255,14 +255,15 @@ fn contact_counts(
             return 0.0;
         }
         let mid = nn.len() / 2;
-        let (_, m, _) = nn.select_nth_unstable_by(mid, |a, b| a.total_cmp(b));
-        3.0 * *m
+        let (_, med, _) = nn.select_nth_unstable_by(mid, |a, b| a.total_cmp(b));
+        3.0 * *med
     });
-    let mut out: HashMap<(u32, u32), u64> = HashMap::new();
-    for (&i, nbrs) in queries.iter().zip(&found) {
-        let li = labels[i];
+    let label = |s: usize| labels[s * stride];
+    let mut out: HashMap<(u32, u32), u64> = HashMap::default();
+    for (i, nbrs) in found.iter().enumerate() {
+        let li = label(i);
         for &(j, d) in nbrs {
-            let lj = labels[j as usize];
+            let lj = label(j as usize);
             if lj != li && d <= radius {
                 *out.entry((li.min(lj), li.max(lj))).or_insert(0) += 1;
             }
@@ -271,34 +272,9 @@ fn contact_counts(
     out
 }
 
-/// A grid cell edge that leaves about 2 (k + 1) points per occupied cell: from a first guess
-/// (the points spread over a surface of the bounding box's diagonal squared), corrected twice
-/// by the square root of the occupancy's excess (surfaces fill cells by area).
-fn knn_cell(positions: &[[f32; 3]], k: usize) -> f32 {
-    let n = positions.len();
-    let (lo, hi) =
-        positions
-            .iter()
-            .fold(([f32::INFINITY; 3], [f32::NEG_INFINITY; 3]), |(l, h), p| {
-                (
-                    [0, 1, 2].map(|a| l[a].min(p[a])),
-                    [0, 1, 2].map(|a| h[a].max(p[a])),
-                )
-            });
-    let diag = super::fpfh::d2(lo, hi).sqrt().max(1e-6);
-    let target = 2.0 * (k as f32 + 1.0);
-    let mut cell = diag / (n as f32 / target).sqrt().max(1.0);
-    for _ in 0..2 {
-        let occupied = CellGrid::new(positions, cell).occupied().max(1);
-        let per = n as f32 / occupied as f32;
-        cell *= (target / per).sqrt().clamp(0.25, 4.0);
-    }
-    cell
-}
-
 /// Dense relabelling `0..k` in order of first appearance.
 fn densify(labels: &[u32]) -> Vec<u32> {
-    let mut map: HashMap<u32, u32> = HashMap::new();
+    let mut map: HashMap<u32, u32> = HashMap::default();
     labels
         .iter()
         .map(|&l| {

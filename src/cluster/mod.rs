@@ -284,7 +284,8 @@ pub struct MergeConfig {
     /// Merge while the least separated touching pair is closer than this many pooled
     /// standard deviations.
     pub separation: f32,
-    /// At most this many Gaussians (evenly strided) query their neighbours.
+    /// The contact graph is built over at most this many Gaussians (an evenly strided sample,
+    /// each looking up its neighbours within the sample).
     pub max_queries: usize,
     /// Whether the consensus stage, when it runs, starts from the merged clusters (`true`)
     /// or from the clusters before the merge (`false`: the merge then only shapes the result
@@ -302,7 +303,7 @@ impl Default for MergeConfig {
             radius: None,
             min_contacts: 3,
             separation: 4.0,
-            max_queries: 200_000,
+            max_queries: 100_000,
         }
     }
 }
@@ -554,7 +555,9 @@ impl Default for ClusterConfig {
     /// objects are put back together by what is not fooled by a shared position: the merge
     /// stage from the features of touching clusters and, where views are at hand, the
     /// consensus stage from the masks. The paper's single-link step at 3 T chains trained
-    /// features into a dozen clusters.
+    /// features into a dozen clusters. The consensus stage starts from the clusters before the
+    /// merge (`merge.before_consensus = false`): consensus cannot split, and features trained
+    /// briefly are not separated enough for the merge to tell touching objects apart.
     fn default() -> Self {
         let paper = ClusterConfig::paper();
         ClusterConfig {
@@ -567,6 +570,7 @@ impl Default for ClusterConfig {
             merge: MergeConfig {
                 enabled: true,
                 separation: 3.0,
+                before_consensus: false,
                 ..paper.merge
             },
             ..paper
@@ -1140,4 +1144,103 @@ fn finish(input: &ClusterInput<'_>, labels: Vec<u32>) -> (Vec<u32>, Vec<ClusterI
         })
         .collect();
     (labels, clusters)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::splat::camera::Camera;
+    use glam::{DMat3, DVec3};
+
+    /// Two touching objects on the plane z = 2 (x < 0 and x > 0), seen by one camera at the
+    /// origin whose masks split the image at x = 0.
+    fn two_objects() -> (Vec<[f32; 3]>, Vec<f32>, consensus::ConsensusView) {
+        let (w, h) = (40u32, 20u32);
+        let positions: Vec<[f32; 3]> = (0..20)
+            .map(|i| [-0.475 + 0.05 * i as f32, 0.0, 2.0])
+            .collect();
+        let features = vec![1.0; positions.len()];
+        let masks = (0..w * h)
+            .map(|p| i32::from(p % w >= w / 2))
+            .collect::<Vec<i32>>();
+        let view = consensus::ConsensusView {
+            camera: Camera {
+                width: w,
+                height: h,
+                fx: w as f64,
+                fy: w as f64,
+                cx: w as f64 / 2.0,
+                cy: h as f64 / 2.0,
+                rotation: DMat3::IDENTITY,
+                translation: DVec3::ZERO,
+            },
+            depth: vec![2.0; (w * h) as usize],
+            masks,
+        };
+        (positions, features, view)
+    }
+
+    #[test]
+    fn consensus_starts_from_the_clusters_before_the_merge_when_they_are_kept() {
+        let (positions, features, view) = two_objects();
+        let input = ClusterInput {
+            positions: &positions,
+            features: &features,
+            feature_dim: 1,
+            grad_norm: None,
+        };
+        let pieces: Vec<u32> = positions.iter().map(|p| u32::from(p[0] > 0.0)).collect();
+        // The merge joined the two objects; the masks tell them apart.
+        let merged = Clustering {
+            labels: vec![0; positions.len()],
+            unmerged: Some(pieces.clone()),
+            ..Clustering::default()
+        };
+        let cfg = consensus::ConsensusConfig::default();
+        let out =
+            apply_consensus(&input, merged.clone(), std::slice::from_ref(&view), &cfg).unwrap();
+        assert_eq!(out.clusters.len(), 2, "{:?}", out.labels);
+        for (l, p) in out.labels.iter().zip(&pieces) {
+            assert_eq!(l == &out.labels[0], p == &pieces[0]);
+        }
+        // Without the labels before the merge, consensus cannot undo it.
+        let final_merge = Clustering {
+            unmerged: None,
+            ..merged
+        };
+        let out = apply_consensus(&input, final_merge, &[view], &cfg).unwrap();
+        assert_eq!(out.clusters.len(), 1);
+    }
+
+    #[test]
+    fn the_default_preset_keeps_the_clusters_before_the_merge_for_consensus() {
+        let cfg = ClusterConfig::default();
+        assert!(cfg.merge.enabled && !cfg.merge.before_consensus && cfg.consensus.enabled);
+        // Two blobs of one feature value: whatever the merge does, the labels before it are kept.
+        let positions: Vec<[f32; 3]> = (0..400)
+            .map(|i| {
+                let (j, side) = (i % 200, (i / 200) as f32);
+                [
+                    side * 3.0 + (j % 20) as f32 * 0.05,
+                    (j / 20) as f32 * 0.05,
+                    0.0,
+                ]
+            })
+            .collect();
+        let features: Vec<f32> = (0..400).map(|i| 1.0 + 0.01 * (i % 7) as f32).collect();
+        let input = ClusterInput {
+            positions: &positions,
+            features: &features,
+            feature_dim: 1,
+            grad_norm: None,
+        };
+        let c = cluster(&input, &cfg).unwrap();
+        let before = c
+            .unmerged
+            .as_ref()
+            .expect("labels before the merge are kept");
+        assert_eq!(before.len(), positions.len());
+        let paper = cluster(&input, &ClusterConfig::paper()).unwrap();
+        assert!(paper.unmerged.is_none(), "the paper's preset has no merge");
+    }
 }

@@ -17,14 +17,14 @@
 //! would need an absolute distance and a neighbour search in feature space; the 2-means
 //! projection costs two passes per round and handles any number of objects by recursion.
 //!
-//! The 2-means is fitted on at most 20,000 evenly strided members of a cluster and then
+//! The 2-means is fitted on at most 4,096 evenly strided members of a cluster and then
 //! applied to all of them, so the cost per level stays linear and small.
 
 use rayon::prelude::*;
 
 use super::RefineConfig;
 
-const FIT_MAX: usize = 20_000;
+const FIT_MAX: usize = 4_096;
 
 /// Splits clusters of `labels` as the module documentation says; returns dense labels in
 /// order of first appearance of the refined clusters.
