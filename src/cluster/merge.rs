@@ -325,6 +325,25 @@ mod tests {
     }
 
     #[test]
+    fn contacts_from_a_sample_of_a_larger_cloud_give_the_same_merge() {
+        // The strip of the first test with 20,000 points, contacts from 1,000 of them.
+        let (pos, feat) = strip(20_000, |x| if x < 2.0 { [1.0, 0.0] } else { [0.0, 1.0] }, 5);
+        let labels: Vec<u32> = pos.iter().map(|p| (p[0] as u32).min(3)).collect();
+        let sampled = MergeConfig {
+            max_queries: 1_000,
+            ..cfg()
+        };
+        let contacts = contact_counts(&pos, &labels, &sampled);
+        // Only neighbouring pieces touch: 0–1, 1–2, 2–3.
+        let mut pairs: Vec<(u32, u32)> = contacts.keys().copied().collect();
+        pairs.sort_unstable();
+        assert_eq!(pairs, vec![(0, 1), (1, 2), (2, 3)], "{contacts:?}");
+        let out = merge(&pos, &feat, 2, &labels, &sampled);
+        assert_eq!(out, merge(&pos, &feat, 2, &labels, &cfg()));
+        assert!(out.iter().zip(&pos).all(|(&l, p)| l == u32::from(p[0] >= 2.0)));
+    }
+
+    #[test]
     fn separated_pieces_do_not_merge_however_similar() {
         // Two pieces of identical features, 1 m apart: no contact, no merge.
         let (mut pos, feat) = strip(2000, |_| [1.0, 0.0], 2);
