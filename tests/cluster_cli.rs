@@ -202,8 +202,10 @@ fn cluster_cli_runs_the_consensus_stage_over_a_scene_folder() {
     );
     let n = cloud.len() as u64;
     assert!(stats["consensus_seen"].as_u64().unwrap() > n / 2, "{stats}");
+    // Consensus never splits: it ends with at most the clusters it started from, which under
+    // the default preset are those before the merge.
     assert!(
-        stats["n_after_consensus"].as_u64().unwrap() <= stats["n_after_merge"].as_u64().unwrap(),
+        stats["n_after_consensus"].as_u64().unwrap() <= stats["n_after_refine"].as_u64().unwrap(),
         "{stats}"
     );
     let labelled =

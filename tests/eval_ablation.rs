@@ -59,10 +59,10 @@ fn eval_clusters_trains_clusters_and_scores_every_method() {
     // The consensus rows relabel the k-means, public-code and defaults rows' clusterings:
     // labels only move to labels that exist, or clusters join, so never more clusters than
     // before.
-    for (with, without) in [(8, 0), (9, 3), (10, 4), (11, 7)] {
-        if with != 11 {
-            assert!(methods[with].ends_with("+ consensus"), "{methods:?}");
-        }
+    // (The defaults' consensus starts from their clusters before the merge, which is not a
+    // row; it is checked below.)
+    for (with, without) in [(8, 0), (9, 3), (10, 4)] {
+        assert!(methods[with].ends_with("+ consensus"), "{methods:?}");
         let (a, b) = (
             r[with]["n_clusters"].as_u64().unwrap(),
             r[without]["n_clusters"].as_u64().unwrap(),
@@ -96,13 +96,17 @@ fn eval_clusters_trains_clusters_and_scores_every_method() {
     // 0.76–0.88 measured on rooms 3 and 4 with training seeds 0–2 (`gaussiangraph eval
     // clusters --gt DIR --downscale 2 --rgb-iterations 30 --feature-iterations 40 --seed S`),
     // against 0.04–0.25 before it — so each
-    // consensus row clears a 0.6 floor and beats the row it relabels.
-    for (with, without) in [(8, 0), (9, 3), (10, 4)] {
+    // consensus row clears a 0.6 floor and beats the row it relabels. The defaults' consensus
+    // starts from their clusters before the merge, so it also recovers what the merge of these
+    // briefly trained features collapsed (without views 1 cluster on this room; with
+    // consensus from the pieces before the merge 14 clusters, mIoU 0.592): a 0.5 floor there.
+    for (with, without) in [(8, 0), (9, 3), (10, 4), (11, 7)] {
         let (a, b) = (
             r[with]["miou"].as_f64().unwrap(),
             r[without]["miou"].as_f64().unwrap(),
         );
-        assert!(a >= 0.6, "{}: mIoU {a:.3}", methods[with]);
+        let floor = if with == 11 { 0.5 } else { 0.6 };
+        assert!(a >= floor, "{}: mIoU {a:.3}", methods[with]);
         assert!(
             a > b,
             "{}: {a:.3} vs {}: {b:.3}",

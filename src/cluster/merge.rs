@@ -340,7 +340,11 @@ mod tests {
         assert_eq!(pairs, vec![(0, 1), (1, 2), (2, 3)], "{contacts:?}");
         let out = merge(&pos, &feat, 2, &labels, &sampled);
         assert_eq!(out, merge(&pos, &feat, 2, &labels, &cfg()));
-        assert!(out.iter().zip(&pos).all(|(&l, p)| l == u32::from(p[0] >= 2.0)));
+        assert!(
+            out.iter()
+                .zip(&pos)
+                .all(|(&l, p)| l == u32::from(p[0] >= 2.0))
+        );
     }
 
     #[test]
