@@ -1,4 +1,5 @@
-//! `gaussiangraph cluster PLY`: the `cluster` job's clustering on a Gaussian file, offline, with
+//! `gaussiangraph cluster PLY`: the `cluster` job's clustering (instance features or colour, as
+//! the config's `features` key picks) on a Gaussian file, offline, with
 //! the consensus stage over a daemon scene folder's views and masks when `--scene` is given.
 
 use super::CliResult;
@@ -10,7 +11,8 @@ use crate::cluster::cloud::{
 /// `gaussiangraph cluster PLY`: cluster a Gaussian file offline with the job's function.
 #[derive(Debug, clap::Args)]
 pub struct ClusterArgs {
-    /// Inria .ply with instance features (`feat_*`).
+    /// Inria .ply, clustered on its instance features (`feat_*`) or its colours, as the
+    /// config's `features` key picks (default `auto`: the instance features when present).
     pub ply: std::path::PathBuf,
     /// Output .ply: the input with `cluster_id` set.
     #[arg(long, default_value = "clustered.ply")]
@@ -77,6 +79,7 @@ pub fn cluster(args: ClusterArgs) -> CliResult {
         ),
         _ => None,
     };
+    let features = crate::cluster::cloud::feature_source(&cloud, cfg.features)?;
     let mut c = cluster_cloud(&cloud, grad.as_deref(), &cfg)?;
     if let (Some(ds), Some(masks)) = (&dataset, &masks) {
         let ctx = crate::splat::GpuContext::new(args.adapter)?;
@@ -88,15 +91,19 @@ pub fn cluster(args: ClusterArgs) -> CliResult {
             )
             .into());
         }
-        c = consensus_cloud(&cloud, grad.as_deref(), c, &views, &cfg.consensus)?;
+        c = consensus_cloud(&cloud, grad.as_deref(), c, &views, &cfg)?;
     }
     cloud.cluster_ids = c.labels.clone();
     crate::scene::write_ply_file(&args.out, &cloud)?;
     println!("{}", serde_json::to_string(&c.stats)?);
     eprintln!(
-        "{} Gaussians → {} clusters ({}); wrote {}",
+        "{} Gaussians → {} clusters ({} features, {}); wrote {}",
         cloud.len(),
         c.clusters.len(),
+        match features {
+            crate::cluster::FeatureSource::Instance => "instance",
+            crate::cluster::FeatureSource::Colour => "colour",
+        },
         if grad.is_some() {
             "with the Control statistic"
         } else {

@@ -1,38 +1,97 @@
 //! Clustering a trained Gaussian cloud: the glue between [`crate::scene::GaussianCloud`] (with
-//! its instance features and, optionally, the Control statistic) and [`super::cluster`], shared
-//! by the `cluster` job, the CLI and the ablation.
+//! its instance features or its colours and, optionally, the Control statistic) and
+//! [`super::cluster`], shared by the `cluster` job, the CLI and the ablation.
+//!
+//! The feature vectors are chosen by [`ClusterConfig::features`]: the instance features
+//! (`feat_*`) or the base colour of each Gaussian ([`colour_features`]), so a cloud trained
+//! without masks can be clustered too. The G-space weight needs no extra scale for colour: `w`
+//! defaults to the ratio of the position and feature spreads, which a constant factor on the
+//! features cancels (docs/clustering.md, "Features").
 
-use super::{ClusterConfig, ClusterError, ClusterInput, Clustering};
+use std::borrow::Cow;
+
+use super::{ClusterConfig, ClusterError, ClusterInput, Clustering, FeatureChoice, FeatureSource};
 use crate::scene::GaussianCloud;
 
-/// Clusters `cloud` on its instance features and positions; `grad_norm` is the per-Gaussian
-/// mean feature-gradient norm of the Control stage (`None` or empty: every Gaussian is stable).
-/// Returns the clustering; the caller writes `labels` into `cloud.cluster_ids` if it keeps them.
+/// Clusters `cloud` on the features `cfg.features` picks ([`feature_source`]) and its
+/// positions; `grad_norm` is the per-Gaussian mean feature-gradient norm of the Control stage
+/// (`None` or empty: every Gaussian is stable). Returns the clustering; the caller writes
+/// `labels` into `cloud.cluster_ids` if it keeps them.
 pub fn cluster_cloud(
     cloud: &GaussianCloud,
     grad_norm: Option<&[f32]>,
     cfg: &ClusterConfig,
 ) -> Result<Clustering, ClusterError> {
-    super::cluster(&input_of(cloud, grad_norm), cfg)
+    let (features, dim) = features_of(cloud, cfg.features)?;
+    super::cluster(&input_of(cloud, grad_norm, &features, dim), cfg)
 }
 
 /// `clustering` of `cloud` relabelled by the consensus stage over `views`
-/// ([`super::apply_consensus`]; a no-op when `cfg` disables it).
+/// ([`super::apply_consensus`]; a no-op when `cfg.consensus` disables it); the clusters' mean
+/// features are taken from the features `cfg.features` picks, as [`cluster_cloud`] does.
 pub fn consensus_cloud(
     cloud: &GaussianCloud,
     grad_norm: Option<&[f32]>,
     clustering: Clustering,
     views: &[super::consensus::ConsensusView],
-    cfg: &super::consensus::ConsensusConfig,
+    cfg: &ClusterConfig,
 ) -> Result<Clustering, ClusterError> {
-    super::apply_consensus(&input_of(cloud, grad_norm), clustering, views, cfg)
+    let (features, dim) = features_of(cloud, cfg.features)?;
+    super::apply_consensus(
+        &input_of(cloud, grad_norm, &features, dim),
+        clustering,
+        views,
+        &cfg.consensus,
+    )
 }
 
-fn input_of<'a>(cloud: &'a GaussianCloud, grad_norm: Option<&'a [f32]>) -> ClusterInput<'a> {
+/// The features `choice` picks for `cloud`: `auto` takes the instance features when the cloud
+/// has any and the colour otherwise; `instance` refuses a cloud without them.
+pub fn feature_source(
+    cloud: &GaussianCloud,
+    choice: FeatureChoice,
+) -> Result<FeatureSource, ClusterError> {
+    let has = cloud.feature_dim > 0;
+    match choice {
+        FeatureChoice::Auto if has => Ok(FeatureSource::Instance),
+        FeatureChoice::Auto | FeatureChoice::Colour => Ok(FeatureSource::Colour),
+        FeatureChoice::Instance if has => Ok(FeatureSource::Instance),
+        FeatureChoice::Instance => Err(ClusterError::NoInstanceFeatures),
+    }
+}
+
+/// The base colour of every Gaussian as a 3-d feature, row-major: per channel
+/// `0.5 + C0 · dc` (the degree-0 SH term, the colour seen from every direction alike), clamped
+/// to [0, 1].
+pub fn colour_features(cloud: &GaussianCloud) -> Vec<f32> {
+    let c0 = crate::splat::sh::SH_C0 as f32;
+    cloud
+        .sh_dc
+        .iter()
+        .flat_map(|dc| dc.map(|d| (0.5 + c0 * d).clamp(0.0, 1.0)))
+        .collect()
+}
+
+fn features_of(
+    cloud: &GaussianCloud,
+    choice: FeatureChoice,
+) -> Result<(Cow<'_, [f32]>, usize), ClusterError> {
+    Ok(match feature_source(cloud, choice)? {
+        FeatureSource::Instance => (Cow::Borrowed(cloud.features.as_slice()), cloud.feature_dim),
+        FeatureSource::Colour => (Cow::Owned(colour_features(cloud)), 3),
+    })
+}
+
+fn input_of<'a>(
+    cloud: &'a GaussianCloud,
+    grad_norm: Option<&'a [f32]>,
+    features: &'a [f32],
+    feature_dim: usize,
+) -> ClusterInput<'a> {
     ClusterInput {
         positions: &cloud.positions,
-        features: &cloud.features,
-        feature_dim: cloud.feature_dim,
+        features,
+        feature_dim,
         grad_norm: grad_norm.filter(|g| !g.is_empty()),
     }
 }
@@ -139,6 +198,114 @@ mod tests {
         let err = merge_config(&base, &serde_json::json!({"kmeans": {"k_coarse": 0}})).unwrap_err();
         assert!(err.contains("kmeans.k_coarse"), "{err}");
         assert!(merge_config(&base, &serde_json::json!([1])).is_err());
+        let err = merge_config(&base, &serde_json::json!({"features": "rgb"})).unwrap_err();
+        assert!(err.contains("features") && err.contains("rgb"), "{err}");
+        for (v, want) in [
+            ("auto", FeatureChoice::Auto),
+            ("instance", FeatureChoice::Instance),
+            ("colour", FeatureChoice::Colour),
+        ] {
+            let cfg = merge_config(&base, &serde_json::json!({ "features": v })).unwrap();
+            assert_eq!(cfg.features, want);
+        }
+        assert_eq!(base.features, FeatureChoice::Auto, "auto by default");
+    }
+
+    /// A cloud of `n` Gaussians in two colour groups far apart in colour, interleaved on one
+    /// grid in space, with `feature_dim` instance features (0 = none), all alike.
+    fn two_colour_cloud(n: usize, feature_dim: usize) -> GaussianCloud {
+        let c0 = crate::splat::sh::SH_C0 as f32;
+        let dc = |rgb: [f32; 3]| rgb.map(|c| (c - 0.5) / c0);
+        let mut cloud = GaussianCloud {
+            feature_dim,
+            ..Default::default()
+        };
+        for i in 0..n {
+            let red = i % 2 == 0;
+            let (x, y) = ((i / 2 % 20) as f32 * 0.01, (i / 40) as f32 * 0.01);
+            cloud
+                .positions
+                .push([x + if red { 0.0 } else { 0.005 }, y, 0.0]);
+            cloud.normals.push([0.0; 3]);
+            cloud.sh_dc.push(dc(if red {
+                [0.9, 0.1, 0.1]
+            } else {
+                [0.1, 0.2, 0.9]
+            }));
+            cloud.opacity_logits.push(2.0);
+            cloud.log_scales.push([-5.0; 3]);
+            cloud.rotations.push([1.0, 0.0, 0.0, 0.0]);
+            for k in 0..feature_dim {
+                cloud.features.push(if k == 0 { 1.0 } else { 0.0 });
+            }
+        }
+        cloud
+    }
+
+    #[test]
+    fn colour_features_are_the_clamped_dc_colour() {
+        let c0 = 0.282_094_79_f32;
+        let cloud = GaussianCloud {
+            positions: vec![[0.0; 3]; 2],
+            sh_dc: vec![[0.0, 1.0, -1.0], [10.0, -10.0, 0.5]],
+            ..Default::default()
+        };
+        let f = colour_features(&cloud);
+        let want = [0.5, 0.5 + c0, 0.5 - c0, 1.0, 0.0, 0.5 + 0.5 * c0];
+        assert_eq!(f.len(), 6);
+        for (got, want) in f.iter().zip(want) {
+            assert!((got - want).abs() < 1e-6, "{f:?}");
+        }
+    }
+
+    #[test]
+    fn auto_picks_instance_features_when_present_and_colour_otherwise() {
+        let bare = two_colour_cloud(8, 0);
+        let with = two_colour_cloud(8, 4);
+        assert_eq!(
+            feature_source(&bare, FeatureChoice::Auto),
+            Ok(FeatureSource::Colour)
+        );
+        assert_eq!(
+            feature_source(&with, FeatureChoice::Auto),
+            Ok(FeatureSource::Instance)
+        );
+        assert_eq!(
+            feature_source(&with, FeatureChoice::Colour),
+            Ok(FeatureSource::Colour)
+        );
+        assert_eq!(
+            feature_source(&with, FeatureChoice::Instance),
+            Ok(FeatureSource::Instance)
+        );
+    }
+
+    #[test]
+    fn instance_refuses_a_cloud_without_features() {
+        let bare = two_colour_cloud(8, 0);
+        let cfg = ClusterConfig {
+            features: FeatureChoice::Instance,
+            ..ClusterConfig::default()
+        };
+        assert_eq!(
+            cluster_cloud(&bare, None, &cfg).unwrap_err(),
+            ClusterError::NoInstanceFeatures
+        );
+    }
+
+    #[test]
+    fn colour_clustering_of_a_bare_cloud_separates_the_colours() {
+        let cloud = two_colour_cloud(800, 0);
+        let c = cluster_cloud(&cloud, None, &ClusterConfig::default()).unwrap();
+        assert_eq!(c.labels.len(), cloud.len());
+        // The two colour groups never share a cluster, and the centres are colours.
+        for cl in &c.clusters {
+            assert_eq!(cl.centre_feature.len(), 3);
+        }
+        let red: std::collections::BTreeSet<u32> = c.labels.iter().step_by(2).copied().collect();
+        let blue: std::collections::BTreeSet<u32> =
+            c.labels.iter().skip(1).step_by(2).copied().collect();
+        assert!(red.is_disjoint(&blue), "{red:?} {blue:?}");
     }
 
     #[test]

@@ -56,6 +56,10 @@ pub enum ClusterError {
     NonFinite { what: &'static str, index: usize },
     #[error("grad_norm of Gaussian {index} is negative")]
     NegativeGrad { index: usize },
+    #[error(
+        "the Gaussians have no instance features (feat_*), and features = \"instance\" needs them"
+    )]
+    NoInstanceFeatures,
     #[error("config {field}: {message}")]
     Config {
         field: &'static str,
@@ -332,6 +336,43 @@ impl Default for KmeansConfig {
     }
 }
 
+/// Which per-Gaussian vectors the clustering reads as features (`features = "…"` in
+/// `[cluster]` or the job params).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum FeatureChoice {
+    /// The instance features when the cloud has them, otherwise the base colour.
+    #[default]
+    Auto,
+    /// The instance features (`feat_*`); a cloud without them is refused.
+    Instance,
+    /// The base colour, RGB from the SH DC term, even when instance features exist.
+    Colour,
+}
+
+impl<'de> Deserialize<'de> for FeatureChoice {
+    /// By hand, so that a bad value names the key (serde's own message does not).
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        let s = String::deserialize(d)?;
+        match s.as_str() {
+            "auto" => Ok(FeatureChoice::Auto),
+            "instance" => Ok(FeatureChoice::Instance),
+            "colour" => Ok(FeatureChoice::Colour),
+            other => Err(serde::de::Error::custom(format!(
+                "features: unknown value {other:?}, expected \"auto\", \"instance\" or \"colour\""
+            ))),
+        }
+    }
+}
+
+/// The features a clustering actually used (reported in the `cluster` job's result).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum FeatureSource {
+    Instance,
+    Colour,
+}
+
 /// A named starting point for a [`ClusterConfig`] (`preset = "…"` in the `[cluster]` section
 /// or the job params); the other keys of the section are laid over it.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
@@ -368,6 +409,8 @@ pub struct ClusterConfig {
     pub preset: ClusterPreset,
     pub method: Method,
     pub sampling: Sampling,
+    /// The feature vectors: instance features, base colour, or whichever the cloud has.
+    pub features: FeatureChoice,
     pub seed: u64,
     /// w in G = [w·I, XYZ]; `None` = mean xyz std / mean feature std, so both halves weigh
     /// alike whatever the feature scale.
@@ -391,6 +434,7 @@ pub struct ClusterConfig {
 struct ClusterFields {
     method: Method,
     sampling: Sampling,
+    features: FeatureChoice,
     seed: u64,
     feature_weight: Option<f32>,
     control_points: usize,
@@ -410,6 +454,7 @@ impl ClusterFields {
         ClusterFields {
             method: c.method,
             sampling: c.sampling,
+            features: c.features,
             seed: c.seed,
             feature_weight: c.feature_weight,
             control_points: c.control_points,
@@ -429,6 +474,7 @@ impl ClusterFields {
             preset,
             method: self.method,
             sampling: self.sampling,
+            features: self.features,
             seed: self.seed,
             feature_weight: self.feature_weight,
             control_points: self.control_points,
@@ -589,6 +635,7 @@ impl ClusterConfig {
             preset: ClusterPreset::Paper,
             method: Method::ControlFollow,
             sampling: Sampling::Fpfh,
+            features: FeatureChoice::Auto,
             seed: 0,
             feature_weight: None,
             control_points: 5000,

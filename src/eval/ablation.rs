@@ -535,7 +535,9 @@ pub fn run(
         )?,
     };
     if cloud.feature_dim == 0 {
-        return Err("the Gaussians have no instance features (feat_*)".into());
+        eprintln!(
+            "the Gaussians have no instance features (feat_*): the methods cluster on colour unless their features key says \"instance\""
+        );
     }
     let gt_pts = crate::eval::labels::load_label_ply(&opts.gt.join("gt_points.ply"))?;
     let instances = gt_pts
@@ -573,7 +575,7 @@ pub fn run(
         let mut c = cluster_cloud(&cloud, grad.as_deref(), &cfg)?;
         if cc.enabled {
             let v = views.as_ref().map(|(_, v)| v.as_slice()).unwrap_or(&[]);
-            c = crate::cluster::cloud::consensus_cloud(&cloud, grad.as_deref(), c, v, cc)?;
+            c = crate::cluster::cloud::consensus_cloud(&cloud, grad.as_deref(), c, v, &cfg)?;
         }
         let row = score(name, &gt, &c.labels, t.elapsed().as_secs_f64())?;
         on_row(&row);

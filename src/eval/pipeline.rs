@@ -327,7 +327,7 @@ pub fn run(
                     grad.as_deref(),
                     c,
                     &views,
-                    &cluster_cfg.consensus,
+                    &cluster_cfg,
                 )?;
             }
             let secs = t.elapsed().as_secs_f64();

@@ -1,12 +1,14 @@
 //! The `cluster` job: Control-Follow (or the k-means baseline) over the scene's Gaussians and
-//! their instance features, with [`crate::cluster::cloud::cluster_cloud`] (the function the
+//! their instance features or colours, with [`crate::cluster::cloud::cluster_cloud`] (the function the
 //! CLI and the ablation call).
 //!
 //! Parameters are a partial [`ClusterConfig`] (`{"method": "kmeans"}`, `{"sampling": "fps"}`,
 //! `{"follow": {"join": 0.5}}`), laid over the daemon's `[cluster]` settings key by key.
 //!
-//! Input: `scenes/<id>/gaussians.ply` with feature channels (a `reconstruct` job with
-//! `instance_masks`, or an uploaded PLY with `feat_*`) and, when present,
+//! Input: `scenes/<id>/gaussians.ply`, clustered on its instance features (a `reconstruct` job
+//! with `instance_masks`, or an uploaded PLY with `feat_*`) or on the Gaussians' base colour, as
+//! the `features` key picks (`auto`: the instance features when the file has them; the result's
+//! `"features"` says which were used), and, when present,
 //! `gaussians.grad_norm.npy` (the Control statistic; without it every Gaussian counts as
 //! stable). Output: the cluster id of every Gaussian written into `gaussians.ply`
 //! (`cluster_id`, replaced atomically) and one `clusters` row per cluster (size, centre, mean
@@ -16,8 +18,8 @@
 use std::time::Instant;
 
 use super::{JobContext, JobError, JobKind};
-use crate::cluster::ClusterConfig;
 use crate::cluster::cloud::{cluster_cloud, merge_config};
+use crate::cluster::{ClusterConfig, FeatureSource};
 use crate::store::{BlobRow, ClusterRow, Store};
 
 pub struct ClusterJob;
@@ -76,7 +78,7 @@ fn consensus(
         grad_norm,
         std::mem::take(clustering),
         &views,
-        &cfg.consensus,
+        cfg,
     )
     .map_err(|e| JobError::User(e.to_string()))?;
     Ok(None)
@@ -109,21 +111,25 @@ impl JobKind for ClusterJob {
         })?;
         let mut cloud = crate::scene::read_ply(&bytes, crate::scene::folder::GAUSSIANS_REL)
             .map_err(|e| JobError::User(e.to_string()))?;
-        if cloud.feature_dim == 0 {
-            return Err(JobError::User(
-                "gaussians.ply has no instance features (feat_*); train them with a reconstruct job with \"instance_masks\": true"
+        let features = crate::cluster::cloud::feature_source(&cloud, cfg.features).map_err(|_| {
+            JobError::User(
+                "gaussians.ply has no instance features (feat_*) and the cluster features are \"instance\"; train them with a reconstruct job with \"instance_masks\": true, or cluster on colour (\"features\": \"auto\" or \"colour\")"
                     .into(),
-            ));
-        }
+            )
+        })?;
         let grad_norm = crate::cluster::cloud::read_grad_norm(&folder.grad_norm(), cloud.len())
             .map_err(JobError::User)?;
         ctx.progress(
             0.05,
             "cluster",
             format!(
-                "{} Gaussians, {} feature channels, {}",
+                "{} Gaussians, {}, {}",
                 cloud.len(),
-                cloud.feature_dim,
+                match features {
+                    FeatureSource::Instance =>
+                        format!("{} instance feature channels", cloud.feature_dim),
+                    FeatureSource::Colour => "colour features".to_string(),
+                },
                 if grad_norm.is_some() {
                     "with the Control statistic"
                 } else {
@@ -178,6 +184,7 @@ impl JobKind for ClusterJob {
         Ok(serde_json::json!({
             "method": cfg.method,
             "sampling": cfg.sampling,
+            "features": features,
             "n_gaussians": cloud.len(),
             "n_clusters": rows.len(),
             "largest_cluster": rows.first().map(|r| r.size).unwrap_or(0),
