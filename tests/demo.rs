@@ -71,6 +71,15 @@ fn demo_runs_the_room_through_the_pipeline_and_scores_its_answers() {
     );
     assert!(run.status.success(), "demo failed: {}", run.status);
 
+    // Each stage's end is said once on stderr (no terminal: a line per stage, no bars).
+    for stage in ["ingest", "perceive", "reconstruct", "cluster", "graph"] {
+        let lines: Vec<&str> = stderr
+            .lines()
+            .filter(|l| l.split_whitespace().any(|w| w == stage))
+            .collect();
+        assert_eq!(lines.len(), 1, "{stage}: {lines:?}");
+        assert!(lines[0].contains("succeeded"), "{stage}: {lines:?}");
+    }
     // The summary and the answers.
     assert!(stdout.contains("## Scene graph"), "{stdout}");
     let answers = |word: &str| {

@@ -50,11 +50,9 @@ fn minilm_config() -> Option<TextModelConfig> {
     let ort = std::env::var_os("ORT_DYLIB_PATH").is_some_and(|p| Path::new(&p).is_file());
     let dir = std::env::var_os("GG_MODEL_DIR").map(PathBuf::from);
     match (ort, dir) {
-        (true, Some(d)) if d.join("minilm/model.onnx").is_file() => Some(TextModelConfig {
-            model: d.join("minilm/model.onnx"),
-            tokenizer: d.join("minilm/tokenizer.json"),
-            max_len: 128,
-        }),
+        (true, Some(d)) if d.join("minilm/model.onnx").is_file() => {
+            Some(common::perceive::minilm_text(&d))
+        }
         _ => skip(
             "MiniLM (GG_MODEL_DIR/minilm) or ONNX Runtime (ORT_DYLIB_PATH) is missing",
             "run scripts/setup_models.sh and source its env.sh",
@@ -421,24 +419,8 @@ async fn operator_page_shows_scenes_live_job_progress_graph_and_query_answers() 
 
     // Two scenes: the room (Gaussians + graph) and tiny (posed images, to train).
     let room_id = common::upload_with_graph(&d, &http, "room", ply, &graph).await;
-    let (_tiny_dir, _) = common::eval::synth_tiny(21);
-    let tar = {
-        let mut b = tar::Builder::new(Vec::new());
-        b.append_dir_all(".", _tiny_dir.path()).unwrap();
-        b.into_inner().unwrap()
-    };
-    let r = http
-        .post(d.url("/v1/scenes?name=tiny&ingest=false"))
-        .header("content-type", "application/x-tar")
-        .body(tar)
-        .send()
-        .await
-        .unwrap();
-    assert_eq!(r.status(), 201);
-    let tiny_id = r.json::<Value>().await.unwrap()["scene"]["id"]
-        .as_str()
-        .unwrap()
-        .to_string();
+    let (_tiny_dir, tar) = common::tiny_tar(21);
+    let tiny_id = common::upload_tar_with(&http, &d.base, "?name=tiny&ingest=false", tar).await;
 
     let t0 = Instant::now();
     let w = Driver::start(&chromedriver, &chromium).await;

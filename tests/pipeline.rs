@@ -10,22 +10,12 @@
 
 mod common;
 
-use std::path::Path;
-
+use common::perceive::with_minilm;
 use common::{TestDaemon, get_json, have_gpu, json, start_in, tiny_tar, upload_tar, upload_tiny};
 use gaussiangraph::api::client::Client;
 use gaussiangraph::api::grpc::pb;
-use gaussiangraph::config::Settings;
 
 const STAGES: [&str; 5] = ["ingest", "perceive", "reconstruct", "cluster", "graph"];
-
-fn with_minilm(s: &mut Settings, model_dir: &Path) {
-    s.perceive.text = Some(gaussiangraph::perceive::config::TextModelConfig {
-        model: model_dir.join("minilm/model.onnx"),
-        tokenizer: model_dir.join("minilm/tokenizer.json"),
-        max_len: 128,
-    });
-}
 
 async fn create(
     http: &reqwest::Client,
@@ -702,5 +692,110 @@ async fn an_uploaded_ply_satisfies_reconstruct_and_its_cluster_ids_satisfy_clust
     assert_eq!(stage(&again, "reconstruct")["state"], "skipped", "{again}");
     assert!(started(stage(&again, "cluster")), "{again}");
     follow(&d.base, again["id"].as_str().unwrap()).await;
+    d.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_chain_without_perception_clusters_the_gaussians_on_their_colour() {
+    if !have_gpu() {
+        return;
+    }
+    let d = TestDaemon::start(|_| {}).await;
+    let (_synth, scene) = upload_tiny(&d, 23).await;
+    let reconstruct =
+        serde_json::json!({"instance_masks": false, "iterations": 60, "sh_degree": 0});
+    let (status, p) = create(
+        &d.http,
+        &d.base,
+        &scene,
+        &serde_json::json!({
+            "perceive": false,
+            "graph": false,
+            "reconstruct": reconstruct,
+            "cluster": true,
+        }),
+    )
+    .await;
+    assert_eq!(status, 201, "{p}");
+    assert_eq!(stage(&p, "reconstruct")["params"]["instance_masks"], false);
+    let id = p["id"].as_str().unwrap().to_string();
+    follow(&d.base, &id).await;
+    let p = get_json(&d.http, d.url(&format!("/v1/pipelines/{id}"))).await;
+    assert_eq!(p["state"], "succeeded", "{p}");
+    for (kind, state) in [
+        ("ingest", "succeeded"),
+        ("perceive", "skipped"),
+        ("reconstruct", "succeeded"),
+        ("cluster", "succeeded"),
+        ("graph", "skipped"),
+    ] {
+        assert_eq!(stage(&p, kind)["state"], state, "{kind}: {p}");
+    }
+    let rec = stage(&p, "reconstruct")["job_id"].as_str().unwrap();
+    let rec = get_json(&d.http, d.url(&format!("/v1/jobs/{rec}"))).await;
+    assert_eq!(rec["metrics"]["feature_dim"], 0, "{rec}");
+    let job = stage(&p, "cluster")["job_id"].as_str().unwrap();
+    let job = get_json(&d.http, d.url(&format!("/v1/jobs/{job}"))).await;
+    assert_eq!(job["metrics"]["features"], "colour", "{job}");
+    let n = job["metrics"]["n_gaussians"].as_u64().unwrap();
+    let k = job["metrics"]["n_clusters"].as_u64().unwrap();
+    assert!(k >= 1 && n > 0, "{job}");
+    // The clusters are stored: one row per cluster, their sizes covering every Gaussian, and
+    // each row's mean feature is a colour (3 channels in [0, 1]).
+    let rows = get_json(&d.http, d.url(&format!("/v1/scenes/{scene}/clusters"))).await;
+    let rows = rows["clusters"].as_array().unwrap().clone();
+    assert_eq!(rows.len() as u64, k, "{job}");
+    assert_eq!(
+        rows.iter()
+            .map(|r| r["size"].as_u64().unwrap())
+            .sum::<u64>(),
+        n
+    );
+    for r in &rows {
+        let f = r["centre_feature"].as_array().unwrap();
+        assert_eq!(f.len(), 3, "{r}");
+        assert!(
+            f.iter().all(|c| (0.0..=1.0).contains(&c.as_f64().unwrap())),
+            "{r}"
+        );
+    }
+    // Asking for instance features on these Gaussians (the same reconstruct, skipped by its
+    // fingerprint) fails the cluster stage and says why.
+    let (status, again) = create(
+        &d.http,
+        &d.base,
+        &scene,
+        &serde_json::json!({
+            "perceive": false,
+            "graph": false,
+            "reconstruct": reconstruct,
+            "cluster": {"features": "instance"},
+        }),
+    )
+    .await;
+    assert_eq!(status, 201, "{again}");
+    assert_eq!(stage(&again, "reconstruct")["state"], "skipped", "{again}");
+    let again_id = again["id"].as_str().unwrap().to_string();
+    follow(&d.base, &again_id).await;
+    let again = get_json(&d.http, d.url(&format!("/v1/pipelines/{again_id}"))).await;
+    assert_eq!(again["state"], "failed", "{again}");
+    assert!(
+        again["error"]
+            .as_str()
+            .unwrap()
+            .contains("instance features"),
+        "{again}"
+    );
+    // A bad value is refused before anything is queued, naming the key.
+    let (status, bad) = create(
+        &d.http,
+        &d.base,
+        &scene,
+        &serde_json::json!({"cluster": {"features": "rgb"}}),
+    )
+    .await;
+    assert_eq!(status, 400, "{bad}");
+    let msg = bad["error"]["message"].as_str().unwrap();
+    assert!(msg.contains("features") && msg.contains("rgb"), "{msg}");
     d.stop().await;
 }

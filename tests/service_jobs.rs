@@ -303,14 +303,7 @@ async fn reconstruct_job_trains_stores_gaussians_and_renders_them() {
 /// A daemon whose `[perceive.text]` is the real MiniLM in `model_dir`.
 async fn minilm_daemon(model_dir: &Path) -> TestDaemon {
     let model_dir = model_dir.to_path_buf();
-    TestDaemon::start(move |s| {
-        s.perceive.text = Some(gaussiangraph::perceive::config::TextModelConfig {
-            model: model_dir.join("minilm/model.onnx"),
-            tokenizer: model_dir.join("minilm/tokenizer.json"),
-            max_len: 128,
-        });
-    })
-    .await
+    TestDaemon::start(move |s| common::perceive::with_minilm(s, &model_dir)).await
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

@@ -259,17 +259,10 @@ async fn run_demo(
         .ok_or_else(|| format!("the pipeline's answer has no id: {created}"))?
         .to_string();
     let t = Instant::now();
+    // The bars (or, without a terminal, one line per stage) already say how each stage ended,
+    // with its skip reason or error: no second summary here.
     follow_pipeline(client, &pid).await?;
     let p = client.get(&format!("/v1/pipelines/{pid}")).await?;
-    for s in p["stages"].as_array().into_iter().flatten() {
-        let state = s["state"].as_str().unwrap_or("?");
-        let extra = match (s["skip_reason"].as_str(), s["error"].as_str()) {
-            (Some(r), _) => format!(" ({r})"),
-            (_, Some(e)) => format!(": {e}"),
-            _ => String::new(),
-        };
-        eprintln!("  {:<12} {state}{extra}", s["kind"].as_str().unwrap_or("?"));
-    }
     if p["state"] != "succeeded" {
         return Err(format!(
             "pipeline {pid} ended {}: {}",
@@ -302,7 +295,9 @@ async fn run_demo(
     print_graph_summary(&graph, gt);
     let node_views = best_views(&graph);
 
-    // 6. Renders of the scene.
+    // 6. Renders of the scene. The answers below often share a view: each (view, highlight)
+    // is rendered once.
+    let mut renders = RenderCache::default();
     let n_views = a.views.max(1);
     let scene_views: Vec<usize> = [0, n_views / 3, 2 * n_views / 3]
         .into_iter()
@@ -310,7 +305,7 @@ async fn run_demo(
         .into_iter()
         .collect();
     for v in &scene_views {
-        let png = render(client, &scene, &format!("view={v}")).await?;
+        let png = renders.get(client, &scene, &format!("view={v}")).await?;
         std::fs::write(out.join(format!("scene_view{v:02}.png")), &png)?;
     }
 
@@ -361,7 +356,7 @@ async fn run_demo(
                 );
                 if let Some(m) = r["mask"]["png_base64"].as_str() {
                     let mask = base64::engine::general_purpose::STANDARD.decode(m)?;
-                    let scene_png = render(client, &scene, &format!("view={view}")).await?;
+                    let scene_png = renders.get(client, &scene, &format!("view={view}")).await?;
                     let name = format!("segment_{:02}_{}.png", i, slug(&q.text));
                     write_highlight(&out.join(&name), &scene_png, &mask, [255, 60, 40])?;
                 }
@@ -415,14 +410,22 @@ async fn run_demo(
             );
             if let Some((id, _)) = node {
                 let view = pick_view(&node_views, &[id]);
-                let scene_png = render(client, &scene, &format!("view={view}")).await?;
-                let only = render(client, &scene, &format!("view={view}&cluster={id}")).await?;
+                let scene_png = renders.get(client, &scene, &format!("view={view}")).await?;
+                let only = renders
+                    .get(client, &scene, &format!("view={view}&cluster={id}"))
+                    .await?;
                 let name = format!("ground_{:02}_{}.png", i, slug(&e.utterance));
                 write_highlight(&out.join(&name), &scene_png, &only, [40, 220, 80])?;
             }
         }
         ground_outcomes.push(o);
     }
+
+    eprintln!(
+        "{} renders from the daemon for the PNGs in {}",
+        renders.fetched,
+        out.display()
+    );
 
     // 9. The evaluation table.
     print_evaluation(&seg_outcomes, &ground_outcomes);
@@ -543,6 +546,35 @@ fn slug(s: &str) -> String {
         }
     }
     out.trim_matches('_').to_string()
+}
+
+/// The daemon's renders by their query (`view=3`, `view=3&cluster=7`): each is fetched once.
+#[derive(Default)]
+struct RenderCache {
+    pngs: BTreeMap<String, Vec<u8>>,
+    fetched: usize,
+}
+
+impl RenderCache {
+    /// The render of `scene` for the query `q`, fetched from the daemon the first time.
+    async fn get(&mut self, client: &Client, scene: &str, q: &str) -> Result<Vec<u8>, BoxError> {
+        self.get_with(q, || render(client, scene, q)).await
+    }
+
+    /// The PNG cached under `q`, or what `fetch` gives (then cached).
+    async fn get_with<F: std::future::Future<Output = Result<Vec<u8>, BoxError>>>(
+        &mut self,
+        q: &str,
+        fetch: impl FnOnce() -> F,
+    ) -> Result<Vec<u8>, BoxError> {
+        if let Some(png) = self.pngs.get(q) {
+            return Ok(png.clone());
+        }
+        let png = fetch().await?;
+        self.fetched += 1;
+        self.pngs.insert(q.to_string(), png.clone());
+        Ok(png)
+    }
 }
 
 async fn render(client: &Client, scene: &str, q: &str) -> Result<Vec<u8>, BoxError> {
@@ -740,5 +772,28 @@ fn print_evaluation(seg: &[SegmentOutcome], ground: &[GroundingOutcome]) {
             },
             ground.len()
         );
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[tokio::test]
+    async fn render_cache_fetches_each_query_once() {
+        let mut cache = RenderCache::default();
+        let mut calls = Vec::new();
+        for q in ["view=1", "view=2", "view=1", "view=1&cluster=4", "view=2"] {
+            let png = cache
+                .get_with(q, || {
+                    calls.push(q.to_string());
+                    async move { Ok(q.as_bytes().to_vec()) }
+                })
+                .await
+                .unwrap();
+            assert_eq!(png, q.as_bytes(), "{q}");
+        }
+        assert_eq!(calls, ["view=1", "view=2", "view=1&cluster=4"]);
+        assert_eq!(cache.fetched, 3);
     }
 }

@@ -263,8 +263,20 @@ pub async fn start_in(dir: &Path, mutate: impl FnOnce(&mut Settings)) -> (Daemon
 
 /// Uploads `tar` (no ingest) to the daemon at `base`; returns the new scene's id.
 pub async fn upload_tar_at(http: &reqwest::Client, base: &str, tar: Vec<u8>) -> String {
+    upload_tar_with(http, base, "?ingest=false", tar).await
+}
+
+/// Uploads `tar` with the query string `query` (e.g. `"?name=tiny&ingest=false"`) through
+/// `http` (a client with a token, where the daemon wants one); asserts 201 and returns the new
+/// scene's id.
+pub async fn upload_tar_with(
+    http: &reqwest::Client,
+    base: &str,
+    query: &str,
+    tar: Vec<u8>,
+) -> String {
     let resp = http
-        .post(format!("{base}/v1/scenes?ingest=false"))
+        .post(format!("{base}/v1/scenes{query}"))
         .header("content-type", "application/x-tar")
         .body(tar)
         .send()

@@ -68,3 +68,17 @@ pub fn tiny_config(dir: &std::path::Path) -> gaussiangraph::perceive::PerceiveCo
         ..Default::default()
     }
 }
+
+/// The `[perceive.text]` settings of the real MiniLM in the model cache `dir` (`dir/minilm`).
+pub fn minilm_text(dir: &std::path::Path) -> gaussiangraph::perceive::config::TextModelConfig {
+    gaussiangraph::perceive::config::TextModelConfig {
+        model: dir.join("minilm/model.onnx"),
+        tokenizer: dir.join("minilm/tokenizer.json"),
+        max_len: 128,
+    }
+}
+
+/// Sets `s`'s `[perceive.text]` to the real MiniLM in the model cache `dir`.
+pub fn with_minilm(s: &mut gaussiangraph::config::Settings, dir: &std::path::Path) {
+    s.perceive.text = Some(minilm_text(dir));
+}
