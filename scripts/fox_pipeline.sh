@@ -88,7 +88,7 @@ done
 r="$work/job-reconstruct.json"
 c="$work/job-cluster.json"
 echo
-echo "held-out PSNR $(jq -r '.metrics.test_psnr' "$r") dB, SSIM $(jq -r '.metrics.test_ssim' "$r") over $(jq -r '.metrics.test_views' "$r") views"
+echo "held-out PSNR $(jq -r '.metrics.test_psnr * 100 | round / 100' "$r") dB, SSIM $(jq -r '.metrics.test_ssim * 1000 | round / 1000' "$r") over $(jq -r '.metrics.test_views' "$r") views"
 echo "$(jq -r '.metrics.n_gaussians' "$r") Gaussians, $(jq -r '.metrics.iterations' "$r") iterations at $(jq -r '.metrics.iterations_per_s * 100 | round / 100' "$r") it/s"
 echo "$(jq -r '.metrics.n_clusters' "$c") clusters on $(jq -r '.metrics.features' "$c") features ($(jq -r '.metrics.n_gaussians' "$c") Gaussians), largest $(jq -r '.metrics.largest_cluster' "$c")"
 echo "clusters stored: $(curl -sf "$url/v1/scenes/$scene/clusters" | jq 'if type == "array" then length else (.clusters | length) end')"
