@@ -28,7 +28,7 @@ const ARGS: &[&str] = &[
 /// Floors of the evaluation figures at `ARGS`. Measured once at these settings: segmentation
 /// mIoU 0.379 (42 queries), grounding A@0.25 0.284 (81 expressions); training on lavapipe is
 /// not bit-reproducible, so the floors leave a margin. The demo's defaults score higher
-/// (0.480 and 0.568, docs/demo.md).
+/// (0.520 and 0.457 in the run docs/demo.md shows).
 const SEGMENTATION_MIOU_FLOOR: f64 = 0.25;
 const GROUNDING_A25_FLOOR: f64 = 0.2;
 
