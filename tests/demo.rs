@@ -28,7 +28,7 @@ const ARGS: &[&str] = &[
 /// Floors of the evaluation figures at `ARGS`. Measured once at these settings: segmentation
 /// mIoU 0.379 (42 queries), grounding A@0.25 0.284 (81 expressions); training on lavapipe is
 /// not bit-reproducible, so the floors leave a margin. The demo's defaults score higher
-/// (0.480 and 0.568, docs/demo.md).
+/// (0.520 and 0.457 in the run docs/demo.md shows).
 const SEGMENTATION_MIOU_FLOOR: f64 = 0.25;
 const GROUNDING_A25_FLOOR: f64 = 0.2;
 
@@ -71,6 +71,15 @@ fn demo_runs_the_room_through_the_pipeline_and_scores_its_answers() {
     );
     assert!(run.status.success(), "demo failed: {}", run.status);
 
+    // Each stage's end is said once on stderr (no terminal: a line per stage, no bars).
+    for stage in ["ingest", "perceive", "reconstruct", "cluster", "graph"] {
+        let lines: Vec<&str> = stderr
+            .lines()
+            .filter(|l| l.split_whitespace().any(|w| w == stage))
+            .collect();
+        assert_eq!(lines.len(), 1, "{stage}: {lines:?}");
+        assert!(lines[0].contains("succeeded"), "{stage}: {lines:?}");
+    }
     // The summary and the answers.
     assert!(stdout.contains("## Scene graph"), "{stdout}");
     let answers = |word: &str| {
