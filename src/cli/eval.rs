@@ -222,6 +222,15 @@ pub struct EvalSyntheticArgs {
     /// The model name sent to the LLM endpoint.
     #[arg(long, default_value = "default")]
     pub llm_model: String,
+    /// Ground only this many expressions through the LLM path: a fixed subset, easy and hard
+    /// in proportion, evenly spread over the room's expressions; the spatial path's rows over
+    /// the same subset are printed beside them (`spatial_subset`).
+    #[arg(long, value_name = "N", requires = "llm_url")]
+    pub llm_limit: Option<usize>,
+    /// Seconds per LLM request. A local CPU server answers one request at a time and keeps
+    /// working on one the client gave up on, so a short timeout only queues the retry behind it.
+    #[arg(long, default_value_t = 120.0, value_name = "SECONDS")]
+    pub llm_timeout: f64,
     /// Adapter index for training and the depth renders.
     #[arg(long)]
     pub adapter: Option<usize>,
@@ -268,9 +277,20 @@ pub fn eval_synthetic(args: EvalSyntheticArgs) -> CliResult {
             let l = crate::query::LlmConfig {
                 base_url: url.clone(),
                 model: args.llm_model.clone(),
+                timeout_s: args.llm_timeout,
                 ..Default::default()
             };
-            l.validate().map_err(|e| format!("--llm-url: {e}"))?;
+            if args.llm_limit == Some(0) {
+                return Err("--llm-limit: must be at least 1".into());
+            }
+            l.validate().map_err(|e| {
+                let flag = if e.starts_with("llm.timeout_s") {
+                    "--llm-timeout"
+                } else {
+                    "--llm-url"
+                };
+                format!("{flag}: {e}")
+            })?;
             Some(l)
         }
         None => None,
@@ -291,10 +311,11 @@ pub fn eval_synthetic(args: EvalSyntheticArgs) -> CliResult {
             &opts.query,
             &chat,
             l,
+            args.llm_limit,
         ))?;
         eprintln!(
             "llm: {} expressions in {:.1} s",
-            ev.grounding.len(),
+            crate::eval::queries::expression_subset(&ev.gt, args.llm_limit).len(),
             t.elapsed().as_secs_f64()
         );
     }

@@ -31,8 +31,9 @@ use super::ablation::{FeatureRecipe, UNLABELLED, label_gaussians};
 use super::graph::{RelationScore, node_objects, relation_rows, score_stages};
 use super::oracle::{Oracle, OracleNoise};
 use super::queries::{
-    GaussianTruth, GroundingOutcome, QueryRow, ground_expressions_llm, ground_expressions_spatial,
-    grounding_rows, llm_answer_rate, segment_queries, segmentation_rows,
+    GaussianTruth, GroundingOutcome, QueryRow, expression_subset, ground_expressions_llm,
+    ground_expressions_spatial, grounding_rows, llm_answer_rate, segment_queries,
+    segmentation_rows,
 };
 use super::synth::gt::GroundTruth;
 use crate::cluster::ClusterConfig;
@@ -425,20 +426,48 @@ pub fn run(
     })
 }
 
-/// The LLM path on an evaluated room: every expression through
-/// [`crate::query::ground_llm`] (with its spatial fallback); rows are named `path: "llm"`, plus
-/// the share the LLM itself answered.
+/// The LLM path on an evaluated room: the expressions of [`expression_subset`] (all of them
+/// without `limit`) through [`crate::query::ground_llm`] (with its spatial fallback); rows are
+/// named `path: "llm"`, plus the share the LLM itself answered (`llm_answered`) and the
+/// seconds per chat request (`llm_seconds_per_call`, `n` = requests). With a limit that leaves
+/// expressions out, the spatial path's rows over the same subset follow as
+/// `path: "spatial_subset"`, for a side-by-side on equal footing.
 pub async fn llm_rows(
     ev: &Evaluation,
     text: Arc<dyn TextEmbedder>,
     cfg: &QueryConfig,
     llm: &dyn crate::query::llm::ChatModel,
     lcfg: &crate::query::LlmConfig,
+    limit: Option<usize>,
 ) -> Result<Vec<Value>, BoxError> {
     let emb: Arc<dyn QueryEmbedder> = Arc::new(ModelEmbedder::new("minilm", text));
-    let out = ground_expressions_llm(&ev.graph, &ev.gt, Some(emb), cfg, llm, lcfg).await?;
-    let mut rows = grounding_rows(&out, "llm");
-    rows.push(llm_answer_rate(&out));
+    let subset = expression_subset(&ev.gt, limit);
+    let run = ground_expressions_llm(&ev.graph, &ev.gt, &subset, Some(emb), cfg, llm, lcfg).await?;
+    let mut rows = grounding_rows(&run.outcomes, "llm");
+    rows.push(llm_answer_rate(&run.outcomes));
+    rows.push(QueryRow {
+        metric: "llm_seconds_per_call".into(),
+        path: Some("llm".into()),
+        difficulty: None,
+        reference_type: None,
+        query_type: None,
+        value: if run.calls == 0 {
+            0.0
+        } else {
+            run.seconds / f64::from(run.calls)
+        },
+        n: run.calls as usize,
+    });
+    if subset.len() < ev.grounding.len() {
+        let ids: Vec<u32> = subset.iter().map(|&i| ev.gt.expressions[i].id).collect();
+        let spatial: Vec<GroundingOutcome> = ev
+            .grounding
+            .iter()
+            .filter(|o| ids.contains(&o.expression))
+            .cloned()
+            .collect();
+        rows.extend(grounding_rows(&spatial, "spatial_subset"));
+    }
     Ok(rows
         .into_iter()
         .map(|r| serde_json::to_value(r).expect("rows serialise"))
@@ -500,6 +529,21 @@ pub fn summary(ev: &Evaluation, extra: &[Value]) -> String {
             r["value"].as_f64().unwrap_or(f64::NAN),
             r["n"]
         ));
+    }
+    for r in rows.iter().filter(|r| f(r, "path") == "llm") {
+        match f(r, "metric").as_str() {
+            "llm_answered" => s.push_str(&format!(
+                "\nLLM answered {:.3} of {} expressions (the rest fell back to the spatial path)\n",
+                r["value"].as_f64().unwrap_or(f64::NAN),
+                r["n"]
+            )),
+            "llm_seconds_per_call" => s.push_str(&format!(
+                "LLM: {} chat requests, {:.2} s each\n",
+                r["n"],
+                r["value"].as_f64().unwrap_or(f64::NAN)
+            )),
+            _ => {}
+        }
     }
     if let Some(c) = &ev.clustering {
         s.push_str(&format!(

@@ -204,19 +204,65 @@ pub fn ground_expressions_spatial(
         .collect()
 }
 
-/// Ground every expression of `gt` through the LLM path (falling back to the spatial reasoner
-/// where the LLM fails); each outcome records the path that answered it.
+/// At most `limit` expressions of `gt` (all of them with `None`), as indices into
+/// `gt.expressions`, in order: the easy and the hard ones in proportion to their counts (each
+/// stratum keeps at least one expression when it has any and the limit allows), evenly spaced
+/// within each stratum, so that the generator's grouping by reference type and target is
+/// sampled across. The same room and limit give the same subset.
+pub fn expression_subset(gt: &GroundTruth, limit: Option<usize>) -> Vec<usize> {
+    let n = gt.expressions.len();
+    let limit = match limit {
+        Some(l) if l < n => l,
+        _ => return (0..n).collect(),
+    };
+    let (hard, easy): (Vec<usize>, Vec<usize>) = (0..n).partition(|&i| gt.expressions[i].hard);
+    let mut n_hard = ((limit * hard.len()) as f64 / n as f64).round() as usize;
+    if limit >= 2 {
+        n_hard = n_hard.clamp(
+            usize::from(!hard.is_empty()),
+            limit - usize::from(!easy.is_empty()),
+        );
+    }
+    let n_hard = n_hard.min(hard.len()).min(limit);
+    let n_easy = (limit - n_hard).min(easy.len());
+    let spaced = |v: &[usize], k: usize| -> Vec<usize> {
+        (0..k)
+            .map(|j| v[((2 * j + 1) * v.len()) / (2 * k)])
+            .collect()
+    };
+    let mut out = spaced(&easy, n_easy);
+    out.extend(spaced(&hard, n_hard));
+    out.sort_unstable();
+    out
+}
+
+/// What the LLM path did over a set of expressions.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct LlmRun {
+    /// One outcome per expression, recording the path that answered it.
+    pub outcomes: Vec<GroundingOutcome>,
+    /// Chat requests made, over all expressions.
+    pub calls: u32,
+    /// Wall-clock seconds of the whole run.
+    pub seconds: f64,
+}
+
+/// Ground the expressions of `gt` at `indices` through the LLM path (falling back to the
+/// spatial reasoner where the LLM fails), one after the other.
 pub async fn ground_expressions_llm(
     g: &SceneGraph,
     gt: &GroundTruth,
+    indices: &[usize],
     emb: Option<std::sync::Arc<dyn QueryEmbedder>>,
     cfg: &QueryConfig,
     llm: &dyn crate::query::llm::ChatModel,
     lcfg: &crate::query::LlmConfig,
-) -> Result<Vec<GroundingOutcome>, EvalError> {
+) -> Result<LlmRun, EvalError> {
+    let t = std::time::Instant::now();
     let q = std::sync::Arc::new(QueryGraph::new(g));
-    let mut out = Vec::with_capacity(gt.expressions.len());
-    for e in &gt.expressions {
+    let mut run = LlmRun::default();
+    for &i in indices {
+        let e = &gt.expressions[i];
         let r = crate::query::ground_llm(
             q.clone(),
             &e.utterance,
@@ -231,10 +277,12 @@ pub async fn ground_expressions_llm(
             what: format!("expression {} ({:?})", e.id, e.utterance),
             message: err.to_string(),
         })?;
+        run.calls += r.llm.as_ref().map_or(0, |t| t.calls);
         let answer = r.grounding.node.map(|n| (n.id, n.bbox));
-        out.push(outcome(&g.frame, gt, e, answer, r.path));
+        run.outcomes.push(outcome(&g.frame, gt, e, answer, r.path));
     }
-    Ok(out)
+    run.seconds = t.elapsed().as_secs_f64();
+    Ok(run)
 }
 
 /// The share of outcomes the LLM itself answered (the rest fell back), as a row.
@@ -578,6 +626,87 @@ mod tests {
                     v
                 })
                 .collect())
+        }
+    }
+
+    #[test]
+    fn expression_subset_is_fixed_and_keeps_the_hard_share() {
+        let gt = gt_without_render("room", 1).unwrap();
+        let n = gt.expressions.len();
+        let n_hard = gt.expressions.iter().filter(|e| e.hard).count();
+        assert!(n_hard > 0 && n_hard < n, "{n_hard} of {n}");
+        assert_eq!(expression_subset(&gt, None), (0..n).collect::<Vec<_>>());
+        assert_eq!(expression_subset(&gt, Some(n + 5)).len(), n);
+        for limit in [1, 2, 7, 20, n - 1] {
+            let s = expression_subset(&gt, Some(limit));
+            assert_eq!(s.len(), limit);
+            assert!(s.windows(2).all(|w| w[0] < w[1]), "sorted, distinct: {s:?}");
+            assert_eq!(s, expression_subset(&gt, Some(limit)), "deterministic");
+            let hard = s.iter().filter(|&&i| gt.expressions[i].hard).count();
+            if limit >= 2 {
+                assert!(hard >= 1 && hard < limit, "both strata at {limit}: {hard}");
+            }
+            let want = limit as f64 * n_hard as f64 / n as f64;
+            assert!(
+                (hard as f64 - want).abs() <= 1.0,
+                "{hard} hard of {limit}, want ~{want}"
+            );
+        }
+        // Spread over the room's expressions, not its first ones.
+        let s = expression_subset(&gt, Some(10));
+        assert!(*s.last().unwrap() > n / 2, "{s:?}");
+    }
+
+    /// A chat model that always fails.
+    struct Down;
+
+    impl crate::query::llm::ChatModel for Down {
+        fn complete<'a>(
+            &'a self,
+            _messages: &'a [serde_json::Value],
+            _schema: &'a serde_json::Value,
+        ) -> futures::future::BoxFuture<'a, Result<String, PerceiveError>> {
+            Box::pin(async {
+                Err(PerceiveError::Endpoint {
+                    endpoint: "down".into(),
+                    message: "refused".into(),
+                    transient: true,
+                })
+            })
+        }
+    }
+
+    #[tokio::test]
+    async fn llm_run_over_a_subset_counts_calls_and_falls_back_to_the_spatial_answers() {
+        let gt = gt_without_render("room", 1).unwrap();
+        let g = gt_graph(&gt, &Words).unwrap();
+        let cfg = QueryConfig::default();
+        let subset = expression_subset(&gt, Some(9));
+        let run = ground_expressions_llm(
+            &g,
+            &gt,
+            &subset,
+            None,
+            &cfg,
+            &Down,
+            &crate::query::LlmConfig::default(),
+        )
+        .await
+        .unwrap();
+        assert_eq!(run.outcomes.len(), 9);
+        assert_eq!(run.calls, 9, "one failed stage-1 request per expression");
+        assert_eq!(llm_answer_rate(&run.outcomes).value, 0.0);
+        let spatial = ground_expressions_spatial(&g, &gt, None, &cfg).unwrap();
+        for (o, &i) in run.outcomes.iter().zip(&subset) {
+            assert_eq!(o.expression, gt.expressions[i].id);
+            assert_eq!(o.path, GroundPath::Spatial);
+            let s = &spatial[i];
+            assert_eq!(
+                (o.predicted, o.iou),
+                (s.predicted, s.iou),
+                "{}",
+                o.utterance
+            );
         }
     }
 

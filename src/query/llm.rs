@@ -8,9 +8,13 @@
 //! 2. **Selection** (`prompts/ground_select.md`): only the nodes of those categories (id,
 //!    label, caption, box; at most `max_candidates`), the graph's kept edges among them, and
 //!    the relations computed in code for the request's viewpoint (direction predicates,
-//!    bearing, distance in scene units) go to the LLM, which answers JSON
+//!    distance in scene units), one short line each, go to the LLM, which answers JSON
 //!    `{"id", "explanation"}`. An id that is not a target candidate (invented, or an anchor)
 //!    is refused and asked again (`prompts/ground_retry.md`, at most `id_retries` times).
+//!
+//! Both prompts end with the sentence: what comes before it (the scene's categories in stage 1)
+//! is the same for every query of a scene, so a server that keeps the previous prompt's
+//! evaluated prefix (llama.cpp does) evaluates only the sentence's tokens again.
 //!
 //! Timeouts, transport errors, junk answers and exhausted re-asks fall back to the spatial
 //! reasoner, whose answer is returned with `path: spatial` and the reason; an LLM fault is
@@ -269,6 +273,11 @@ fn round2(v: f64) -> f64 {
     (v * 100.0).round() / 100.0
 }
 
+/// Three numbers to two decimals, space-separated (a box's centre or size).
+fn triple(v: [f64; 3]) -> String {
+    format!("{:.2} {:.2} {:.2}", v[0], v[1], v[2])
+}
+
 /// The stage-2 payload: nodes, kept edges among them, computed relations (module doc).
 pub fn selection_payload(
     g: &QueryGraph,
@@ -290,15 +299,18 @@ pub fn selection_payload(
         .map(|&(i, role)| {
             let n = &g.nodes[i];
             let o = &n.obb;
-            json!({
-                "id": n.id,
-                "role": role,
-                "label": n.label_or_object(),
-                "caption": n.caption,
-                "center": o.center.map(round2),
-                "size": o.size.map(round2),
-            })
-            .to_string()
+            let caption = if n.caption.trim().is_empty() {
+                String::new()
+            } else {
+                format!(": {}", n.caption.trim())
+            };
+            format!(
+                "- {} {} ({role}){caption}; centre {}, size {}",
+                n.label_or_object(),
+                n.id,
+                triple(o.center),
+                triple(o.size)
+            )
         })
         .collect();
     let edge_lines: Vec<String> = g
@@ -333,17 +345,25 @@ pub fn selection_payload(
     }
     rels.sort_by(|x, y| x.distance.total_cmp(&y.distance));
     rels.truncate(cfg.max_relations);
+    let name = |id: u32| {
+        g.index_of(id)
+            .map(|i| format!("{} {id}", g.nodes[i].label_or_object()))
+            .unwrap_or_else(|| id.to_string())
+    };
     let rel_lines: Vec<String> = rels
         .iter()
         .map(|r| {
-            json!({
-                "subject": r.subject,
-                "object": r.object,
-                "distance_m": round2(r.distance),
-                "predicates": r.predicates,
-                "bearing_deg": r.bearing_deg.round(),
-            })
-            .to_string()
+            let mut line = format!(
+                "- {} / {}: {:.2} m",
+                name(r.subject),
+                name(r.object),
+                round2(r.distance)
+            );
+            for p in &r.predicates {
+                line.push_str(", ");
+                line.push_str(p);
+            }
+            line
         })
         .collect();
     let or_none = |v: Vec<String>| {
@@ -439,10 +459,13 @@ async fn ask(
     if g.labels.is_empty() {
         return Ok(Err("the scene graph has no labelled nodes to name".into()));
     }
+    // Only the key the model must write first is required: servers that turn the schema into
+    // a grammar (llama.cpp) emit required properties first and the others after them, in the
+    // order they arrive, which here is alphabetical; the target is the key that matters most.
     let schema1 = json!({"type": "object", "properties": {
         "target": {"type": "string"},
         "anchors": {"type": "array", "items": {"type": "string"}}},
-        "required": ["target", "anchors"]});
+        "required": ["target"]});
     let prompt1 = fill(
         CATEGORIES_PROMPT,
         &[
@@ -517,7 +540,7 @@ async fn ask(
     let schema2 = json!({"type": "object", "properties": {
         "id": {"type": "integer", "enum": ids},
         "explanation": {"type": "string"}},
-        "required": ["id", "explanation"]});
+        "required": ["id"]});
     let mut messages = vec![user(prompt2)];
     let id_list = ids
         .iter()
@@ -678,15 +701,30 @@ mod tests {
         let seen = s.seen.lock().unwrap();
         let stage2 = seen[1][0]["content"].as_str().unwrap();
         // Only the matching nodes go to stage 2, with computed relations.
-        assert!(stage2.contains("\"id\":2") && stage2.contains("\"id\":3"));
         assert!(
-            stage2.contains("\"id\":1") && !stage2.contains("\"id\":4"),
+            stage2.contains("- chair 2 (target)") && stage2.contains("- chair 3 (target)"),
             "{stage2}"
         );
-        assert!(stage2.contains("distance_m"), "{stage2}");
+        assert!(
+            stage2.contains("- table 1 (anchor)") && !stage2.contains("lamp 4"),
+            "{stage2}"
+        );
+        assert!(stage2.contains("- chair 2 / table 1: "), "{stage2}");
+        assert!(
+            stage2
+                .trim_end()
+                .ends_with("\"the chair closest to the table\""),
+            "the sentence comes last: {stage2}"
+        );
         let stage1 = seen[0][0]["content"].as_str().unwrap();
         assert!(
             stage1.contains("- chair (2)") && stage1.contains("- lamp (1)"),
+            "{stage1}"
+        );
+        assert!(
+            stage1
+                .trim_end()
+                .ends_with("\"the chair closest to the table\""),
             "{stage1}"
         );
     }
