@@ -3,11 +3,6 @@
 //! 127.0.0.1 port, ready once `/v1/models` answers 200 (polled, with a deadline), killed on drop.
 //! Any test file: `mod common;` then `common::llm::LlmServer::start()` or `common::llm::shared()`.
 //!
-//! `--cache true` keeps the evaluated state of earlier prompts in memory, so a prompt that
-//! starts like an earlier one (the grounding prompts put the scene before the sentence) is only
-//! evaluated from where it differs; without it the server reuses the last prompt's prefix only,
-//! and the grounding's alternating stage-1 and stage-2 prompts are evaluated in full each time.
-//!
 //! The server runs under a small shell watchdog that also stops it when the test process exits,
 //! so a shared instance (never dropped) does not outlive the test binary.
 #![allow(dead_code)]
@@ -71,7 +66,7 @@ impl LlmServer {
             .expect("free port");
         let log = std::env::temp_dir().join(format!("gg-llm-{}-{port}.log", std::process::id()));
         let script = format!(
-            "\"$0\" -m llama_cpp.server --model \"$1\" --host 127.0.0.1 --port {port} --n_ctx 2048 --cache true >\"$2\" 2>&1 & c=$!; \
+            "\"$0\" -m llama_cpp.server --model \"$1\" --host 127.0.0.1 --port {port} --n_ctx 2048 >\"$2\" 2>&1 & c=$!; \
              trap 'kill $c 2>/dev/null; exit 0' TERM INT; \
              while kill -0 {parent} 2>/dev/null && kill -0 $c 2>/dev/null; do sleep 1; done; kill $c 2>/dev/null; wait $c",
             parent = std::process::id()
