@@ -107,7 +107,17 @@ fn cluster_cli_labels_two_objects_and_refuses_bad_input() {
     no_feat.feature_dim = 0;
     no_feat.features.clear();
     std::fs::write(&plain, gaussiangraph::scene::write_ply(&no_feat)).unwrap();
-    let err = fail(&[plain.as_os_str()]);
+    // Without instance features the default (`features = "auto"`) clusters on colour, and
+    // `"instance"` refuses the file.
+    let r = cluster(&[plain.as_os_str()]);
+    assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
+    let on_colour: serde_json::Value = serde_json::from_slice(&r.stdout).unwrap();
+    assert_eq!(on_colour["n_gaussians"], 2000, "{on_colour}");
+    let err = fail(&[
+        plain.as_os_str(),
+        "--config".as_ref(),
+        r#"{"features": "instance"}"#.as_ref(),
+    ]);
     assert!(err.contains("feature"), "{err}");
     // --scene: a folder without images, one without perception results, and consensus off.
     let scene = dir.path().join("scene");
