@@ -239,7 +239,7 @@ fn contact_counts(
                 .execute()
                 .into_iter()
                 .filter(|r| r.item as usize != i)
-                .map(|r| (super::fpfh::d2(*p, sample[r.item as usize]), r.item as u32))
+                .map(|r| (super::fpfh::d2(*p, sample[r.item as usize]), r.item))
                 .collect();
             all.sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
             all.truncate(k);
