@@ -109,10 +109,14 @@ fn cluster_cli_labels_two_objects_and_refuses_bad_input() {
     std::fs::write(&plain, gaussiangraph::scene::write_ply(&no_feat)).unwrap();
     // Without instance features the default (`features = "auto"`) clusters on colour, and
     // `"instance"` refuses the file.
-    let r = cluster(&[plain.as_os_str()]);
+    let plain_out = dir.path().join("plain-clustered.ply");
+    let r = cluster(&[plain.as_os_str(), "--out".as_ref(), plain_out.as_os_str()]);
     assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
     let on_colour: serde_json::Value = serde_json::from_slice(&r.stdout).unwrap();
     assert_eq!(on_colour["n_gaussians"], 2000, "{on_colour}");
+    let labelled =
+        gaussiangraph::scene::read_ply(&std::fs::read(&plain_out).unwrap(), "plain.ply").unwrap();
+    assert_eq!(labelled.cluster_ids.len(), 2000);
     let err = fail(&[
         plain.as_os_str(),
         "--config".as_ref(),
