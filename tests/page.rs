@@ -334,17 +334,6 @@ async fn post_json(http: &reqwest::Client, url: String, body: Value) -> Value {
     v
 }
 
-fn ids(v: &Value) -> Vec<u64> {
-    let mut out: Vec<u64> = v
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|x| x.as_u64().unwrap())
-        .collect();
-    out.sort_unstable();
-    out
-}
-
 /// The embedded page is self-contained and cannot bypass the token: it names only its own
 /// assets, loads nothing from another host, and its one `fetch` is the one that adds the header.
 #[test]
@@ -556,7 +545,7 @@ async fn operator_page_shows_scenes_live_job_progress_graph_and_query_answers() 
     );
     let body = json!({"text": "chair"});
     let api = post_json(&http, d.url(&format!("/v1/scenes/{room_id}/segment")), body).await;
-    let want = ids(&api["selected"]);
+    let want = common::sorted_ids(&api["selected"]);
     assert!(!want.is_empty(), "{api}");
     let shown: Vec<u64> = seg[0]
         .as_str()

@@ -140,17 +140,6 @@ fn ids_of(gt: &GroundTruth, category: &str) -> Vec<u64> {
     v
 }
 
-fn sorted(v: &Value) -> Vec<u64> {
-    let mut out: Vec<u64> = v
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|x| x.as_u64().unwrap())
-        .collect();
-    out.sort_unstable();
-    out
-}
-
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn segment_rest_and_grpc_select_every_instance_of_a_category() {
     let Some(room) = room() else { return };
@@ -164,7 +153,7 @@ async fn segment_rest_and_grpc_select_every_instance_of_a_category() {
     assert_eq!(status, 200, "{body}");
     assert_eq!(body["encoder"], "minilm");
     assert_eq!(
-        sorted(&body["selected"]),
+        common::sorted_ids(&body["selected"]),
         ids_of(&room.gt, "chair"),
         "{body:#}"
     );
@@ -531,7 +520,7 @@ async fn bad_queries_answer_4xx_with_a_message_and_change_nothing() {
     // Nothing changed: the graph answers as before.
     let (s, b) = post(&d, &seg, json!({"text": "chair"})).await;
     assert_eq!(
-        (s, sorted(&b["selected"])),
+        (s, common::sorted_ids(&b["selected"])),
         (200, ids_of(&room.gt, "chair"))
     );
     d.stop().await;
@@ -593,7 +582,7 @@ async fn clip_scene_queries_through_the_phrase_table() {
         .filter(|n| n.label.as_deref() == Some("table"))
         .map(|n| n.id as u64)
         .collect();
-    assert_eq!(sorted(&b["selected"]), want, "{b:#}");
+    assert_eq!(common::sorted_ids(&b["selected"]), want, "{b:#}");
     let (s, b) = ask(&d, &id, "segment", json!({"text": "a purple giraffe"})).await;
     assert_refused(s, &b, 409, "[perceive.clip]");
     d.stop().await;

@@ -100,10 +100,7 @@ pub fn cluster(args: ClusterArgs) -> CliResult {
         "{} Gaussians → {} clusters ({} features, {}); wrote {}",
         cloud.len(),
         c.clusters.len(),
-        match features {
-            crate::cluster::FeatureSource::Instance => "instance",
-            crate::cluster::FeatureSource::Colour => "colour",
-        },
+        features.as_str(),
         if grad.is_some() {
             "with the Control statistic"
         } else {

@@ -423,7 +423,7 @@ async fn run_demo(
 
     eprintln!(
         "{} renders from the daemon for the PNGs in {}",
-        renders.fetched,
+        renders.fetched(),
         out.display()
     );
 
@@ -552,10 +552,14 @@ fn slug(s: &str) -> String {
 #[derive(Default)]
 struct RenderCache {
     pngs: BTreeMap<String, Vec<u8>>,
-    fetched: usize,
 }
 
 impl RenderCache {
+    /// Renders fetched from the daemon so far (one per distinct query).
+    fn fetched(&self) -> usize {
+        self.pngs.len()
+    }
+
     /// The render of `scene` for the query `q`, fetched from the daemon the first time.
     async fn get(&mut self, client: &Client, scene: &str, q: &str) -> Result<Vec<u8>, BoxError> {
         self.get_with(q, || render(client, scene, q)).await
@@ -571,7 +575,6 @@ impl RenderCache {
             return Ok(png.clone());
         }
         let png = fetch().await?;
-        self.fetched += 1;
         self.pngs.insert(q.to_string(), png.clone());
         Ok(png)
     }
@@ -794,6 +797,6 @@ mod tests {
             assert_eq!(png, q.as_bytes(), "{q}");
         }
         assert_eq!(calls, ["view=1", "view=2", "view=1&cluster=4"]);
-        assert_eq!(cache.fetched, 3);
+        assert_eq!(cache.fetched(), 3);
     }
 }

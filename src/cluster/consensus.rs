@@ -451,7 +451,7 @@ pub fn relabel(
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use glam::{DMat3, DVec3};
 
@@ -470,7 +470,7 @@ mod tests {
     }
 
     /// A view from `camera(w, h, shift)` onto a flat surface at z = 2 with these mask ids.
-    fn flat_view(w: u32, h: u32, shift: DVec3, masks: Vec<i32>) -> ConsensusView {
+    pub(crate) fn flat_view(w: u32, h: u32, shift: DVec3, masks: Vec<i32>) -> ConsensusView {
         ConsensusView {
             camera: camera(w, h, shift),
             depth: vec![2.0; (w * h) as usize],

@@ -374,6 +374,16 @@ pub enum FeatureSource {
     Colour,
 }
 
+impl FeatureSource {
+    /// The name the job result and the CLI print (`"instance"`, `"colour"`).
+    pub fn as_str(self) -> &'static str {
+        match self {
+            FeatureSource::Instance => "instance",
+            FeatureSource::Colour => "colour",
+        }
+    }
+}
+
 /// A named starting point for a [`ClusterConfig`] (`preset = "…"` in the `[cluster]` section
 /// or the job params); the other keys of the section are laid over it.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
@@ -1196,11 +1206,10 @@ fn finish(input: &ClusterInput<'_>, labels: Vec<u32>) -> (Vec<u32>, Vec<ClusterI
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::splat::camera::Camera;
-    use glam::{DMat3, DVec3};
+    use glam::DVec3;
 
     /// Two touching objects on the plane z = 2 (x < 0 and x > 0), seen by one camera at the
-    /// origin whose masks split the image at x = 0.
+    /// origin (consensus's flat test view) whose masks split the image at x = 0.
     fn two_objects() -> (Vec<[f32; 3]>, Vec<f32>, consensus::ConsensusView) {
         let (w, h) = (40u32, 20u32);
         let positions: Vec<[f32; 3]> = (0..20)
@@ -1210,21 +1219,15 @@ mod tests {
         let masks = (0..w * h)
             .map(|p| i32::from(p % w >= w / 2))
             .collect::<Vec<i32>>();
-        let view = consensus::ConsensusView {
-            camera: Camera {
-                width: w,
-                height: h,
-                fx: w as f64,
-                fy: w as f64,
-                cx: w as f64 / 2.0,
-                cy: h as f64 / 2.0,
-                rotation: DMat3::IDENTITY,
-                translation: DVec3::ZERO,
-            },
-            depth: vec![2.0; (w * h) as usize],
-            masks,
-        };
+        let view = consensus::tests::flat_view(w, h, DVec3::ZERO, masks);
         (positions, features, view)
+    }
+
+    #[test]
+    fn feature_source_names_are_its_serialised_names() {
+        for f in [FeatureSource::Instance, FeatureSource::Colour] {
+            assert_eq!(serde_json::to_value(f).unwrap(), f.as_str());
+        }
     }
 
     #[test]

@@ -320,3 +320,15 @@ pub async fn upload_with_graph(
         .expect("graph stored");
     id
 }
+
+/// A JSON array of ids (e.g. a segmentation answer's `selected` Gaussians), sorted.
+pub fn sorted_ids(v: &serde_json::Value) -> Vec<u64> {
+    let mut out: Vec<u64> = v
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|x| x.as_u64().unwrap())
+        .collect();
+    out.sort_unstable();
+    out
+}
