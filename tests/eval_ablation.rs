@@ -28,7 +28,7 @@ fn eval_clusters_trains_clusters_and_scores_every_method() {
     if common::splat::gpu().is_none() {
         return;
     }
-    let (dir, synth) = common::eval::synth_tiny(3);
+    let (dir, synth) = common::eval::synth_tiny(4);
     let out_dir = tempfile::tempdir().unwrap();
     let gt = dir.path().to_str().unwrap();
     let out = eval_clusters(&[
@@ -92,21 +92,21 @@ fn eval_clusters_trains_clusters_and_scores_every_method() {
         assert!(v["n_scored"].as_u64().unwrap() > 0);
     }
     // Scores that mean something: the consensus stage (2D masks voting on the clusters they
-    // see) recovers the tiny room's objects from any of its three starting clusterings — mIoU
-    // 0.76–0.88 measured on rooms 3 and 4 with training seeds 0–2 (`gaussiangraph eval
-    // clusters --gt DIR --downscale 2 --rgb-iterations 30 --feature-iterations 40 --seed S`),
-    // against 0.04–0.25 before it — so each
-    // consensus row clears a 0.6 floor and beats the row it relabels. The defaults' consensus
-    // starts from their clusters before the merge, so it also recovers what the merge of these
-    // briefly trained features collapsed (without views 1 cluster on this room; with
-    // consensus from the pieces before the merge 14 clusters, mIoU 0.592): a 0.5 floor there.
+    // see) recovers the tiny room's objects from any of its four starting clusterings, where
+    // the clusterings alone score 0.02-0.25. Training on lavapipe is not bit-reproducible, so
+    // the floor leaves room for its spread: six runs each of this command on tiny rooms 3, 4
+    // and 5 (`gaussiangraph eval clusters --gt DIR --downscale 2 --rgb-iterations 30
+    // --feature-iterations 40`) scored the four consensus rows 0.77-0.85 on room 4 (the one
+    // tested), 0.67-0.80 on room 5 and 0.49-0.92 on room 3, where the merge of these briefly
+    // trained features joins everything into 2-5 clusters and the defaults' consensus (which
+    // starts from the clusters before the merge) ends at 0.49-0.63. Each consensus row clears
+    // 0.6 and beats the row it relabels.
     for (with, without) in [(8, 0), (9, 3), (10, 4), (11, 7)] {
         let (a, b) = (
             r[with]["miou"].as_f64().unwrap(),
             r[without]["miou"].as_f64().unwrap(),
         );
-        let floor = if with == 11 { 0.5 } else { 0.6 };
-        assert!(a >= floor, "{}: mIoU {a:.3}", methods[with]);
+        assert!(a >= 0.6, "{}: mIoU {a:.3}", methods[with]);
         assert!(
             a > b,
             "{}: {a:.3} vs {}: {b:.3}",
