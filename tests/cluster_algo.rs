@@ -156,6 +156,59 @@ fn control_follow_on_clean_blobs_finds_every_blob() {
 }
 
 #[test]
+fn birch_subcluster_bound_coarsens_the_threshold_on_noisy_features() {
+    // Features that are mostly noise shatter BIRCH; the bound raises T until it holds, and
+    // leaves a room whose subclusters fit under it alone.
+    let noisy = FeatureNoise {
+        sigma: 0.3,
+        unstable_fraction: 0.0,
+        ..FeatureNoise::default()
+    };
+    let cloud = room_cloud("room", 30_000, 1, &noisy).unwrap();
+    let unbounded = ClusterConfig {
+        birch: BirchConfig {
+            max_subclusters: None,
+            ..ClusterConfig::default().birch
+        },
+        ..ClusterConfig::default()
+    };
+    let free = cluster(&cloud.input(), &unbounded).unwrap();
+    assert_eq!(free.stats.n_birch_runs, 1);
+    let cap = free.stats.n_subclusters / 4;
+    assert!(
+        cap >= 8,
+        "{} subclusters unbounded",
+        free.stats.n_subclusters
+    );
+    let bounded = ClusterConfig {
+        birch: BirchConfig {
+            max_subclusters: Some(cap),
+            ..ClusterConfig::default().birch
+        },
+        ..ClusterConfig::default()
+    };
+    let out = cluster(&cloud.input(), &bounded).unwrap();
+    check_invariants(&cloud.input(), &out);
+    assert!(
+        out.stats.n_subclusters <= cap,
+        "{} > {cap}",
+        out.stats.n_subclusters
+    );
+    assert!(out.stats.n_birch_runs > 1);
+    // Each run raised T by a quarter.
+    let ratio = out.stats.birch_threshold / free.stats.birch_threshold;
+    let expect = 1.25f32.powi(out.stats.n_birch_runs as i32 - 1);
+    assert!((ratio / expect - 1.0).abs() < 1e-4, "{ratio} vs {expect}");
+
+    // Clean features: the default's bound does not act.
+    let clean = room_cloud("room", 30_000, 1, &FeatureNoise::default()).unwrap();
+    let out = cluster(&clean.input(), &ClusterConfig::default()).unwrap();
+    assert_eq!(out.stats.n_birch_runs, 1);
+    let same = cluster(&clean.input(), &unbounded).unwrap();
+    assert_eq!(out.labels, same.labels);
+}
+
+#[test]
 fn refine_separates_touching_objects_by_feature() {
     // Two blobs at the same place with different features, and a feature weight so small that
     // G is all geometry: BIRCH and the follow stage see one object, refine must split it.
@@ -368,6 +421,15 @@ fn cluster_config_refuses_unknown_keys_and_bad_values() {
         ),
         "{e}"
     );
+    let mut bad = ClusterConfig::default();
+    bad.birch.max_subclusters = Some(0);
+    assert!(matches!(
+        cluster(&input, &bad).unwrap_err(),
+        ClusterError::Config {
+            field: "birch.max_subclusters",
+            ..
+        }
+    ));
     let mut bad = ClusterConfig::default();
     bad.stable.quantile = 0.0;
     assert!(matches!(

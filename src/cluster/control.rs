@@ -168,19 +168,33 @@ pub fn control_stage(
         let t = cfg.birch.threshold_scale as f64 * (sf + sx) / 2.0;
         if t > 0.0 { t as f32 } else { 1e-6 }
     });
-    let global = match cfg.birch.global {
-        GlobalStep::None => None,
-        GlobalStep::SingleLink => Some(cfg.birch.global_scale * threshold),
-    };
     let b = cfg.birch.branching_factor;
-    let result = birch(
-        &rows,
-        dim,
-        threshold as f64,
-        b,
-        cfg.birch.leaf_capacity.unwrap_or(b),
-        global,
-    );
+    let run = |t: f32| {
+        let global = match cfg.birch.global {
+            GlobalStep::None => None,
+            GlobalStep::SingleLink => Some(cfg.birch.global_scale * t),
+        };
+        birch(
+            &rows,
+            dim,
+            t as f64,
+            b,
+            cfg.birch.leaf_capacity.unwrap_or(b),
+            global,
+        )
+    };
+    let mut threshold = threshold;
+    let mut result = run(threshold);
+    let mut runs = 1;
+    // Too many subclusters: a coarser T until BIRCH leaves at most the bound (each run is a
+    // pass over the control points only; 1.25^40 covers any spread a float can hold).
+    if let Some(cap) = cfg.birch.max_subclusters {
+        while result.subclusters.len() > cap && runs < 40 {
+            threshold *= 1.25;
+            result = run(threshold);
+            runs += 1;
+        }
+    }
     let centres: Vec<f32> = result
         .subclusters
         .iter()
@@ -190,6 +204,7 @@ pub fn control_stage(
     stats.n_subclusters = result.subclusters.len();
     stats.n_initial_clusters = result.n_clusters;
     stats.birch_threshold = threshold;
+    stats.n_birch_runs = runs;
     stats.seconds_birch = t.elapsed().as_secs_f64();
     stats.seconds_birch_global = result.seconds_global;
     ControlResult {

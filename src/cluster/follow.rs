@@ -158,10 +158,17 @@ pub fn follow(g: &GSpace, ctrl: &ControlResult, cfg: &FollowConfig) -> FollowRes
         // The index over the alive centres as they are when the chunk begins: every search
         // of this chunk is against these means, so the index is exact for the whole chunk.
         let tree = KdTree::new(&packed, dim);
+        // The absolute rule only asks for a centre within the join radius, so the search is
+        // bounded by it (the same answer whenever one is that near); the normalised rule
+        // needs every Gaussian's nearest distance for the chunk's minimum.
+        let bound = match cfg.mode {
+            FollowMode::Absolute => join * join,
+            FollowMode::Normalised => f32::INFINITY,
+        };
         let near: Vec<(usize, f32)> = (start..end)
             .into_par_iter()
             .with_min_len(256)
-            .map(|i| match tree.nearest(g.row(i)) {
+            .map(|i| match tree.nearest_within(g.row(i), bound) {
                 Some((p, d)) => (p as usize, d),
                 None => (usize::MAX, f32::INFINITY),
             })

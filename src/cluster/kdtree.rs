@@ -280,6 +280,19 @@ impl KdTree {
         }
     }
 
+    /// The nearest row to `x` within squared distance `r2` (inclusive), as [`Self::nearest`]
+    /// would answer when its answer is that near, else `None`. The bound prunes from the
+    /// start, so a query with nothing near ends after a few cells.
+    pub fn nearest_within(&self, x: &[f32], r2: f32) -> Option<(u32, f32)> {
+        if self.is_empty() || r2.is_nan() {
+            return None;
+        }
+        let mut best = (NONE, r2);
+        let mut off = vec![0.0f32; self.dim];
+        self.nearest_rec(0, 0.0, &mut off, x, &|_| true, &mut best);
+        (best.0 != NONE).then_some(best)
+    }
+
     /// The nearest row to `x` other than row `skip`.
     pub fn nearest_except(&self, x: &[f32], skip: u32) -> Option<(u32, f32)> {
         self.nearest_where(x, |id| id != skip)
@@ -617,6 +630,13 @@ mod tests {
             {
                 let want = brute_nearest(&rows, dim, x, None);
                 assert_eq!(tree.nearest(x), Some(want), "n {n} dim {dim} query {qi}");
+                // Bounded: the same answer when it lies within the bound (the bound exactly
+                // at its distance included), nothing when it does not.
+                for r2 in [want.1, want.1 * 1.5 + 1e-3, want.1 * 0.5] {
+                    let expect = (want.1 <= r2).then_some(want);
+                    assert_eq!(tree.nearest_within(x, r2), expect, "r2 {r2} query {qi}");
+                }
+                assert_eq!(tree.nearest_within(x, f32::INFINITY), Some(want));
                 let skip = (qi % n) as u32;
                 let want = brute_nearest(&rows, dim, x, Some(skip));
                 let got = tree.nearest_except(x, skip);
@@ -688,6 +708,7 @@ mod tests {
         let tree = KdTree::new(&[], 4);
         assert!(tree.is_empty());
         assert_eq!(tree.nearest(&[0.0; 4]), None);
+        assert_eq!(tree.nearest_within(&[0.0; 4], 1.0), None);
         let mut out = vec![(1, 1.0)];
         tree.within(&[0.0; 4], 1.0, &mut out);
         assert!(out.is_empty());

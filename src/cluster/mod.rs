@@ -192,6 +192,11 @@ pub struct BirchConfig {
     /// them, while distinct objects differ by a whole feature distance (≈ 1.4·w for unit
     /// features, several T).
     pub global_scale: f32,
+    /// Most leaf subclusters; `None` = no bound. When BIRCH leaves more, it runs again with T
+    /// raised by a quarter until it leaves at most this many (T then sets the follow stage's
+    /// radii too). The follow stage searches every subcluster for every Gaussian, so this
+    /// bounds its cost when noisy features make BIRCH shatter (docs/clustering-scale.md).
+    pub max_subclusters: Option<usize>,
 }
 
 impl Default for BirchConfig {
@@ -203,6 +208,7 @@ impl Default for BirchConfig {
             leaf_capacity: None,
             global: GlobalStep::SingleLink,
             global_scale: 3.0,
+            max_subclusters: None,
         }
     }
 }
@@ -604,6 +610,10 @@ impl<'de> Deserialize<'de> for ClusterConfig {
     }
 }
 
+/// The `default` preset's `birch.max_subclusters`: the trained rooms and the scan input up to
+/// σ = 0.15 leave 40–140 subclusters, so the bound only acts where the features are noise.
+pub const DEFAULT_MAX_SUBCLUSTERS: usize = 256;
+
 impl Default for ClusterConfig {
     /// The best measured configuration (docs/clustering-scale.md): the paper's version with
     /// BIRCH at the public code's threshold and without the global step, and the merge stage
@@ -621,6 +631,7 @@ impl Default for ClusterConfig {
             birch: BirchConfig {
                 threshold_scale: 1.0,
                 global: GlobalStep::None,
+                max_subclusters: Some(DEFAULT_MAX_SUBCLUSTERS),
                 ..paper.birch
             },
             merge: MergeConfig {
@@ -749,6 +760,12 @@ impl ClusterConfig {
         }
         if !positive(Some(self.birch.threshold_scale)) {
             return bad("birch.threshold_scale", "must be a positive number");
+        }
+        if self.birch.max_subclusters == Some(0) {
+            return bad(
+                "birch.max_subclusters",
+                "must be at least 1 (or null for no bound)",
+            );
         }
         if self.birch.branching_factor < 2 {
             return bad("birch.branching_factor", "must be at least 2");
@@ -909,7 +926,10 @@ pub struct ClusterStats {
     /// Clusters after merging touching, unseparated ones.
     pub n_after_merge: usize,
     pub feature_weight: f32,
+    /// The BIRCH threshold T the stage ended with.
     pub birch_threshold: f32,
+    /// BIRCH runs (more than 1 when `birch.max_subclusters` raised T).
+    pub n_birch_runs: usize,
     /// Points on the voxel grid the control points were drawn from.
     pub n_voxels: usize,
     pub seconds_stable: f64,

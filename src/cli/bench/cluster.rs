@@ -236,6 +236,8 @@ pub fn bench(args: BenchArgs) -> CliResult {
                     &row("counts", s.n_control as f64, "control points")
                         .with("n_stable", s.n_stable)
                         .with("n_subclusters", s.n_subclusters)
+                        .with("n_birch_runs", s.n_birch_runs)
+                        .with("birch_threshold", s.birch_threshold)
                         .with("n_initial_clusters", s.n_initial_clusters)
                         .with("n_follow_new", s.n_follow_new)
                         .with("n_after_follow", s.n_after_follow)

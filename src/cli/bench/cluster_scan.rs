@@ -180,6 +180,8 @@ pub fn run(b: &ScanBench) -> Result<(), BoxError> {
                             .with("n_voxels", s.n_voxels)
                             .with("n_control", s.n_control)
                             .with("n_subclusters", s.n_subclusters)
+                            .with("n_birch_runs", s.n_birch_runs)
+                            .with("birch_threshold", s.birch_threshold)
                             .with("n_initial_clusters", s.n_initial_clusters)
                             .with("n_follow_new", s.n_follow_new)
                             .with("n_follow_opened", s.n_follow_opened)
