@@ -187,7 +187,8 @@ pub fn control_stage(
     let mut result = run(threshold);
     let mut runs = 1;
     // Too many subclusters: a coarser T until BIRCH leaves at most the bound (each run is a
-    // pass over the control points only; 1.25^40 covers any spread a float can hold).
+    // pass over the control points only). 40 runs raise T up to 1.25^39 ≈ 6,000-fold, which
+    // leaves a single subcluster on any input BIRCH's first T came from.
     if let Some(cap) = cfg.birch.max_subclusters {
         while result.subclusters.len() > cap && runs < 40 {
             threshold *= 1.25;

@@ -616,11 +616,11 @@ pub const DEFAULT_MAX_SUBCLUSTERS: usize = 256;
 
 impl Default for ClusterConfig {
     /// The best measured configuration (docs/clustering-scale.md): the paper's version with
-    /// BIRCH at the public code's threshold and without the global step, and the merge stage
-    /// at separation 3. BIRCH then over-segments (each subcluster is a cluster), and the
-    /// objects are put back together by what is not fooled by a shared position: the merge
-    /// stage from the features of touching clusters and, where views are at hand, the
-    /// consensus stage from the masks. The paper's single-link step at 3 T chains trained
+    /// BIRCH at the public code's threshold, without the global step and with at most
+    /// [`DEFAULT_MAX_SUBCLUSTERS`] subclusters, and the merge stage at separation 3. BIRCH
+    /// then over-segments (each subcluster is a cluster), and the objects are put back
+    /// together by what is not fooled by a shared position: the merge stage from the features
+    /// of touching clusters and, where views are at hand, the consensus stage from the masks. The paper's single-link step at 3 T chains trained
     /// features into a dozen clusters. The consensus stage starts from the clusters before the
     /// merge (`merge.before_consensus = false`): consensus cannot split, and features trained
     /// briefly are not separated enough for the merge to tell touching objects apart.
