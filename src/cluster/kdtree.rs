@@ -233,6 +233,20 @@ impl KdTree {
         s
     }
 
+    /// Runs `f` with a zeroed per-dimension offset buffer for the incremental cell distance:
+    /// on the stack for up to 32 dimensions (every G-space of the project), so a query
+    /// allocates nothing.
+    #[inline]
+    fn with_offsets<R>(&self, f: impl FnOnce(&mut [f32]) -> R) -> R {
+        const STACK: usize = 32;
+        if self.dim <= STACK {
+            let mut buf = [0.0f32; STACK];
+            f(&mut buf[..self.dim])
+        } else {
+            f(&mut vec![0.0f32; self.dim])
+        }
+    }
+
     /// The nearest row to `x` among those `keep` accepts: (row id, squared distance), or
     /// `None` when there is no such row.
     pub fn nearest_where(&self, x: &[f32], keep: impl Fn(u32) -> bool) -> Option<(u32, f32)> {
@@ -240,8 +254,7 @@ impl KdTree {
             return None;
         }
         let mut best = (NONE, f32::INFINITY);
-        let mut off = vec![0.0f32; self.dim];
-        self.nearest_rec(0, 0.0, &mut off, x, &keep, &mut best);
+        self.with_offsets(|off| self.nearest_rec(0, 0.0, off, x, &keep, &mut best));
         (best.0 != NONE).then_some(best)
     }
 
@@ -288,8 +301,7 @@ impl KdTree {
             return None;
         }
         let mut best = (NONE, r2);
-        let mut off = vec![0.0f32; self.dim];
-        self.nearest_rec(0, 0.0, &mut off, x, &|_| true, &mut best);
+        self.with_offsets(|off| self.nearest_rec(0, 0.0, off, x, &|_| true, &mut best));
         (best.0 != NONE).then_some(best)
     }
 
@@ -310,8 +322,7 @@ impl KdTree {
         if self.is_empty() {
             return;
         }
-        let mut off = vec![0.0f32; self.dim];
-        self.within_rec(0, 0.0, &mut off, x, r2, out);
+        self.with_offsets(|off| self.within_rec(0, 0.0, off, x, r2, out));
         out.sort_unstable_by_key(|e| e.0);
     }
 
@@ -617,7 +628,14 @@ mod tests {
 
     #[test]
     fn kdtree_answers_equal_a_scan_in_index_order() {
-        for &(n, dim) in &[(1usize, 3usize), (15, 4), (700, 9), (2000, 5), (300, 19)] {
+        for &(n, dim) in &[
+            (1usize, 3usize),
+            (15, 4),
+            (700, 9),
+            (2000, 5),
+            (300, 19),
+            (200, 40),
+        ] {
             let rows = random_rows(n, dim, n as u64 + dim as u64);
             let tree = KdTree::new(&rows, dim);
             assert_eq!(tree.len(), n);
