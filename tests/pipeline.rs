@@ -702,20 +702,16 @@ async fn a_chain_without_perception_clusters_the_gaussians_on_their_colour() {
     }
     let d = TestDaemon::start(|_| {}).await;
     let (_synth, scene) = upload_tiny(&d, 23).await;
-    let reconstruct =
-        serde_json::json!({"instance_masks": false, "iterations": 60, "sh_degree": 0});
-    let (status, p) = create(
-        &d.http,
-        &d.base,
-        &scene,
-        &serde_json::json!({
+    // ingest → reconstruct (no masks) → cluster, with these cluster params.
+    let chain = |cluster: serde_json::Value| {
+        serde_json::json!({
             "perceive": false,
             "graph": false,
-            "reconstruct": reconstruct,
-            "cluster": true,
-        }),
-    )
-    .await;
+            "reconstruct": {"instance_masks": false, "iterations": 60, "sh_degree": 0},
+            "cluster": cluster,
+        })
+    };
+    let (status, p) = create(&d.http, &d.base, &scene, &chain(serde_json::json!(true))).await;
     assert_eq!(status, 201, "{p}");
     assert_eq!(stage(&p, "reconstruct")["params"]["instance_masks"], false);
     let id = p["id"].as_str().unwrap().to_string();
@@ -765,12 +761,7 @@ async fn a_chain_without_perception_clusters_the_gaussians_on_their_colour() {
         &d.http,
         &d.base,
         &scene,
-        &serde_json::json!({
-            "perceive": false,
-            "graph": false,
-            "reconstruct": reconstruct,
-            "cluster": {"features": "instance"},
-        }),
+        &chain(serde_json::json!({"features": "instance"})),
     )
     .await;
     assert_eq!(status, 201, "{again}");

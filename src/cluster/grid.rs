@@ -57,11 +57,13 @@ impl CellGrid {
     }
 
     /// The radius every search is complete within.
+    #[cfg(test)]
     pub fn reach(&self) -> f32 {
         self.cell / (1.0 + 1e-4)
     }
 
     /// Occupied cells.
+    #[cfg(test)]
     pub fn occupied(&self) -> usize {
         self.keys.len()
     }

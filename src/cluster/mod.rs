@@ -620,10 +620,11 @@ impl Default for ClusterConfig {
     /// [`DEFAULT_MAX_SUBCLUSTERS`] subclusters, and the merge stage at separation 3. BIRCH
     /// then over-segments (each subcluster is a cluster), and the objects are put back
     /// together by what is not fooled by a shared position: the merge stage from the features
-    /// of touching clusters and, where views are at hand, the consensus stage from the masks. The paper's single-link step at 3 T chains trained
-    /// features into a dozen clusters. The consensus stage starts from the clusters before the
-    /// merge (`merge.before_consensus = false`): consensus cannot split, and features trained
-    /// briefly are not separated enough for the merge to tell touching objects apart.
+    /// of touching clusters and, where views are at hand, the consensus stage from the masks.
+    /// The paper's single-link step at 3 T chains trained features into a dozen clusters. The
+    /// consensus stage starts from the clusters before the merge (`merge.before_consensus =
+    /// false`): consensus cannot split, and features trained briefly are not separated enough
+    /// for the merge to tell touching objects apart.
     fn default() -> Self {
         let paper = ClusterConfig::paper();
         ClusterConfig {

@@ -459,13 +459,9 @@ pub async fn llm_rows(
         n: run.calls as usize,
     });
     if subset.len() < ev.grounding.len() {
-        let ids: Vec<u32> = subset.iter().map(|&i| ev.gt.expressions[i].id).collect();
-        let spatial: Vec<GroundingOutcome> = ev
-            .grounding
-            .iter()
-            .filter(|o| ids.contains(&o.expression))
-            .cloned()
-            .collect();
+        // `ev.grounding` holds one outcome per expression, in the expressions' order.
+        let spatial: Vec<GroundingOutcome> =
+            subset.iter().map(|&i| ev.grounding[i].clone()).collect();
         rows.extend(grounding_rows(&spatial, "spatial_subset"));
     }
     Ok(rows
