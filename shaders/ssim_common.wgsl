@@ -1,26 +1,25 @@
-// ssim_common.wgsl — shared by loss_ssim.wgsl and loss_ssim_backward.wgsl (prefixed by the
-// host, no entry point): the tile geometry, the loss parameters and their first bindings, and
-// the SSIM window.
+// ssim_common.wgsl — shared by the four SSIM loss kernels (prefixed by the host, no entry
+// point): the filter geometry, the loss parameters and their uniform binding, and the window.
 //
-// Each workgroup is one T×T tile of the image, one thread per pixel; a kernel stages the tile
-// and an R-pixel halo (S×S cells, zero outside the image) in workgroup memory and filters it
-// separably: horizontally over S rows × T columns (HROWS cells per map), then vertically at
-// each thread's pixel.
+// The 11×11 window is separable, so every filter runs as two kernels: a row kernel, one thread
+// per run of SEG pixels of one image row (it loads the SEG + 2R pixels it needs once and keeps
+// them in a private array), then a column kernel, one thread per run of SEG pixels of one
+// column. Each pixel is loaded (SEG + 2R) / SEG times per pass instead of once per tap, and no
+// kernel stages a tile in workgroup memory: on CPU adapters (lavapipe) workgroup-memory traffic
+// and barriers cost as much as the arithmetic, and on GPUs the private arrays stay in
+// registers. Zero padding: pixels outside the image read as 0 ("same" size, as 3DGS).
 
-const R: u32 = 5u;
-const T: u32 = 16u;
-const S: u32 = 26u; // T + 2R
-const HROWS: u32 = 416u; // S * T
+const R: u32 = 5u; // window radius
+const SEG: u32 = 16u; // pixels per thread along its row or column
+const SPAN: u32 = 26u; // SEG + 2R, the pixels a thread loads
 
-// dims: width, height, tiles_x, flags; scales: see each kernel.
+// dims: width, height, -, flags; scales: see each kernel.
 struct LossParams {
     dims: vec4<u32>,
     scales: vec4<f32>,
 }
 
 @group(0) @binding(0) var<uniform> lp: LossParams;
-@group(0) @binding(1) var<storage, read> render: array<f32>;
-@group(0) @binding(2) var<storage, read> target_img: array<f32>;
 
 // The normalised 11-tap Gaussian window (σ = 1.5).
 fn window() -> array<f32, 11> {
@@ -37,13 +36,7 @@ fn window() -> array<f32, 11> {
     return w;
 }
 
-// The image pixel (row-major index within one plane) of halo cell `l` (0 ≤ l < S²) of tile
-// `wid`, or -1 where the cell lies outside the image.
-fn halo_pixel(wid: vec3<u32>, l: u32) -> i32 {
-    let gx = i32(wid.x * T) - i32(R) + i32(l % S);
-    let gy = i32(wid.y * T) - i32(R) + i32(l / S);
-    if gx >= 0 && gy >= 0 && u32(gx) < lp.dims.x && u32(gy) < lp.dims.y {
-        return gy * i32(lp.dims.x) + gx;
-    }
-    return -1;
+// Whether pixel coordinate `g` of an axis of length `n` lies inside the image.
+fn inside_axis(g: i32, n: u32) -> bool {
+    return g >= 0 && u32(g) < n;
 }

@@ -1,5 +1,6 @@
 //! The training losses on the GPU: the photometric loss `(1 - λ) L1 + λ (1 - SSIM)` with its
-//! gradient (`loss_ssim.wgsl`, `loss_ssim_backward.wgsl`), and the per-view instance-feature
+//! gradient (`loss_ssim_rows.wgsl` + `loss_ssim.wgsl` forward, `loss_ssim_backward_rows.wgsl` +
+//! `loss_ssim_backward.wgsl` backward: each separable filter as a row pass and a column pass), and the per-view instance-feature
 //! losses with theirs (`instance_means.wgsl`, `instance_contrast.wgsl`, `instance_grad.wgsl`).
 //! Gradients are written straight into the renderer's dL/dimage buffer; the loss values
 //! leave the GPU only as a few sums ([`LossSums`], 48 bytes), reduced in a fixed order by
@@ -188,9 +189,14 @@ impl GpuMasks {
     }
 }
 
+/// Pixels per thread of the SSIM row and column passes (`SEG` of `ssim_common.wgsl`).
+const SEG: u32 = 16;
+
 /// Pipelines, uniforms and scratch buffers of the GPU losses.
 pub struct LossKernels {
+    ssim_rows: wgpu::ComputePipeline,
     ssim: wgpu::ComputePipeline,
+    ssim_bwd_rows: wgpu::ComputePipeline,
     ssim_bwd: wgpu::ComputePipeline,
     reduce: wgpu::ComputePipeline,
     means: wgpu::ComputePipeline,
@@ -200,6 +206,8 @@ pub struct LossKernels {
     inst_u: GpuBuffer,
     /// One uniform per reduction slot (photometric, smoothing, contrast).
     reduce_u: [GpuBuffer; 3],
+    /// The row-filtered planes: 15 statistics forward, then 9 gradient maps backward.
+    filtered: Option<GpuBuffer>,
     gmaps: Option<GpuBuffer>,
     partials: Option<GpuBuffer>,
     inst_means: Option<GpuBuffer>,
@@ -224,7 +232,9 @@ impl LossKernels {
     pub fn new(ctx: &GpuContext) -> LossKernels {
         let p = |name: &str| shaders::pipeline(ctx, name, 3, 256);
         LossKernels {
+            ssim_rows: p("loss_ssim_rows"),
             ssim: p("loss_ssim"),
+            ssim_bwd_rows: p("loss_ssim_backward_rows"),
             ssim_bwd: p("loss_ssim_backward"),
             reduce: p("loss_reduce"),
             means: p("instance_means"),
@@ -233,6 +243,7 @@ impl LossKernels {
             loss_u: ctx.uniform("loss params", 32),
             inst_u: ctx.uniform("instance params", 48),
             reduce_u: std::array::from_fn(|_| ctx.uniform("reduce params", 16)),
+            filtered: None,
             gmaps: None,
             partials: None,
             inst_means: None,
@@ -269,22 +280,29 @@ impl LossKernels {
         clamp: bool,
     ) -> Result<(), SplatError> {
         let hw = width as u64 * height as u64;
+        let fbytes = 15 * hw * 4;
         let gbytes = 9 * hw * 4;
-        if gbytes > ctx.max_binding() {
-            return Err(SplatError::TooLarge {
-                what: "SSIM gradient maps".into(),
-                needed: gbytes,
-                limit: ctx.max_binding(),
-            });
+        for (what, needed) in [("SSIM statistics", fbytes), ("SSIM gradient maps", gbytes)] {
+            if needed > ctx.max_binding() {
+                return Err(SplatError::TooLarge {
+                    what: what.into(),
+                    needed,
+                    limit: ctx.max_binding(),
+                });
+            }
         }
-        let (tx, ty) = (width.div_ceil(16), height.div_ceil(16));
-        let tiles = tx as u64 * ty as u64;
+        // Row passes: one thread per SEG pixels of a row, 8 × 8 threads a workgroup; column
+        // passes: one thread per SEG pixels of a column, 64 columns a workgroup; z = channel.
+        let rows_grid = (width.div_ceil(SEG).div_ceil(8), height.div_ceil(8), 3);
+        let cols_grid = (width.div_ceil(64), height.div_ceil(SEG), 3);
+        let groups = cols_grid.0 as u64 * cols_grid.1 as u64 * 3;
+        ensure(ctx, &mut self.filtered, "ssim filtered planes", fbytes);
         ensure(ctx, &mut self.gmaps, "ssim gradient maps", gbytes);
-        ensure(ctx, &mut self.partials, "loss partials", tiles * 16);
+        ensure(ctx, &mut self.partials, "loss partials", groups * 16);
         let count = (3 * hw) as f64;
         let flags = clamp as u32 | ((dl.is_some() as u32) << 1);
         let u = LossParams {
-            dims: [width, height, tx, flags],
+            dims: [width, height, 0, flags],
             scales: [
                 ((1.0 - lambda) / count) as f32,
                 (-lambda / count) as f32,
@@ -294,15 +312,24 @@ impl LossKernels {
         };
         ctx.queue
             .write_buffer(&self.loss_u, 0, bytemuck::bytes_of(&u));
+        let fm = need(&self.filtered);
         let gm = need(&self.gmaps);
         let parts = need(&self.partials);
-        let bg = shaders::bind(ctx, &self.ssim, &[&self.loss_u, render, target, gm, parts]);
-        shaders::dispatch(enc, &self.ssim, &bg, (tx, ty));
+        let bg = shaders::bind(ctx, &self.ssim_rows, &[&self.loss_u, render, target, fm]);
+        shaders::dispatch_3d(enc, &self.ssim_rows, &bg, rows_grid);
+        let bg = shaders::bind(
+            ctx,
+            &self.ssim,
+            &[&self.loss_u, render, target, fm, gm, parts],
+        );
+        shaders::dispatch_3d(enc, &self.ssim, &bg, cols_grid);
         if let Some(dl) = dl {
-            let bg = shaders::bind(ctx, &self.ssim_bwd, &[&self.loss_u, render, target, gm, dl]);
-            shaders::dispatch(enc, &self.ssim_bwd, &bg, (tx, ty));
+            let bg = shaders::bind(ctx, &self.ssim_bwd_rows, &[&self.loss_u, gm, fm]);
+            shaders::dispatch_3d(enc, &self.ssim_bwd_rows, &bg, rows_grid);
+            let bg = shaders::bind(ctx, &self.ssim_bwd, &[&self.loss_u, render, target, fm, dl]);
+            shaders::dispatch_3d(enc, &self.ssim_bwd, &bg, cols_grid);
         }
-        self.encode_reduce(ctx, enc, 0, parts, tiles as u32);
+        self.encode_reduce(ctx, enc, 0, parts, groups as u32);
         Ok(())
     }
 
@@ -431,6 +458,7 @@ impl LossKernels {
     /// Bytes of the losses' scratch buffers (for the memory report).
     pub fn scratch_bytes(&self) -> u64 {
         [
+            &self.filtered,
             &self.gmaps,
             &self.partials,
             &self.inst_means,
@@ -490,18 +518,30 @@ mod tests {
     }
 
     #[test]
+    fn host_and_shader_agree_on_the_ssim_run_length() {
+        let common = include_str!("../../shaders/ssim_common.wgsl");
+        let decl = format!("const SEG: u32 = {SEG}u;");
+        assert!(
+            common.contains(&decl),
+            "ssim_common.wgsl must declare {decl}"
+        );
+    }
+
+    #[test]
     fn gpu_photometric_loss_and_gradient_match_f64_reference() {
         let Some(ctx) = crate::splat::device::test_context() else {
             return;
         };
         let mut k = LossKernels::new(&ctx);
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(21);
-        // Sizes off the 16-pixel tile grid, one narrower than the window, one tile exactly.
+        // Sizes off the 16-pixel runs, one narrower than the window, one run exactly, one over
+        // two 64-column workgroups of the column passes.
         for (w, h, lambda) in [
             (37u32, 29u32, 0.2),
             (16, 16, 1.0),
             (50, 7, 0.2),
             (23, 40, 0.0),
+            (130, 35, 0.2),
         ] {
             let n = 3 * (w * h) as usize;
             // Renders may leave [0, 1] (nothing clamps them during training).

@@ -13,7 +13,7 @@
 //! | project | 4NP (rows) + 8N (selection ids in, slots out) + V (48 + 4C) (splat data out) |
 //! | sort | 8 · 20V (depth passes) + 32V (tile counts, scan) + 24V + 8I (emission) + Kt · 20I (tile passes) + 4I + 8 tiles |
 //! | rasterise | I (36 + 4C) (splat data per tile) + HW (4C + 16) (image, transmittance, last index) |
-//! | loss | 132 HW (render and target twice, nine gradient maps written and read, dL/dimage) |
+//! | loss | 348 HW (render and target three times, fifteen row-filtered statistics written and read, nine gradient maps written and read twice, nine row-filtered maps written and read, dL/dimage) |
 //! | backward | I (36 + 4C) + 8 · I (6 + C) (gradient atomics) + HW (8 + 4C) + 8NP (rows in, gradients out) + V (16 + 4 (6 + C)) + 32V (statistics) |
 //! | Adam | 28NP (rows, gradients, two moments in; rows and moments out) |
 //! | densify | N (4P + 16) (decision inputs) + 64N (decisions and their scans) + 12N'P (rows and moments of the new cloud out) + 12NP (in) |
@@ -282,7 +282,7 @@ fn stage_bytes(
         "project" => 4 * n * p + 8 * n + v * (48 + 4 * c),
         "sort" => 8 * 20 * v + 32 * v + 24 * v + 8 * i + tile_passes * 20 * i + 4 * i + 8 * tiles,
         "rasterize" => i * (36 + 4 * c) + hw * (4 * c + 16),
-        "loss" => 132 * hw,
+        "loss" => 348 * hw,
         "backward" => {
             i * (36 + 4 * c)
                 + 8 * i * (6 + c)

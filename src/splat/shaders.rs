@@ -1,6 +1,6 @@
 //! WGSL sources of the engine and their preparation: the splatting kernels are prefixed with
-//! `splat_common.wgsl` (shared structs and helpers, no entry point), the two SSIM loss kernels
-//! with `ssim_common.wgsl` (tile geometry, parameters, the window); kernels that declare the
+//! `splat_common.wgsl` (shared structs and helpers, no entry point), the four SSIM loss kernels
+//! with `ssim_common.wgsl` (filter geometry, parameters, the window); kernels that declare the
 //! template constants `CHANNELS` and `BATCH` get them substituted for the run's channel count
 //! and the adapter's workgroup-memory limit; and a kernel may be derived from another kernel's
 //! file by textual edits (the subgroup backward rasteriser is `splat_rasterize_backward.wgsl`
@@ -23,7 +23,7 @@ pub enum Prelude {
     None,
     /// `splat_common.wgsl`: the Gaussian row layout, camera uniforms, shared helpers.
     Splat,
-    /// `ssim_common.wgsl`: the SSIM tile geometry, `LossParams`, the 11-tap window.
+    /// `ssim_common.wgsl`: the SSIM filter geometry, `LossParams`, the 11-tap window.
     Ssim,
 }
 
@@ -124,7 +124,9 @@ pub const ALL: &[Kernel] = &[
     kernel!("sort_scatter", None),
     kernel!("scan_blocks", None),
     kernel!("scan_add", None),
+    kernel!("loss_ssim_rows", Ssim),
     kernel!("loss_ssim", Ssim),
+    kernel!("loss_ssim_backward_rows", Ssim),
     kernel!("loss_ssim_backward", Ssim),
     kernel!("loss_reduce", None),
     kernel!("instance_means", None),
@@ -288,13 +290,23 @@ pub fn dispatch(
     bg: &wgpu::BindGroup,
     groups: (u32, u32),
 ) {
+    dispatch_3d(enc, pipeline, bg, (groups.0, groups.1, 1));
+}
+
+/// Record one dispatch of `pipeline` with `bg` as group 0 over a 3-d grid of workgroups.
+pub fn dispatch_3d(
+    enc: &mut wgpu::CommandEncoder,
+    pipeline: &wgpu::ComputePipeline,
+    bg: &wgpu::BindGroup,
+    groups: (u32, u32, u32),
+) {
     let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor {
         label: None,
         timestamp_writes: None,
     });
     pass.set_pipeline(pipeline);
     pass.set_bind_group(0, bg, &[]);
-    pass.dispatch_workgroups(groups.0, groups.1, 1);
+    pass.dispatch_workgroups(groups.0, groups.1, groups.2);
 }
 
 #[cfg(test)]
