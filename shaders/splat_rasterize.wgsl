@@ -8,16 +8,21 @@
 //   0), then alpha; planar
 //   width × height each), 7 final_t (write, per pixel transmittance), 8 last_idx (write, per
 //   pixel: 1 + index within its tile's range of the last Gaussian composited, 0 if none).
-// Threads: one 64-thread workgroup per 16×16 tile; thread t owns the 4 pixels
-// (t % 16, t / 16 + 4k), k = 0..3 — the lanes of vec4 state — so each splat read from
-// workgroup memory serves 4 pixels with branch-free vector math.
+// Threads: one workgroup of THREADS = 256 / PPT threads per 16×16 tile; thread t owns the PPT
+// pixels (t % 16, t / 16 + RSTEP k), k = 0..PPT-1, RSTEP = THREADS / 16 — the lanes of QV
+// vec4 states (pixel k is lane k % 4 of state k / 4) — so each splat read from workgroup
+// memory serves PPT pixels with branch-free vector math. PPT is 4 on GPUs and 16 on CPU
+// adapters, where a workgroup-memory read costs far more than the arithmetic it feeds.
 // The tile's splats are streamed through workgroup memory BATCH at a time; the loop ends
-// early once every pixel's transmittance would fall under 1e-4. CHANNELS and BATCH are
+// early once every pixel's transmittance would fall under 1e-4. CHANNELS, BATCH and PPT are
 // substituted by the host.
 
 const CHANNELS: u32 = 3u;
 const BATCH: u32 = 256u;
 const PPT: u32 = 4u;
+const QV: u32 = PPT / 4u;
+const THREADS: u32 = 256u / PPT;
+const RSTEP: u32 = THREADS / 16u;
 
 @group(0) @binding(0) var<uniform> cam: Camera;
 @group(0) @binding(1) var<storage, read> geo_a: array<vec4<f32>>;
@@ -35,7 +40,7 @@ var<workgroup> s_c: array<f32, BATCH * CHANNELS>;
 var<workgroup> n_done: atomic<u32>;
 var<workgroup> done_snapshot: u32;
 
-@compute @workgroup_size(64)
+@compute @workgroup_size(THREADS)
 fn main(
     @builtin(local_invocation_index) lid: u32,
     @builtin(workgroup_id) wid: vec3<u32>,
@@ -57,23 +62,34 @@ fn main(
         n_batches = 0u;
     }
 
-    // The 4 pixels of a thread are the 4 lanes of each vec4 below (branch-free SIMD math).
-    let pys = vec4<u32>(py0) + vec4<u32>(0u, 4u, 8u, 12u);
-    let inside = vec4<bool>(tile_ok && px < width) & (pys < vec4<u32>(height));
-    var done = !inside;
-    let pcy = vec4<f32>(pys) + vec4<f32>(0.5);
+    // Pixel k of the thread is lane k % 4 of the vec4 states at index k / 4 (branch-free SIMD
+    // math over 4 pixels at a time).
+    var pys: array<vec4<u32>, QV>;
+    var inside: array<vec4<bool>, QV>;
+    var done: array<vec4<bool>, QV>;
+    var pcy: array<vec4<f32>, QV>;
+    var t: array<vec4<f32>, QV>;
+    var depth: array<vec4<f32>, QV>;
+    var last: array<vec4<u32>, QV>;
+    // acc[c * QV + q]: channel c of the pixels of state q.
+    var acc: array<vec4<f32>, CHANNELS * QV>;
+    var finished = true;
+    for (var q = 0u; q < QV; q++) {
+        pys[q] = vec4<u32>(py0) + RSTEP * (vec4<u32>(4u * q) + vec4<u32>(0u, 1u, 2u, 3u));
+        inside[q] = vec4<bool>(tile_ok && px < width) & (pys[q] < vec4<u32>(height));
+        done[q] = !inside[q];
+        pcy[q] = vec4<f32>(pys[q]) + vec4<f32>(0.5);
+        t[q] = vec4<f32>(1.0);
+        finished = finished && all(done[q]);
+    }
     let pcx = f32(px) + 0.5;
-    var t = vec4<f32>(1.0);
-    var acc: array<vec4<f32>, CHANNELS>;
-    var depth = vec4<f32>(0.0);
     let tau = bitcast<f32>(cam.cfg3.w);
     let thresholded = tau > 0.0;
-    var last = vec4<u32>(0u);
+
     if lid == 0u {
         atomicStore(&n_done, 0u);
     }
     workgroupBarrier();
-    var finished = all(done);
     if finished {
         atomicAdd(&n_done, 1u);
     }
@@ -84,10 +100,10 @@ fn main(
             done_snapshot = atomicLoad(&n_done);
         }
         let all_done = workgroupUniformLoad(&done_snapshot);
-        if all_done >= 64u {
+        if all_done >= THREADS {
             break;
         }
-        for (var l = lid; l < BATCH; l += 64u) {
+        for (var l = lid; l < BATCH; l += THREADS) {
             let idx = start + b * BATCH + l;
             if idx < end {
                 let s = isect_vals[idx];
@@ -107,48 +123,59 @@ fn main(
             seen += 1u;
             let ga = s_a[j];
             let gb = s_b[j];
-            let dx = ga.x - pcx;
-            let dy = vec4<f32>(ga.y) - pcy;
-            let power = -0.5 * (ga.z * dx * dx + gb.x * dy * dy) - ga.w * dx * dy;
-            let alpha = min(vec4<f32>(0.99), gb.y * exp(power));
-            let next_t = t * (vec4<f32>(1.0) - alpha);
-            let valid = !done & (power <= vec4<f32>(0.0)) & (alpha >= vec4<f32>(1.0 / 255.0));
-            let stop = valid & (next_t < vec4<f32>(1e-4));
-            let contrib = valid & !stop;
-            done = done | stop;
-            let wgt = select(vec4<f32>(0.0), alpha * t, contrib);
+            var col: array<f32, CHANNELS>;
             for (var c = 0u; c < CHANNELS; c++) {
-                acc[c] += s_c[j * CHANNELS + c] * wgt;
+                col[c] = s_c[j * CHANNELS + c];
             }
-            if thresholded {
-                let crossed = contrib & (t >= vec4<f32>(tau)) & (next_t < vec4<f32>(tau));
-                depth = select(depth, vec4<f32>(gb.w), crossed);
-            } else {
-                depth += gb.w * wgt;
+            let dx = ga.x - pcx;
+            var now_done = true;
+            for (var q = 0u; q < QV; q++) {
+                let dy = vec4<f32>(ga.y) - pcy[q];
+                let power = -0.5 * (ga.z * dx * dx + gb.x * dy * dy) - ga.w * dx * dy;
+                let alpha = min(vec4<f32>(0.99), gb.y * exp(power));
+                let next_t = t[q] * (vec4<f32>(1.0) - alpha);
+                let valid = !done[q] & (power <= vec4<f32>(0.0)) & (alpha >= vec4<f32>(1.0 / 255.0));
+                let stop = valid & (next_t < vec4<f32>(1e-4));
+                let contrib = valid & !stop;
+                done[q] = done[q] | stop;
+                let wgt = select(vec4<f32>(0.0), alpha * t[q], contrib);
+                for (var c = 0u; c < CHANNELS; c++) {
+                    acc[c * QV + q] += col[c] * wgt;
+                }
+                if thresholded {
+                    let crossed = contrib & (t[q] >= vec4<f32>(tau)) & (next_t < vec4<f32>(tau));
+                    depth[q] = select(depth[q], vec4<f32>(gb.w), crossed);
+                } else {
+                    depth[q] += gb.w * wgt;
+                }
+                t[q] = select(t[q], next_t, contrib);
+                last[q] = select(last[q], vec4<u32>(seen), contrib);
+                now_done = now_done && all(done[q]);
             }
-            t = select(t, next_t, contrib);
-            last = select(last, vec4<u32>(seen), contrib);
-            if all(done) {
+            if now_done {
                 finished = true;
                 atomicAdd(&n_done, 1u);
             }
         }
     }
+
     let hw = width * height;
     for (var k = 0u; k < PPT; k++) {
-        if inside[k] {
-            let pix = pys[k] * width + px;
+        let q = k / 4u;
+        let l = k % 4u;
+        if inside[q][l] {
+            let pix = pys[q][l] * width + px;
             for (var c = 0u; c < CHANNELS; c++) {
                 var bgc = 0.0;
                 if c < 3u {
                     bgc = cam.bg[c];
                 }
-                out_img[c * hw + pix] = acc[c][k] + t[k] * bgc;
+                out_img[c * hw + pix] = acc[c * QV + q][l] + t[q][l] * bgc;
             }
-            out_img[CHANNELS * hw + pix] = depth[k];
-            out_img[(CHANNELS + 1u) * hw + pix] = 1.0 - t[k];
-            final_t[pix] = t[k];
-            last_idx[pix] = last[k];
+            out_img[CHANNELS * hw + pix] = depth[q][l];
+            out_img[(CHANNELS + 1u) * hw + pix] = 1.0 - t[q][l];
+            final_t[pix] = t[q][l];
+            last_idx[pix] = last[q][l];
         }
     }
 }

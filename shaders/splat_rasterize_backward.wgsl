@@ -4,10 +4,11 @@
 //   6 final_t, 7 last_idx (read, saved by the forward pass), 8 dl_dimg (read: CHANNELS planes),
 //   9 grad_a (atomic, per slot: d mean.x, d mean.y, d conic.x, d conic.y),
 //   10 grad_b (atomic, per slot: d conic.z, d opacity), 11 grad_c (atomic, per slot: CHANNELS).
-// Threads: one 64-thread workgroup per 16×16 tile; thread t owns the 4 pixels
-// (t % 16, t / 16 + 4k) as in the forward (the lanes of its vec4 state). Batches of BATCH splats are walked from the tile's
-// last contributor back to its first; each pixel recovers the transmittance before a splat as
-// T / (1 - alpha). A thread sums its 4 pixels' gradients for a splat in registers, adds them
+// Threads: one workgroup of THREADS = 256 / PPT threads per 16×16 tile; thread t owns the PPT
+// pixels of the forward pass (the lanes of its QV vec4 states). Batches of BATCH splats are
+// walked from the tile's last contributor back to its first; each pixel recovers the
+// transmittance before a splat as T / (1 - alpha). A thread sums its pixels' gradients for a
+// splat in registers, adds them
 // to workgroup memory (float add by compare-exchange), and after each batch one thread per
 // splat adds the totals to the global buffers: one global atomic per splat and tile.
 // The forward saves only the final transmittance and last index per pixel.
@@ -21,6 +22,9 @@ const CHANNELS: u32 = 3u;
 const BATCH: u32 = 256u;
 const GSTRIDE: u32 = CHANNELS + 6u;
 const PPT: u32 = 4u;
+const QV: u32 = PPT / 4u;
+const THREADS: u32 = 256u / PPT;
+const RSTEP: u32 = THREADS / 16u;
 
 @group(0) @binding(0) var<uniform> cam: Camera;
 @group(0) @binding(1) var<storage, read> geo_a: array<vec4<f32>>;
@@ -87,7 +91,7 @@ fn add_gc(i: u32, v: f32) {
     }
 }
 
-@compute @workgroup_size(64)
+@compute @workgroup_size(THREADS)
 fn main(
     @builtin(local_invocation_index) lid: u32,
     @builtin(workgroup_id) wid: vec3<u32>,
@@ -106,32 +110,40 @@ fn main(
     let hw = width * height;
     let pcx = f32(px) + 0.5;
 
-    // The 4 pixels of a thread are the 4 lanes of each vec4 below (branch-free SIMD math).
-    let pys = vec4<u32>(py0) + vec4<u32>(0u, 4u, 8u, 12u);
-    let inside = vec4<bool>(tile_ok && px < width) & (pys < vec4<u32>(height));
-    let pcy = vec4<f32>(pys) + vec4<f32>(0.5);
-    var t = vec4<f32>(1.0);
-    var last = vec4<u32>(0u);
-    var dl: array<vec4<f32>, CHANNELS>;
-    var behind: array<vec4<f32>, CHANNELS>;
-    for (var k = 0u; k < PPT; k++) {
-        if inside[k] {
-            let pix = pys[k] * width + px;
-            t[k] = final_t[pix];
-            last[k] = last_idx[pix];
-            for (var c = 0u; c < CHANNELS; c++) {
-                dl[c][k] = dl_dimg[c * hw + pix];
+    // Pixel k of the thread is lane k % 4 of the vec4 states at index k / 4, as in the forward.
+    var pys: array<vec4<u32>, QV>;
+    var inside: array<vec4<bool>, QV>;
+    var pcy: array<vec4<f32>, QV>;
+    var t: array<vec4<f32>, QV>;
+    var last: array<vec4<u32>, QV>;
+    // dl[c * QV + q], behind[c * QV + q]: channel c of the pixels of state q.
+    var dl: array<vec4<f32>, CHANNELS * QV>;
+    var behind: array<vec4<f32>, CHANNELS * QV>;
+    var my_max = 0u;
+    for (var q = 0u; q < QV; q++) {
+        pys[q] = vec4<u32>(py0) + RSTEP * (vec4<u32>(4u * q) + vec4<u32>(0u, 1u, 2u, 3u));
+        inside[q] = vec4<bool>(tile_ok && px < width) & (pys[q] < vec4<u32>(height));
+        pcy[q] = vec4<f32>(pys[q]) + vec4<f32>(0.5);
+        t[q] = vec4<f32>(1.0);
+        for (var l = 0u; l < 4u; l++) {
+            if inside[q][l] {
+                let pix = pys[q][l] * width + px;
+                t[q][l] = final_t[pix];
+                last[q][l] = last_idx[pix];
+                for (var c = 0u; c < CHANNELS; c++) {
+                    dl[c * QV + q][l] = dl_dimg[c * hw + pix];
+                }
             }
         }
+        for (var c = 0u; c < min(CHANNELS, 3u); c++) {
+            behind[c * QV + q] = t[q] * cam.bg[c];
+        }
+        my_max = max(my_max, max(max(last[q].x, last[q].y), max(last[q].z, last[q].w)));
     }
-    for (var c = 0u; c < min(CHANNELS, 3u); c++) {
-        behind[c] = t * cam.bg[c];
-    }
-    let my_max = max(max(last.x, last.y), max(last.z, last.w));
     if lid == 0u {
         atomicStore(&max_last, 0u);
     }
-    for (var i = lid; i < BATCH * GSTRIDE; i += 64u) {
+    for (var i = lid; i < BATCH * GSTRIDE; i += THREADS) {
         atomicStore(&s_g[i], 0u);
     }
     workgroupBarrier();
@@ -149,7 +161,7 @@ fn main(
         // Batch b covers range positions [hi - cnt, hi), walked downwards.
         let hi = count - b * BATCH;
         let cnt = min(BATCH, hi);
-        for (var l = lid; l < cnt; l += 64u) {
+        for (var l = lid; l < cnt; l += THREADS) {
             let s = isect_vals[start + hi - 1u - l];
             s_slot[l] = s;
             s_a[l] = geo_a[s];
@@ -163,34 +175,41 @@ fn main(
             let pos = hi - 1u - j;
             let ga = s_a[j];
             let gb = s_b[j];
+            var col: array<f32, CHANNELS>;
+            for (var c = 0u; c < CHANNELS; c++) {
+                col[c] = s_c[j * CHANNELS + c];
+            }
             let dx = ga.x - pcx;
             var vals: array<f32, GSTRIDE>;
-            let dy = vec4<f32>(ga.y) - pcy;
-            let power = -0.5 * (ga.z * dx * dx + gb.x * dy * dy) - ga.w * dx * dy;
-            let gval = exp(power);
-            let alpha = min(vec4<f32>(0.99), gb.y * gval);
-            let valid = inside & (vec4<u32>(pos) < last) & (power <= vec4<f32>(0.0)) & (alpha >= vec4<f32>(1.0 / 255.0));
-            let hit = any(valid);
-            if hit {
-                let one_minus = vec4<f32>(1.0) - alpha;
-                t = select(t, t / one_minus, valid);
-                let wgt = select(vec4<f32>(0.0), alpha * t, valid);
-                var d_alpha = vec4<f32>(0.0);
-                for (var c = 0u; c < CHANNELS; c++) {
-                    let col = s_c[j * CHANNELS + c];
-                    d_alpha += dl[c] * (col * t - behind[c] / one_minus);
-                    behind[c] += col * wgt;
-                    vals[6u + c] = dot(wgt, dl[c]);
+            var hit = false;
+            for (var q = 0u; q < QV; q++) {
+                let dy = vec4<f32>(ga.y) - pcy[q];
+                let power = -0.5 * (ga.z * dx * dx + gb.x * dy * dy) - ga.w * dx * dy;
+                let gval = exp(power);
+                let alpha = min(vec4<f32>(0.99), gb.y * gval);
+                let valid = inside[q] & (vec4<u32>(pos) < last[q]) & (power <= vec4<f32>(0.0)) & (alpha >= vec4<f32>(1.0 / 255.0));
+                if any(valid) {
+                    hit = true;
+                    let one_minus = vec4<f32>(1.0) - alpha;
+                    t[q] = select(t[q], t[q] / one_minus, valid);
+                    let wgt = select(vec4<f32>(0.0), alpha * t[q], valid);
+                    var d_alpha = vec4<f32>(0.0);
+                    for (var c = 0u; c < CHANNELS; c++) {
+                        let i = c * QV + q;
+                        d_alpha += dl[i] * (col[c] * t[q] - behind[i] / one_minus);
+                        behind[i] += col[c] * wgt;
+                        vals[6u + c] += dot(wgt, dl[i]);
+                    }
+                    let unclamped = valid & (gb.y * gval <= vec4<f32>(0.99));
+                    let d_power = select(vec4<f32>(0.0), d_alpha * alpha, unclamped);
+                    let one = vec4<f32>(1.0);
+                    vals[0] += dot(-(ga.z * dx + ga.w * dy), d_power);
+                    vals[1] += dot(-(gb.x * dy + ga.w * dx), d_power);
+                    vals[2] += -0.5 * dx * dx * dot(d_power, one);
+                    vals[3] += -dx * dot(dy, d_power);
+                    vals[4] += -0.5 * dot(dy * dy, d_power);
+                    vals[5] += dot(select(vec4<f32>(0.0), d_alpha * gval, unclamped), one);
                 }
-                let unclamped = valid & (gb.y * gval <= vec4<f32>(0.99));
-                let d_power = select(vec4<f32>(0.0), d_alpha * alpha, unclamped);
-                let one = vec4<f32>(1.0);
-                vals[0] = dot(-(ga.z * dx + ga.w * dy), d_power);
-                vals[1] = dot(-(gb.x * dy + ga.w * dx), d_power);
-                vals[2] = -0.5 * dx * dx * dot(d_power, one);
-                vals[3] = -dx * dot(dy, d_power);
-                vals[4] = -0.5 * dot(dy * dy, d_power);
-                vals[5] = dot(select(vec4<f32>(0.0), d_alpha * gval, unclamped), one);
             }
             if hit {
                 let g0 = j * GSTRIDE;
@@ -202,7 +221,7 @@ fn main(
             }
         }
         workgroupBarrier();
-        for (var l = lid; l < cnt; l += 64u) {
+        for (var l = lid; l < cnt; l += THREADS) {
             let s = s_slot[l];
             let g0 = l * GSTRIDE;
             for (var k = 0u; k < 4u; k++) {

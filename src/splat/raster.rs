@@ -291,6 +291,25 @@ impl Renderer {
         batch: u32,
         backward: BackwardKernel,
     ) -> Result<Renderer, SplatError> {
+        let ppt = shaders::pixels_per_thread(ctx.adapter.get_info().device_type);
+        Self::with_layout(ctx, feature_dim, batch, backward, ppt)
+    }
+
+    /// As [`Renderer::with_kernels`] with an explicit number of pixels per rasteriser thread
+    /// (4 or 16; [`shaders::pixels_per_thread`] picks one for the adapter, tests run both).
+    pub fn with_layout(
+        ctx: &GpuContext,
+        feature_dim: usize,
+        batch: u32,
+        backward: BackwardKernel,
+        ppt: u32,
+    ) -> Result<Renderer, SplatError> {
+        if ppt != 4 && ppt != 16 {
+            return Err(SplatError::invalid(
+                "pixels per thread",
+                format!("{ppt} is neither 4 nor 16"),
+            ));
+        }
         if backward == BackwardKernel::Subgroup && !ctx.has_subgroups() {
             return Err(SplatError::invalid(
                 "backward",
@@ -314,7 +333,7 @@ impl Renderer {
                 format!("{batch} is not a power of two in 16..=256 that fits"),
             ));
         }
-        let p = |name: &str| shaders::pipeline(ctx, name, channels, batch);
+        let p = |name: &str| shaders::pipeline_with(ctx, name, channels, batch, ppt);
         let k = Kernels {
             project: p("splat_project"),
             project_bwd: p("splat_project_backward"),
@@ -1097,52 +1116,70 @@ mod tests {
             let rows_ref: Vec<f64> = rows32.iter().map(|&x| x as f64).collect();
             let scene = GpuScene::new(&ctx, &rows32, fd, Some(97)).unwrap();
             assert!(scene.chunks.len() > 1, "test must exercise several chunks");
-            let mut r = Renderer::new(&ctx, fd).unwrap();
-            for cam in cameras() {
-                let opts = RenderOptions {
-                    settings: st.clone(),
-                    ..Default::default()
-                };
-                let stats = r.forward(&ctx, &scene, &cam, &opts).unwrap();
-                assert!(stats.visible > 50, "visible {}", stats.visible);
-                let gpu = r.read_image(&ctx).unwrap();
-                let cpu = reference::render(&rows_ref, &cam, &st);
-                let hw = (cam.width * cam.height) as usize;
-                let ch = st.channels();
-                let mut max_err: f64 = 0.0;
-                let mut sum_err = 0.0;
-                if st.depth_threshold.is_some() {
-                    // The median is one splat's z: a pixel whose transmittance sits at ½ within
-                    // f32 rounding may pick the neighbouring splat, so count such pixels.
-                    let plane = ch * hw..(ch + 1) * hw;
-                    let off = plane
-                        .clone()
-                        .filter(|&i| (gpu[i] as f64 - cpu.data[i]).abs() > 1e-3)
-                        .count();
-                    let hit = plane.clone().filter(|&i| cpu.data[i] > 0.0).count();
-                    assert!(hit > hw / 10, "median depth set on {hit} of {hw} pixels");
-                    assert!(off * 200 <= hw, "{off} of {hw} median depths differ");
-                }
-                for i in 0..(ch + 2) * hw {
-                    if st.depth_threshold.is_some() && i / hw == ch {
-                        continue;
-                    }
-                    // Depth plane is in scene units (~3); compare relative to that scale.
-                    let scale = if i / hw == ch { 4.0 } else { 1.0 };
-                    let e = (gpu[i] as f64 - cpu.data[i]).abs() / scale;
-                    max_err = max_err.max(e);
-                    sum_err += e;
-                }
-                let mean_err = sum_err / ((ch + 2) * hw) as f64;
-                // Bounds: f32 vs f64 arithmetic gives ~1e-5; a pixel whose alpha sits exactly at
-                // a threshold (1/255, T < 1e-4) may flip, bounded by one such contribution.
-                eprintln!(
-                    "forward: max abs error {max_err:.2e}, mean {mean_err:.2e}, visible {}",
-                    stats.visible
-                );
-                assert!(max_err < 5e-3, "max abs error {max_err}");
-                assert!(mean_err < 1e-5, "mean abs error {mean_err}");
+            // Both thread layouts: 4 pixels per thread (GPUs) and 16 (CPU adapters).
+            let channels = 3 + fd as u32;
+            let batch =
+                shaders::raster_batch(channels, ctx.limits.max_compute_workgroup_storage_size);
+            let bk = BackwardKernel::for_adapter(&ctx);
+            for ppt in [4, 16] {
+                let mut r = Renderer::with_layout(&ctx, fd, batch, bk, ppt).unwrap();
+                forward_matches_on_every_camera(&ctx, &mut r, &scene, &st, &rows_ref, ppt);
             }
+        }
+    }
+
+    fn forward_matches_on_every_camera(
+        ctx: &GpuContext,
+        r: &mut Renderer,
+        scene: &GpuScene,
+        st: &RenderSettings,
+        rows_ref: &[f64],
+        ppt: u32,
+    ) {
+        for cam in cameras() {
+            let opts = RenderOptions {
+                settings: st.clone(),
+                ..Default::default()
+            };
+            let stats = r.forward(ctx, scene, &cam, &opts).unwrap();
+            assert!(stats.visible > 50, "visible {}", stats.visible);
+            let gpu = r.read_image(ctx).unwrap();
+            let cpu = reference::render(rows_ref, &cam, st);
+            let hw = (cam.width * cam.height) as usize;
+            let ch = st.channels();
+            let mut max_err: f64 = 0.0;
+            let mut sum_err = 0.0;
+            if st.depth_threshold.is_some() {
+                // The median is one splat's z: a pixel whose transmittance sits at ½ within
+                // f32 rounding may pick the neighbouring splat, so count such pixels.
+                let plane = ch * hw..(ch + 1) * hw;
+                let off = plane
+                    .clone()
+                    .filter(|&i| (gpu[i] as f64 - cpu.data[i]).abs() > 1e-3)
+                    .count();
+                let hit = plane.clone().filter(|&i| cpu.data[i] > 0.0).count();
+                assert!(hit > hw / 10, "median depth set on {hit} of {hw} pixels");
+                assert!(off * 200 <= hw, "{off} of {hw} median depths differ");
+            }
+            for i in 0..(ch + 2) * hw {
+                if st.depth_threshold.is_some() && i / hw == ch {
+                    continue;
+                }
+                // Depth plane is in scene units (~3); compare relative to that scale.
+                let scale = if i / hw == ch { 4.0 } else { 1.0 };
+                let e = (gpu[i] as f64 - cpu.data[i]).abs() / scale;
+                max_err = max_err.max(e);
+                sum_err += e;
+            }
+            let mean_err = sum_err / ((ch + 2) * hw) as f64;
+            // Bounds: f32 vs f64 arithmetic gives ~1e-5; a pixel whose alpha sits exactly at
+            // a threshold (1/255, T < 1e-4) may flip, bounded by one such contribution.
+            eprintln!(
+                "forward ({ppt} px/thread): max abs error {max_err:.2e}, mean {mean_err:.2e}, visible {}",
+                stats.visible
+            );
+            assert!(max_err < 5e-3, "max abs error {max_err}");
+            assert!(mean_err < 1e-5, "mean abs error {mean_err}");
         }
     }
 
@@ -1152,7 +1189,9 @@ mod tests {
             return;
         };
         for kernel in backward_kernels(&ctx) {
-            backward_matches_cpu_reference(&ctx, kernel);
+            for ppt in [4, 16] {
+                backward_matches_cpu_reference(&ctx, kernel, ppt);
+            }
         }
     }
 
@@ -1171,7 +1210,7 @@ mod tests {
         vec![BackwardKernel::Plain]
     }
 
-    fn backward_matches_cpu_reference(ctx: &GpuContext, kernel: BackwardKernel) {
+    fn backward_matches_cpu_reference(ctx: &GpuContext, kernel: BackwardKernel, ppt: u32) {
         for (seed, (fd, aa)) in [(0usize, false), (2, true), (16, false)]
             .into_iter()
             .enumerate()
@@ -1190,7 +1229,7 @@ mod tests {
             let rows_ref: Vec<f64> = rows32.iter().map(|&x| x as f64).collect();
             let scene = GpuScene::new(ctx, &rows32, fd, Some(25)).unwrap();
             // Small batches make every tile span several, covering the batch seams.
-            let mut r = Renderer::with_kernels(ctx, fd, 16, kernel).unwrap();
+            let mut r = Renderer::with_layout(ctx, fd, 16, kernel, ppt).unwrap();
             let p = layout::stride(fd);
             for cam in cameras().into_iter().take(2) {
                 let hw = (cam.width * cam.height) as usize;
@@ -1222,7 +1261,9 @@ mod tests {
                         );
                     }
                 }
-                eprintln!("backward ({kernel:?}): worst column-relative error {worst:.2e}");
+                eprintln!(
+                    "backward ({kernel:?}, {ppt} px/thread): worst column-relative error {worst:.2e}"
+                );
                 // Bound: 5e-4 of the column's largest gradient for every Gaussian but at most
                 // two, which may share a pixel whose alpha or transmittance sits at a threshold
                 // (1/255, 1e-4) and flips between f32 and f64; those within 5e-3. (One of the

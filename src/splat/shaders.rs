@@ -44,6 +44,20 @@ pub enum Const {
     Channels,
     /// `const BATCH: u32 = 256u;` — splats per workgroup-memory batch.
     Batch,
+    /// `const PPT: u32 = 4u;` — pixels per thread of the rasterisers (4 or 16; see
+    /// [`pixels_per_thread`]).
+    Ppt,
+}
+
+/// Pixels per rasteriser thread for an adapter: 16 on CPU adapters (lavapipe), where a
+/// workgroup-memory read costs more than the arithmetic it feeds and each splat read should
+/// serve as many pixels as possible; 4 on GPUs, where 64 threads per tile keep the cores busy.
+pub fn pixels_per_thread(device_type: wgpu::DeviceType) -> u32 {
+    if device_type == wgpu::DeviceType::Cpu {
+        16
+    } else {
+        4
+    }
 }
 
 /// One compute kernel: where its source comes from and how it is prepared.
@@ -64,7 +78,7 @@ pub struct Kernel {
     pub subgroup: bool,
 }
 
-const RASTER_CONSTS: &[Const] = &[Const::Channels, Const::Batch];
+const RASTER_CONSTS: &[Const] = &[Const::Channels, Const::Batch, Const::Ppt];
 
 /// The subgroup backward rasteriser: a splat's gradients are summed across the subgroup
 /// (`subgroupAdd`) before one lane adds them to workgroup memory, 8–32× fewer compare-exchange
@@ -172,8 +186,19 @@ pub fn kernel(name: &str) -> &'static Kernel {
         .unwrap_or_else(|| panic!("unknown shader {name}"))
 }
 
-/// The prepared source of `k`: its edits, then its constants, then its prelude.
+/// The prepared source of `k`: its edits, then its constants, then its prelude (4 pixels per
+/// rasteriser thread; see [`prepare_with`]).
 pub fn prepare(k: &Kernel, channels: u32, batch: u32) -> Result<String, SubstituteError> {
+    prepare_with(k, channels, batch, 4)
+}
+
+/// As [`prepare`] with `ppt` pixels per rasteriser thread (4 or 16).
+pub fn prepare_with(
+    k: &Kernel,
+    channels: u32,
+    batch: u32,
+    ppt: u32,
+) -> Result<String, SubstituteError> {
     let mut body = k.source.to_string();
     for (pattern, with) in k.edits {
         body = substitute(k.name, &body, pattern, with)?;
@@ -188,6 +213,7 @@ pub fn prepare(k: &Kernel, channels: u32, batch: u32) -> Result<String, Substitu
                 "const BATCH: u32 = 256u;",
                 format!("const BATCH: u32 = {batch}u;"),
             ),
+            Const::Ppt => ("const PPT: u32 = 4u;", format!("const PPT: u32 = {ppt}u;")),
         };
         body = substitute(k.name, &body, pattern, &with)?;
     }
@@ -244,7 +270,18 @@ pub fn pipeline(
     channels: u32,
     batch: u32,
 ) -> wgpu::ComputePipeline {
-    let src = source(name, channels, batch);
+    pipeline_with(ctx, name, channels, batch, 4)
+}
+
+/// As [`pipeline`] with `ppt` pixels per rasteriser thread.
+pub fn pipeline_with(
+    ctx: &super::GpuContext,
+    name: &str,
+    channels: u32,
+    batch: u32,
+    ppt: u32,
+) -> wgpu::ComputePipeline {
+    let src = prepare_with(kernel(name), channels, batch, ppt).unwrap_or_else(|e| panic!("{e}"));
     let module = ctx
         .device
         .create_shader_module(wgpu::ShaderModuleDescriptor {
@@ -316,8 +353,8 @@ mod tests {
     #[test]
     fn every_shader_passes_naga_validation() {
         for k in ALL {
-            for &(channels, batch) in &[(3, 256), (9, 128), (19, 64)] {
-                let src = prepare(k, channels, batch).unwrap_or_else(|e| panic!("{e}"));
+            for &(channels, batch, ppt) in &[(3, 256, 4), (9, 128, 16), (19, 64, 4), (19, 64, 16)] {
+                let src = prepare_with(k, channels, batch, ppt).unwrap_or_else(|e| panic!("{e}"));
                 let name = k.name;
                 let module = validate(name, &src).unwrap_or_else(|e| panic!("{e}"));
                 let entries: Vec<&str> = module
@@ -366,6 +403,10 @@ mod tests {
         assert!(
             src.contains("const CHANNELS: u32 = 7u;") && src.contains("const BATCH: u32 = 64u;")
         );
+        let src = prepare_with(kernel("splat_rasterize"), 3, 256, 16).unwrap();
+        assert!(src.contains("const PPT: u32 = 16u;"));
+        assert_eq!(pixels_per_thread(wgpu::DeviceType::Cpu), 16);
+        assert_eq!(pixels_per_thread(wgpu::DeviceType::DiscreteGpu), 4);
         // A kernel without the template constants refuses them if they were declared: the
         // table says which files carry them.
         let mut fake = *kernel("splat_adam");
