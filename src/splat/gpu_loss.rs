@@ -1,7 +1,8 @@
 //! The training losses on the GPU: the photometric loss `(1 - λ) L1 + λ (1 - SSIM)` with its
 //! gradient (`loss_ssim_rows.wgsl` + `loss_ssim.wgsl` forward, `loss_ssim_backward_rows.wgsl` +
-//! `loss_ssim_backward.wgsl` backward: each separable filter as a row pass and a column pass), and the per-view instance-feature
-//! losses with theirs (`instance_means.wgsl`, `instance_contrast.wgsl`, `instance_grad.wgsl`).
+//! `loss_ssim_backward.wgsl` backward: each separable filter as a row pass and a column
+//! pass), and the per-view instance-feature losses with theirs (`instance_means.wgsl`,
+//! `instance_contrast.wgsl`, `instance_grad.wgsl`).
 //! Gradients are written straight into the renderer's dL/dimage buffer; the loss values
 //! leave the GPU only as a few sums ([`LossSums`], 48 bytes), reduced in a fixed order by
 //! `loss_reduce.wgsl`.
