@@ -18,7 +18,8 @@
 //   15 row-filtered planes), 4 gmaps (write: 9 planes, channel c's g_mu, g_xx, g_xy at planes
 //   3c, 3c + 1, 3c + 2), 5 partials (write, per workgroup: Σ SSIM, Σ |x - y|, Σ (x - y)², 0).
 // Threads: one per (column, run of SEG pixels of that column, channel): gid = (column, run,
-// channel), workgroups of 64 columns. Each workgroup's sums are added in a fixed order.
+// channel), workgroups of 64 columns; the host dispatches ceil(height / SEG) runs, so every run
+// starts inside the image. Each workgroup's sums are added in a fixed order.
 
 const C1: f32 = 0.0001;
 const C2: f32 = 0.0009;
@@ -47,7 +48,7 @@ fn main(
     let y0 = gid.y * SEG;
     let c = gid.z;
     var acc = vec4<f32>(0.0);
-    if col < width && y0 < height {
+    if col < width {
         let w = window();
         let base = 5u * c * hw + col;
         var v4: array<vec4<f32>, SPAN>; // x, y, x², y²

@@ -12,7 +12,7 @@
 //   1 render (read, planes 0..2), 2 target (read, 3 planes), 3 hmaps (read, 9 planes),
 //   4 dl (write: planes 0..2 of the renderer's dL/dimage, CHANNELS planes in all).
 // Threads: one per (column, run of SEG pixels of that column, channel): gid = (column, run,
-//   channel).
+//   channel); the host dispatches ceil(height / SEG) runs, so every run starts inside the image.
 
 @group(0) @binding(1) var<storage, read> render: array<f32>;
 @group(0) @binding(2) var<storage, read> target_img: array<f32>;
@@ -27,7 +27,7 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
     let col = gid.x;
     let y0 = gid.y * SEG;
     let c = gid.z;
-    if col >= width || y0 >= height {
+    if col >= width {
         return;
     }
     let w = window();

@@ -1,8 +1,8 @@
 //! WGSL sources of the engine and their preparation: the splatting kernels are prefixed with
 //! `splat_common.wgsl` (shared structs and helpers, no entry point), the four SSIM loss kernels
 //! with `ssim_common.wgsl` (filter geometry, parameters, the window); kernels that declare the
-//! template constants `CHANNELS` and `BATCH` get them substituted for the run's channel count
-//! and the adapter's workgroup-memory limit; and a kernel may be derived from another kernel's
+//! template constants `CHANNELS`, `BATCH` and `PPT` get them substituted for the run's channel
+//! count, the adapter's workgroup-memory limit and the adapter type; and a kernel may be derived from another kernel's
 //! file by textual edits (the subgroup backward rasteriser is `splat_rasterize_backward.wgsl`
 //! with three edits, see [`SUBGROUP_BACKWARD_EDITS`]).
 //!
@@ -49,9 +49,10 @@ pub enum Const {
     Ppt,
 }
 
-/// Pixels per rasteriser thread for an adapter: 16 on CPU adapters (lavapipe), where a
-/// workgroup-memory read costs more than the arithmetic it feeds and each splat read should
-/// serve as many pixels as possible; 4 on GPUs, where 64 threads per tile keep the cores busy.
+/// Pixels per rasteriser thread for an adapter: 16 on CPU adapters (lavapipe), where each
+/// workgroup-memory read of a splat then serves 16 pixels and fox training measured 1.2×
+/// faster than with 4 (docs/results.md); 4 on GPUs, where 64 threads per tile keep the cores
+/// busy.
 pub fn pixels_per_thread(device_type: wgpu::DeviceType) -> u32 {
     if device_type == wgpu::DeviceType::Cpu {
         16
