@@ -74,7 +74,7 @@ fn main(
     // acc[c * QV + q]: channel c of the pixels of state q.
     var acc: array<vec4<f32>, CHANNELS * QV>;
     var finished = true;
-    for (var q = 0u; q < QV; q++) {
+    for (var q = 0u; q < QV; q++) { // unroll
         pys[q] = vec4<u32>(py0) + RSTEP * (vec4<u32>(4u * q) + vec4<u32>(0u, 1u, 2u, 3u));
         inside[q] = vec4<bool>(tile_ok && px < width) & (pys[q] < vec4<u32>(height));
         done[q] = !inside[q];
@@ -109,7 +109,7 @@ fn main(
                 let s = isect_vals[idx];
                 s_a[l] = geo_a[s];
                 s_b[l] = geo_b[s];
-                for (var c = 0u; c < CHANNELS; c++) {
+                for (var c = 0u; c < CHANNELS; c++) { // unroll
                     s_c[l * CHANNELS + c] = colors[s * CHANNELS + c];
                 }
             }
@@ -124,12 +124,12 @@ fn main(
             let ga = s_a[j];
             let gb = s_b[j];
             var col: array<f32, CHANNELS>;
-            for (var c = 0u; c < CHANNELS; c++) {
+            for (var c = 0u; c < CHANNELS; c++) { // unroll
                 col[c] = s_c[j * CHANNELS + c];
             }
             let dx = ga.x - pcx;
             var now_done = true;
-            for (var q = 0u; q < QV; q++) {
+            for (var q = 0u; q < QV; q++) { // unroll
                 let dy = vec4<f32>(ga.y) - pcy[q];
                 let power = -0.5 * (ga.z * dx * dx + gb.x * dy * dy) - ga.w * dx * dy;
                 let alpha = min(vec4<f32>(0.99), gb.y * exp(power));
@@ -139,7 +139,7 @@ fn main(
                 let contrib = valid & !stop;
                 done[q] = done[q] | stop;
                 let wgt = select(vec4<f32>(0.0), alpha * t[q], contrib);
-                for (var c = 0u; c < CHANNELS; c++) {
+                for (var c = 0u; c < CHANNELS; c++) { // unroll
                     acc[c * QV + q] += col[c] * wgt;
                 }
                 if thresholded {
@@ -160,15 +160,15 @@ fn main(
     }
 
     let hw = width * height;
-    for (var k = 0u; k < PPT; k++) {
+    for (var k = 0u; k < PPT; k++) { // unroll
         let q = k / 4u;
         let l = k % 4u;
         if inside[q][l] {
             let pix = pys[q][l] * width + px;
-            for (var c = 0u; c < CHANNELS; c++) {
+            for (var c = 0u; c < CHANNELS; c++) { // unroll
                 var bgc = 0.0;
                 if c < 3u {
-                    bgc = cam.bg[c];
+                    bgc = cam.bg[min(c, 2u)];
                 }
                 out_img[c * hw + pix] = acc[c * QV + q][l] + t[q][l] * bgc;
             }

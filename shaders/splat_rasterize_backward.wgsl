@@ -120,23 +120,25 @@ fn main(
     var dl: array<vec4<f32>, CHANNELS * QV>;
     var behind: array<vec4<f32>, CHANNELS * QV>;
     var my_max = 0u;
-    for (var q = 0u; q < QV; q++) {
+    for (var q = 0u; q < QV; q++) { // unroll
         pys[q] = vec4<u32>(py0) + RSTEP * (vec4<u32>(4u * q) + vec4<u32>(0u, 1u, 2u, 3u));
         inside[q] = vec4<bool>(tile_ok && px < width) & (pys[q] < vec4<u32>(height));
         pcy[q] = vec4<f32>(pys[q]) + vec4<f32>(0.5);
         t[q] = vec4<f32>(1.0);
-        for (var l = 0u; l < 4u; l++) {
+        for (var l = 0u; l < 4u; l++) { // unroll
             if inside[q][l] {
                 let pix = pys[q][l] * width + px;
                 t[q][l] = final_t[pix];
                 last[q][l] = last_idx[pix];
-                for (var c = 0u; c < CHANNELS; c++) {
+                for (var c = 0u; c < CHANNELS; c++) { // unroll
                     dl[c * QV + q][l] = dl_dimg[c * hw + pix];
                 }
             }
         }
-        for (var c = 0u; c < min(CHANNELS, 3u); c++) {
-            behind[c * QV + q] = t[q] * cam.bg[c];
+        for (var c = 0u; c < CHANNELS; c++) { // unroll
+            if c < 3u {
+                behind[c * QV + q] = t[q] * cam.bg[min(c, 2u)];
+            }
         }
         my_max = max(my_max, max(max(last[q].x, last[q].y), max(last[q].z, last[q].w)));
     }
@@ -166,7 +168,7 @@ fn main(
             s_slot[l] = s;
             s_a[l] = geo_a[s];
             s_b[l] = geo_b[s];
-            for (var c = 0u; c < CHANNELS; c++) {
+            for (var c = 0u; c < CHANNELS; c++) { // unroll
                 s_c[l * CHANNELS + c] = colors[s * CHANNELS + c];
             }
         }
@@ -176,13 +178,13 @@ fn main(
             let ga = s_a[j];
             let gb = s_b[j];
             var col: array<f32, CHANNELS>;
-            for (var c = 0u; c < CHANNELS; c++) {
+            for (var c = 0u; c < CHANNELS; c++) { // unroll
                 col[c] = s_c[j * CHANNELS + c];
             }
             let dx = ga.x - pcx;
             var vals: array<f32, GSTRIDE>;
             var hit = false;
-            for (var q = 0u; q < QV; q++) {
+            for (var q = 0u; q < QV; q++) { // unroll
                 let dy = vec4<f32>(ga.y) - pcy[q];
                 let power = -0.5 * (ga.z * dx * dx + gb.x * dy * dy) - ga.w * dx * dy;
                 let gval = exp(power);
@@ -194,7 +196,7 @@ fn main(
                     t[q] = select(t[q], t[q] / one_minus, valid);
                     let wgt = select(vec4<f32>(0.0), alpha * t[q], valid);
                     var d_alpha = vec4<f32>(0.0);
-                    for (var c = 0u; c < CHANNELS; c++) {
+                    for (var c = 0u; c < CHANNELS; c++) { // unroll
                         let i = c * QV + q;
                         d_alpha += dl[i] * (col[c] * t[q] - behind[i] / one_minus);
                         behind[i] += col[c] * wgt;
@@ -213,7 +215,7 @@ fn main(
             }
             if hit {
                 let g0 = j * GSTRIDE;
-                for (var kk = 0u; kk < GSTRIDE; kk++) {
+                for (var kk = 0u; kk < GSTRIDE; kk++) { // unroll
                     if vals[kk] != 0.0 {
                         add_shared(g0 + kk, vals[kk]);
                     }
@@ -224,7 +226,7 @@ fn main(
         for (var l = lid; l < cnt; l += THREADS) {
             let s = s_slot[l];
             let g0 = l * GSTRIDE;
-            for (var k = 0u; k < 4u; k++) {
+            for (var k = 0u; k < 4u; k++) { // unroll
                 let v = bitcast<f32>(atomicExchange(&s_g[g0 + k], 0u));
                 if v != 0.0 {
                     add_ga(4u * s + k, v);
@@ -236,7 +238,7 @@ fn main(
                     add_gb(2u * s + k, v);
                 }
             }
-            for (var c = 0u; c < CHANNELS; c++) {
+            for (var c = 0u; c < CHANNELS; c++) { // unroll
                 let v = bitcast<f32>(atomicExchange(&s_g[g0 + 6u + c], 0u));
                 if v != 0.0 {
                     add_gc(CHANNELS * s + c, v);

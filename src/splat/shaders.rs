@@ -189,12 +189,35 @@ pub fn kernel(name: &str) -> &'static Kernel {
 
 /// The prepared source of `k`: its edits, then its constants, then its prelude (4 pixels per
 /// rasteriser thread; see [`prepare_with`]).
-pub fn prepare(k: &Kernel, channels: u32, batch: u32) -> Result<String, SubstituteError> {
+pub fn prepare(k: &Kernel, channels: u32, batch: u32) -> Result<String, PrepareError> {
     prepare_with(k, channels, batch, 4)
 }
 
-/// As [`prepare`] with `ppt` pixels per rasteriser thread (4 or 16).
+/// As [`prepare`] with `ppt` pixels per rasteriser thread (4 or 16): [`template`], its marked
+/// loops unrolled ([`unroll`]), then its prelude.
 pub fn prepare_with(
+    k: &Kernel,
+    channels: u32,
+    batch: u32,
+    ppt: u32,
+) -> Result<String, PrepareError> {
+    let body = template(k, channels, batch, ppt)?;
+    let bounds = [
+        ("CHANNELS", channels),
+        ("PPT", ppt),
+        ("QV", ppt / 4),
+        ("GSTRIDE", channels + 6),
+    ];
+    let body = unroll(k.name, &body, &bounds)?;
+    Ok(match k.prelude.source() {
+        "" => body,
+        prelude => format!("{prelude}\n{body}"),
+    })
+}
+
+/// The file of `k` with its edits and then its template constants applied: the source before
+/// loop unrolling and without its prelude.
+pub fn template(
     k: &Kernel,
     channels: u32,
     batch: u32,
@@ -218,10 +241,134 @@ pub fn prepare_with(
         };
         body = substitute(k.name, &body, pattern, &with)?;
     }
-    Ok(match k.prelude.source() {
-        "" => body,
-        prelude => format!("{prelude}\n{body}"),
-    })
+    Ok(body)
+}
+
+/// Why a kernel's source could not be prepared.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum PrepareError {
+    #[error(transparent)]
+    Substitute(#[from] SubstituteError),
+    #[error(transparent)]
+    Unroll(#[from] UnrollError),
+}
+
+/// The comment that marks a `for` loop for [`unroll`].
+pub const UNROLL_MARK: &str = "// unroll";
+
+/// A marked loop [`unroll`] cannot expand.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("shader {shader}, line {line}: {what}")]
+pub struct UnrollError {
+    pub shader: String,
+    /// 1-based line of the marked `for` in the source given to [`unroll`].
+    pub line: usize,
+    pub what: String,
+}
+
+/// `src` with every loop whose header line ends in [`UNROLL_MARK`] written out once per value of
+/// its counter. A marked loop must read `for (var X = 0u; X < B; X++) { // unroll`, where `B` is
+/// a literal (`4u`) or a name of `bounds`, end on a line holding only `}`, and contain neither
+/// `break` nor `continue`; iteration `i` becomes the block `{ let X = iu; … }`. Marked loops
+/// nested in the body are expanded in turn.
+///
+/// Why: the rasterisers keep per-pixel state in private arrays indexed by channel and pixel
+/// group. With constant indices the driver keeps those arrays in registers; with loop counters
+/// as indices lavapipe keeps them in memory and the blend loop is bound by that traffic.
+pub fn unroll(shader: &str, src: &str, bounds: &[(&str, u32)]) -> Result<String, UnrollError> {
+    let mut lines: Vec<String> = src.lines().map(str::to_string).collect();
+    // Line numbers of the original source for error messages, per current line.
+    let mut origin: Vec<usize> = (1..=lines.len()).collect();
+    while let Some(at) = lines
+        .iter()
+        .position(|l| l.trim_end().ends_with(UNROLL_MARK))
+    {
+        let err = |what: String| UnrollError {
+            shader: shader.to_string(),
+            line: origin[at],
+            what,
+        };
+        let header = lines[at].trim();
+        let (var, bound) = parse_unroll_header(header).ok_or_else(|| {
+            err(format!(
+                "marked line is not `for (var X = 0u; X < B; X++) {{ {UNROLL_MARK}`: {header:?}"
+            ))
+        })?;
+        let count = match bound.strip_suffix('u').and_then(|n| n.parse::<u32>().ok()) {
+            Some(n) => n,
+            None => bounds
+                .iter()
+                .find(|(name, _)| *name == bound)
+                .map(|&(_, v)| v)
+                .ok_or_else(|| err(format!("unknown loop bound {bound:?}")))?,
+        };
+        let mut depth = 1i64;
+        let mut close = None;
+        for (i, line) in lines.iter().enumerate().skip(at + 1) {
+            let code = line.split("//").next().unwrap_or("");
+            depth += code.matches('{').count() as i64 - code.matches('}').count() as i64;
+            if depth <= 0 {
+                close = Some(i);
+                break;
+            }
+        }
+        let close = close.ok_or_else(|| err("no closing brace".to_string()))?;
+        if lines[close].trim() != "}" || depth != 0 {
+            return Err(err(format!(
+                "the loop must end on a line holding only `}}`, found {:?}",
+                lines[close].trim()
+            )));
+        }
+        let body = &lines[at + 1..close];
+        let words = |l: &String| {
+            let code = l.split("//").next().unwrap_or("").to_string();
+            code.split(|c: char| !(c.is_alphanumeric() || c == '_'))
+                .any(|w| w == "break" || w == "continue")
+        };
+        if body.iter().any(words) {
+            return Err(err("the body holds `break` or `continue`".to_string()));
+        }
+        let indent: String = lines[at]
+            .chars()
+            .take_while(|c| c.is_whitespace())
+            .collect();
+        let mut out = Vec::new();
+        let mut out_origin = Vec::new();
+        for i in 0..count {
+            out.push(format!("{indent}{{ let {var} = {i}u;"));
+            out_origin.push(origin[at]);
+            out.extend(body.iter().cloned());
+            out_origin.extend_from_slice(&origin[at + 1..close]);
+            out.push(format!("{indent}}}"));
+            out_origin.push(origin[close]);
+        }
+        lines.splice(at..=close, out);
+        origin.splice(at..=close, out_origin);
+    }
+    let mut joined = lines.join("\n");
+    if src.ends_with('\n') {
+        joined.push('\n');
+    }
+    Ok(joined)
+}
+
+/// (counter, bound) of `for (var X = 0u; X < B; X++) { // unroll`.
+fn parse_unroll_header(line: &str) -> Option<(&str, &str)> {
+    let rest = line.strip_prefix("for (var ")?;
+    let (var, rest) = rest.split_once(" = 0u; ")?;
+    let rest = rest.strip_prefix(var)?.strip_prefix(" < ")?;
+    let (bound, rest) = rest.split_once("; ")?;
+    let rest = rest.strip_prefix(var)?.strip_prefix("++) {")?;
+    let ident = |s: &str| {
+        !s.is_empty()
+            && s.chars().all(|c| c.is_alphanumeric() || c == '_')
+            && !s.starts_with(|c: char| c.is_ascii_digit())
+    };
+    (ident(var)
+        && !bound.is_empty()
+        && bound.chars().all(|c| c.is_alphanumeric() || c == '_')
+        && rest.trim() == UNROLL_MARK)
+        .then_some((var, bound))
 }
 
 /// The prepared source of kernel `name` (see [`prepare`]); panics when a substitution fails,
@@ -417,8 +564,9 @@ mod tests {
 
     #[test]
     fn subgroup_backward_differs_from_the_plain_one_only_by_its_edits() {
-        let plain = source("splat_rasterize_backward", 3, 256);
-        let sub = source("splat_rasterize_backward_subgroup", 3, 256);
+        // Compared before unrolling, where each edited line occurs once.
+        let plain = template(kernel("splat_rasterize_backward"), 3, 256, 4).unwrap();
+        let sub = template(kernel("splat_rasterize_backward_subgroup"), 3, 256, 4).unwrap();
         assert_ne!(plain, sub);
         let mut undone = sub.clone();
         for (pattern, with) in SUBGROUP_BACKWARD_EDITS.iter().rev() {
@@ -430,6 +578,105 @@ mod tests {
             !sub.contains("enable subgroups"),
             "lavapipe refuses the directive"
         );
+    }
+
+    #[test]
+    fn unroll_writes_out_marked_loops_nested_and_keeps_the_rest() {
+        let src = "fn f() {\n    var a = 0u;\n    for (var c = 0u; c < CH; c++) { // unroll\n        for (var q = 0u; q < 2u; q++) { // unroll\n            a += c * q;\n        }\n    }\n    for (var i = 0u; i < CH; i++) {\n        a += i;\n    }\n}\n";
+        let out = unroll("k", src, &[("CH", 3)]).unwrap();
+        assert!(!out.contains(UNROLL_MARK), "{out}");
+        assert_eq!(out.matches("a += c * q;").count(), 6, "{out}");
+        for c in 0..3 {
+            assert!(out.contains(&format!("{{ let c = {c}u;")), "{out}");
+        }
+        assert_eq!(out.matches("{ let q = 1u;").count(), 3, "{out}");
+        // The unmarked loop stays a loop.
+        assert!(out.contains("for (var i = 0u; i < CH; i++) {\n"), "{out}");
+        assert!(out.ends_with("}\n"));
+        // The result is still valid WGSL with the same meaning (one function, braces balanced).
+        let wgsl = format!("const CH: u32 = 3u;\n{out}");
+        let wgsl = wgsl.replace("fn f() {", "@compute @workgroup_size(1) fn main() {");
+        validate("unrolled", &wgsl).unwrap();
+        // A bound of zero leaves nothing of the loop.
+        let none = unroll("k", src, &[("CH", 0)]).unwrap();
+        assert!(!none.contains("a += c * q;") && none.contains("a += i;"));
+    }
+
+    #[test]
+    fn unroll_refuses_what_it_cannot_expand_and_names_the_line() {
+        let cases = [
+            // Unknown bound.
+            (
+                "x\nfor (var c = 0u; c < NOPE; c++) { // unroll\n}\n",
+                2,
+                "unknown loop bound",
+            ),
+            // Not starting at zero.
+            (
+                "for (var c = 1u; c < 4u; c++) { // unroll\n}\n",
+                1,
+                "marked line",
+            ),
+            // Counter mismatch.
+            (
+                "for (var c = 0u; d < 4u; c++) { // unroll\n}\n",
+                1,
+                "marked line",
+            ),
+            // Unclosed.
+            (
+                "for (var c = 0u; c < 4u; c++) { // unroll\n  a();\n",
+                1,
+                "no closing brace",
+            ),
+            // Closing brace shares its line.
+            (
+                "for (var c = 0u; c < 4u; c++) { // unroll\n  a(); }\n",
+                1,
+                "only `}`",
+            ),
+            // Control flow that would leave the unrolled block instead of the loop.
+            (
+                "for (var c = 0u; c < 4u; c++) { // unroll\n  if c > 1u {\n    break;\n  }\n}\n",
+                1,
+                "break",
+            ),
+            (
+                "for (var c = 0u; c < 4u; c++) { // unroll\n  continue;\n}\n",
+                1,
+                "continue",
+            ),
+        ];
+        for (src, line, what) in cases {
+            let e = unroll("kern", src, &[]).unwrap_err();
+            assert_eq!(e.line, line, "{src:?}: {e}");
+            assert!(e.to_string().contains(what), "{src:?}: {e}");
+            assert!(e.to_string().contains("shader kern"), "{e}");
+        }
+        // A brace in a comment does not count; a word containing `break` is not `break`.
+        let ok = "for (var c = 0u; c < 2u; c++) { // unroll\n  breaker(c); // }\n}\n";
+        assert_eq!(
+            unroll("k", ok, &[]).unwrap().matches("breaker(c);").count(),
+            2
+        );
+    }
+
+    #[test]
+    fn rasterisers_leave_no_marked_loop_and_no_indexed_state_loop() {
+        for name in [
+            "splat_rasterize",
+            "splat_rasterize_backward",
+            "splat_rasterize_backward_subgroup",
+        ] {
+            for (channels, ppt) in [(3, 4), (3, 16), (9, 16)] {
+                let src = prepare_with(kernel(name), channels, 64, ppt).unwrap();
+                assert!(!src.contains(UNROLL_MARK), "{name}");
+                // The loops over channels and pixel groups are gone.
+                for bound in ["c < CHANNELS", "q < QV", "k < PPT"] {
+                    assert!(!src.contains(bound), "{name} {channels} {ppt}: {bound}");
+                }
+            }
+        }
     }
 
     #[test]
