@@ -16,6 +16,8 @@
 // The tile's splats are streamed through workgroup memory BATCH at a time; the loop ends
 // early once every pixel's transmittance would fall under 1e-4. CHANNELS, BATCH and PPT are
 // substituted by the host.
+// Loops marked `// unroll` are written out by the host (src/splat/shaders.rs, `unroll`), so
+// the private per-pixel arrays are indexed by constants only and stay in registers.
 
 const CHANNELS: u32 = 3u;
 const BATCH: u32 = 256u;

@@ -12,6 +12,8 @@
 // to workgroup memory (float add by compare-exchange), and after each batch one thread per
 // splat adds the totals to the global buffers: one global atomic per splat and tile.
 // The forward saves only the final transmittance and last index per pixel.
+// Loops marked `// unroll` are written out by the host (src/splat/shaders.rs, `unroll`), so
+// the private per-pixel arrays are indexed by constants only and stay in registers.
 //
 // The subgroup variant (`splat_rasterize_backward_subgroup`, where the adapter has SUBGROUP) is
 // derived from this file by the edits in src/splat/shaders.rs (SUBGROUP_BACKWARD_EDITS): it

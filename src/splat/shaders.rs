@@ -4,7 +4,8 @@
 //! template constants `CHANNELS`, `BATCH` and `PPT` get them substituted for the run's channel
 //! count, the adapter's workgroup-memory limit and the adapter type; and a kernel may be derived from another kernel's
 //! file by textual edits (the subgroup backward rasteriser is `splat_rasterize_backward.wgsl`
-//! with three edits, see [`SUBGROUP_BACKWARD_EDITS`]).
+//! with three edits, see [`SUBGROUP_BACKWARD_EDITS`]). Last, loops marked `// unroll` are
+//! written out for those constants ([`unroll`]).
 //!
 //! Every edit and every constant goes through [`substitute`], which refuses a pattern that does
 //! not occur exactly once: a shader edit that moves a pattern fails the naga test at once
