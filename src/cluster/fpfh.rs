@@ -35,53 +35,97 @@ pub const FLAT_BIN: usize = 5;
 pub type Histogram = [f32; HIST];
 
 /// Representatives of a voxel grid over `points[idx]`: per occupied voxel, the point nearest
-/// the mean of the voxel's points, returned as indices into `points`, in voxel order.
+/// the mean of the voxel's points (ties to the lower index), returned as indices into
+/// `points`, in voxel order. Two passes over the points with a map from voxel key to slot (no
+/// sort of the whole index); each voxel's sum runs over its points in the order of `idx`.
 pub fn voxel_downsample(points: &[[f32; 3]], idx: &[usize], voxel: f32) -> Vec<usize> {
+    use rustc_hash::FxHashMap as HashMap;
     if idx.is_empty() {
         return Vec::new();
     }
     let lo = lower_corner(points, idx);
-    let mut keyed: Vec<(u64, usize)> = idx
-        .par_iter()
-        .map(|&i| (voxel_key(points[i], lo, voxel), i))
+    let mut slot_of: HashMap<u64, u32> = HashMap::default();
+    let mut keys: Vec<u64> = Vec::new();
+    let mut sums: Vec<([f64; 3], u32)> = Vec::new();
+    let mut slots: Vec<u32> = Vec::with_capacity(idx.len());
+    for &i in idx {
+        let key = voxel_key(points[i], lo, voxel);
+        let s = *slot_of.entry(key).or_insert_with(|| {
+            keys.push(key);
+            sums.push(([0.0; 3], 0));
+            (keys.len() - 1) as u32
+        });
+        let (m, n) = &mut sums[s as usize];
+        for a in 0..3 {
+            m[a] += points[i][a] as f64;
+        }
+        *n += 1;
+        slots.push(s);
+    }
+    let means: Vec<[f32; 3]> = sums
+        .iter()
+        .map(|(m, n)| m.map(|v| (v / *n as f64) as f32))
         .collect();
-    keyed.par_sort_unstable();
-    let mut runs = Vec::new();
-    let mut s = 0;
-    for e in 1..=keyed.len() {
-        if e == keyed.len() || keyed[e].0 != keyed[s].0 {
-            runs.push((s, e));
-            s = e;
+    let mut best = vec![(f32::INFINITY, usize::MAX); keys.len()];
+    for (&i, &s) in idx.iter().zip(&slots) {
+        let cand = (d2(points[i], means[s as usize]), i);
+        let b = &mut best[s as usize];
+        if cand.0 < b.0 || (cand.0 == b.0 && cand.1 < b.1) || b.1 == usize::MAX {
+            *b = cand;
         }
     }
-    runs.par_iter()
-        .map(|&(s, e)| {
-            let run = &keyed[s..e];
-            let mut m = [0.0f64; 3];
-            for &(_, i) in run {
-                for a in 0..3 {
-                    m[a] += points[i][a] as f64;
-                }
-            }
-            let n = run.len() as f64;
-            let m = m.map(|v| (v / n) as f32);
-            run.iter()
-                .map(|&(_, i)| (d2(points[i], m), i))
-                .min_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)))
-                .map(|(_, i)| i)
-                .expect("runs are non-empty")
-        })
-        .collect()
+    let mut order: Vec<u32> = (0..keys.len() as u32).collect();
+    order.sort_unstable_by_key(|&s| keys[s as usize]);
+    order.into_iter().map(|s| best[s as usize].1).collect()
 }
 
-/// Number of occupied voxels of edge `voxel` over `points[idx]` (per-thread sets of voxel
-/// keys, united: no sort of the whole index).
+/// Number of occupied voxels of edge `voxel` over `points[idx]`. While the grid over the
+/// points' bounding box has at most [`BITSET_CELLS`] cells, one bit per cell (per-thread
+/// bitsets, or-ed); beyond that, per-thread sets of voxel keys, united. No sort either way.
 pub fn voxel_count(points: &[[f32; 3]], idx: &[usize], voxel: f32) -> usize {
-    use rustc_hash::FxHashSet as HashSet;
     if idx.is_empty() {
         return 0;
     }
     let lo = lower_corner(points, idx);
+    count_cells(points, idx, lo, upper_corner(points, idx), voxel)
+}
+
+/// [`voxel_count`] with the bounding box of `points[idx]` given.
+fn count_cells(
+    points: &[[f32; 3]],
+    idx: &[usize],
+    lo: [f32; 3],
+    hi: [f32; 3],
+    voxel: f32,
+) -> usize {
+    use rustc_hash::FxHashSet as HashSet;
+    // The largest cell coordinate per axis is the upper corner's (the key is monotone).
+    let top = voxel_key(hi, lo, voxel);
+    let dims = [top >> 42, (top >> 21) & CELL_MASK, top & CELL_MASK].map(|c| c + 1);
+    let cells = dims[0].saturating_mul(dims[1]).saturating_mul(dims[2]);
+    if cells <= BITSET_CELLS {
+        let words = cells.div_ceil(64) as usize;
+        let bits = idx
+            .par_chunks(65_536)
+            .fold(
+                || vec![0u64; words],
+                |mut bits, c| {
+                    for &i in c {
+                        let k = voxel_key(points[i], lo, voxel);
+                        let cell = ((k >> 42) * dims[1] + ((k >> 21) & CELL_MASK)) * dims[2]
+                            + (k & CELL_MASK);
+                        bits[(cell / 64) as usize] |= 1 << (cell % 64);
+                    }
+                    bits
+                },
+            )
+            .reduce_with(|mut a, b| {
+                a.iter_mut().zip(&b).for_each(|(x, y)| *x |= y);
+                a
+            })
+            .expect("idx is not empty");
+        return bits.iter().map(|w| w.count_ones() as usize).sum();
+    }
     idx.par_chunks(16_384)
         .map(|c| {
             c.iter()
@@ -98,6 +142,12 @@ pub fn voxel_count(points: &[[f32; 3]], idx: &[usize], voxel: f32) -> usize {
         .len()
 }
 
+/// Most cells of a grid [`voxel_count`] counts with a bitset (16 MiB of bits).
+pub const BITSET_CELLS: u64 = 1 << 27;
+
+/// One cell coordinate of a [`voxel_key`].
+const CELL_MASK: u64 = (1 << 21) - 1;
+
 /// A voxel edge leaving at most `max_points` occupied voxels (and not much fewer): starts
 /// from the surface estimate diag/√max_points and grows by the square root of the excess.
 pub fn auto_voxel(points: &[[f32; 3]], idx: &[usize], max_points: usize) -> f32 {
@@ -105,13 +155,11 @@ pub fn auto_voxel(points: &[[f32; 3]], idx: &[usize], max_points: usize) -> f32 
         return 1.0;
     }
     let lo = lower_corner(points, idx);
-    let hi = idx.iter().fold([f32::NEG_INFINITY; 3], |h, &i| {
-        [0, 1, 2].map(|a| h[a].max(points[i][a]))
-    });
+    let hi = upper_corner(points, idx);
     let diag = d2(lo, hi).sqrt().max(1e-6);
     let mut v = diag / (max_points as f32).sqrt();
     for _ in 0..12 {
-        let c = voxel_count(points, idx, v);
+        let c = count_cells(points, idx, lo, hi, v);
         if c <= max_points {
             return v;
         }
@@ -126,9 +174,18 @@ fn lower_corner(points: &[[f32; 3]], idx: &[usize]) -> [f32; 3] {
     })
 }
 
+fn upper_corner(points: &[[f32; 3]], idx: &[usize]) -> [f32; 3] {
+    idx.iter().fold([f32::NEG_INFINITY; 3], |h, &i| {
+        [0, 1, 2].map(|a| h[a].max(points[i][a]))
+    })
+}
+
 pub(crate) fn voxel_key(p: [f32; 3], lo: [f32; 3], voxel: f32) -> u64 {
     const MAX: u64 = (1 << 21) - 1;
-    let c = |a: usize| (((p[a] - lo[a]) / voxel).floor().max(0.0) as u64).min(MAX);
+    // For q ≥ 0 the truncating cast is the floor, and below 0 both give 0 (NaN too): the
+    // value of `floor(q).max(0) as u64` without a call to `floorf` (baseline x86-64 has no
+    // rounding instruction).
+    let c = |a: usize| ((((p[a] - lo[a]) / voxel).max(0.0)) as u64).min(MAX);
     (c(0) << 42) | (c(1) << 21) | c(2)
 }
 
@@ -807,5 +864,73 @@ mod tests {
         assert_eq!(voxel_count(&pts, &all, 0.05), 8);
         let v = auto_voxel(&pts, &all, 100);
         assert!(voxel_count(&pts, &all, v) <= 100);
+    }
+
+    /// Voxel representatives by sorting (key, index) pairs: the definition.
+    fn downsample_by_sort(points: &[[f32; 3]], idx: &[usize], voxel: f32) -> Vec<usize> {
+        let lo = lower_corner(points, idx);
+        let mut keyed: Vec<(u64, usize)> = idx
+            .iter()
+            .map(|&i| (voxel_key(points[i], lo, voxel), i))
+            .collect();
+        keyed.sort_unstable();
+        keyed
+            .chunk_by(|a, b| a.0 == b.0)
+            .map(|run| {
+                let mut m = [0.0f64; 3];
+                for &(_, i) in run {
+                    (0..3).for_each(|a| m[a] += points[i][a] as f64);
+                }
+                let m = m.map(|v| (v / run.len() as f64) as f32);
+                run.iter()
+                    .map(|&(_, i)| (d2(points[i], m), i))
+                    .min_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)))
+                    .unwrap()
+                    .1
+            })
+            .collect()
+    }
+
+    #[test]
+    fn voxel_grid_counts_and_representatives_match_their_definition() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
+        let mut pts: Vec<[f32; 3]> = (0..20_000)
+            .map(|_| {
+                [
+                    rng.random::<f32>() * 3.0,
+                    rng.random::<f32>() * 2.0,
+                    rng.random::<f32>() * 0.1,
+                ]
+            })
+            .collect();
+        // Exact duplicates (ties for the representative) and points on cell borders.
+        for i in 0..200 {
+            pts.push(pts[i * 7]);
+            pts.push([0.05 * (i % 20) as f32, 0.05 * (i / 20) as f32, 0.0]);
+        }
+        let all: Vec<usize> = (0..pts.len()).collect();
+        let some: Vec<usize> = (0..pts.len()).filter(|i| i % 3 != 1).collect();
+        for idx in [&all, &some] {
+            for voxel in [0.05f32, 0.013, 0.3, 10.0] {
+                let reps = voxel_downsample(&pts, idx, voxel);
+                assert_eq!(reps, downsample_by_sort(&pts, idx, voxel), "voxel {voxel}");
+                assert_eq!(voxel_count(&pts, idx, voxel), reps.len(), "voxel {voxel}");
+            }
+        }
+        // A grid too large for the bitset (a far point stretches the box) counts by keys.
+        let mut far = pts.clone();
+        far.push([5.0e4, 5.0e4, 5.0e4]);
+        let all: Vec<usize> = (0..far.len()).collect();
+        let voxel = 0.05;
+        let lo = lower_corner(&far, &all);
+        let top = voxel_key(far[far.len() - 1], lo, voxel);
+        assert!((top >> 42) * ((top >> 21) & CELL_MASK) > BITSET_CELLS);
+        assert_eq!(
+            voxel_count(&far, &all, voxel),
+            downsample_by_sort(&far, &all, voxel).len()
+        );
+        assert_eq!(voxel_count(&far, &[], voxel), 0);
+        assert!(voxel_downsample(&far, &[], voxel).is_empty());
     }
 }

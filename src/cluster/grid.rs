@@ -71,7 +71,8 @@ impl CellGrid {
     /// Calls `f` with every point in the 27 cells around `p`'s cell.
     pub fn for_each_near(&self, p: [f32; 3], mut f: impl FnMut(u32)) {
         const MAX: u64 = (1 << 21) - 1;
-        let c = |a: usize| (((p[a] - self.lo[a]) / self.cell).floor().max(0.0) as u64).min(MAX);
+        // As `voxel_key`: the truncating cast of the clamped quotient is its floor.
+        let c = |a: usize| ((((p[a] - self.lo[a]) / self.cell).max(0.0)) as u64).min(MAX);
         let (cx, cy, cz) = (c(0), c(1), c(2));
         for x in cx.saturating_sub(1)..=(cx + 1).min(MAX) {
             for y in cy.saturating_sub(1)..=(cy + 1).min(MAX) {

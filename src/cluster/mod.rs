@@ -313,7 +313,7 @@ impl Default for MergeConfig {
             radius: None,
             min_contacts: 3,
             separation: 4.0,
-            max_queries: 100_000,
+            max_queries: 50_000,
         }
     }
 }

@@ -129,54 +129,86 @@ fn two_means_split(
 
 /// Two centres and the gap between them in pooled standard deviations along their line.
 pub fn two_means(features: &[f32], dim: usize, idx: &[u32]) -> Option<(Vec<f64>, Vec<f64>, f64)> {
-    if idx.len() < 2 {
+    if idx.len() < 2 || dim == 0 {
         return None;
     }
-    let mut mean = vec![0.0f64; dim];
+    // The fit's rows gathered once, in f64 (exact), so the rounds run over contiguous memory.
+    let mut rows = Vec::with_capacity(idx.len() * dim);
     for &i in idx {
-        for (m, &v) in mean.iter_mut().zip(row(features, dim, i)) {
-            *m += v as f64;
+        rows.extend(row(features, dim, i).iter().map(|&v| v as f64));
+    }
+    // The feature widths in use get a copy of the fit with the width fixed at compile time
+    // (unrolled loops); any other width runs the same code with the width at run time.
+    match dim {
+        3 => fit::<3>(&rows, dim),
+        6 => fit::<6>(&rows, dim),
+        8 => fit::<8>(&rows, dim),
+        16 => fit::<16>(&rows, dim),
+        _ => fit::<0>(&rows, dim),
+    }
+}
+
+/// Squared distance, summed over the dimensions in order.
+#[inline(always)]
+fn d2_rows(a: &[f64], b: &[f64]) -> f64 {
+    let mut s = 0.0;
+    for (&x, &y) in a.iter().zip(b) {
+        let t = x - y;
+        s += t * t;
+    }
+    s
+}
+
+/// [`two_means`] on gathered rows (`rows.len() / dim` of them, in the order of `idx`, which
+/// is increasing): seeds, Lloyd rounds and the gap ratio. `D` is the width when it is
+/// fixed at compile time, else 0 and `dim` gives it.
+fn fit<const D: usize>(rows: &[f64], dim: usize) -> Option<(Vec<f64>, Vec<f64>, f64)> {
+    let dim = if D > 0 { D } else { dim };
+    let n = rows.len() / dim;
+    let rows = &rows[..n * dim];
+    let mut mean = vec![0.0f64; dim];
+    for r in rows.chunks_exact(dim) {
+        for (m, &v) in mean.iter_mut().zip(r) {
+            *m += v;
         }
     }
-    mean.iter_mut().for_each(|m| *m /= idx.len() as f64);
+    mean.iter_mut().for_each(|m| *m /= n as f64);
+    // The row farthest from `from`; ties to the first.
     let far = |from: &[f64]| {
-        idx.iter()
-            .copied()
-            .max_by(|&a, &b| {
-                d2(row(features, dim, a), from)
-                    .total_cmp(&d2(row(features, dim, b), from))
-                    .then(b.cmp(&a))
-            })
-            .expect("non-empty")
+        let mut best = (0usize, f64::NEG_INFINITY);
+        for (k, r) in rows.chunks_exact(dim).enumerate() {
+            let d = d2_rows(r, from);
+            if d > best.1 {
+                best = (k, d);
+            }
+        }
+        best.0
     };
-    let s0 = far(&mean);
-    let mut c0: Vec<f64> = row(features, dim, s0).iter().map(|&v| v as f64).collect();
+    let row_of = |k: usize| &rows[k * dim..(k + 1) * dim];
+    let mut c0 = row_of(far(&mean)).to_vec();
     let s1 = far(&c0);
-    let mut c1: Vec<f64> = row(features, dim, s1).iter().map(|&v| v as f64).collect();
-    if d2(row(features, dim, s1), &c0) == 0.0 {
+    let mut c1 = row_of(s1).to_vec();
+    if d2_rows(row_of(s1), &c0) == 0.0 {
         return None; // all features equal
     }
-    let mut side = vec![false; idx.len()];
+    let mut side = vec![false; n];
     for round in 0..20 {
         let mut changed = false;
         let (mut s0, mut s1) = (vec![0.0f64; dim], vec![0.0f64; dim]);
         let (mut n0, mut n1) = (0usize, 0usize);
-        for (k, &i) in idx.iter().enumerate() {
-            let r = row(features, dim, i);
-            let b = d2(r, &c1) < d2(r, &c0);
-            if b != side[k] || round == 0 {
-                changed |= b != side[k];
-                side[k] = b;
-            }
-            let (s, n) = if b {
+        for (r, sd) in rows.chunks_exact(dim).zip(side.iter_mut()) {
+            let b = d2_rows(r, &c1) < d2_rows(r, &c0);
+            changed |= b != *sd;
+            *sd = b;
+            let (s, cnt) = if b {
                 (&mut s1, &mut n1)
             } else {
                 (&mut s0, &mut n0)
             };
             for (a, &v) in s.iter_mut().zip(r) {
-                *a += v as f64;
+                *a += v;
             }
-            *n += 1;
+            *cnt += 1;
         }
         if n0 == 0 || n1 == 0 {
             return None;
@@ -193,20 +225,16 @@ pub fn two_means(features: &[f32], dim: usize, idx: &[u32]) -> Option<(Vec<f64>,
         return None;
     }
     let u: Vec<f64> = diff.iter().map(|v| v / gap).collect();
-    let proj = |r: &[f32], c: &[f64]| -> f64 {
-        r.iter()
-            .zip(c)
-            .zip(&u)
-            .map(|((&x, &m), &d)| (x as f64 - m) * d)
-            .sum()
-    };
     let mut ss = 0.0;
-    for (k, &i) in idx.iter().enumerate() {
-        let r = row(features, dim, i);
-        let p = if side[k] { proj(r, &c1) } else { proj(r, &c0) };
+    for (r, &sd) in rows.chunks_exact(dim).zip(&side) {
+        let c = if sd { &c1 } else { &c0 };
+        let mut p = 0.0;
+        for ((&x, &m), &d) in r.iter().zip(c).zip(&u) {
+            p += (x - m) * d;
+        }
         ss += p * p;
     }
-    let sigma = (ss / idx.len() as f64).sqrt();
+    let sigma = (ss / n as f64).sqrt();
     let ratio = if sigma > 0.0 {
         gap / sigma
     } else {
