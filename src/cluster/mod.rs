@@ -1161,11 +1161,17 @@ fn control_follow(
     Ok((labels, unmerged))
 }
 
+/// Number of distinct labels (one flag per label value: labels are dense, so no sort).
 fn count_distinct(labels: &[u32]) -> usize {
-    let mut v = labels.to_vec();
-    v.sort_unstable();
-    v.dedup();
-    v.len()
+    let max = labels.iter().copied().max().map_or(0, |m| m as usize + 1);
+    let mut seen = vec![false; max];
+    let mut n = 0;
+    for &l in labels {
+        let s = &mut seen[l as usize];
+        n += usize::from(!*s);
+        *s = true;
+    }
+    n
 }
 
 /// Renumbers labels to `0..k` by decreasing size and computes the per-cluster rows.
@@ -1242,6 +1248,13 @@ mod tests {
             .collect::<Vec<i32>>();
         let view = consensus::tests::flat_view(w, h, DVec3::ZERO, masks);
         (positions, features, view)
+    }
+
+    #[test]
+    fn count_distinct_counts_each_label_once() {
+        assert_eq!(count_distinct(&[]), 0);
+        assert_eq!(count_distinct(&[3, 1, 3, 0, 1]), 3);
+        assert_eq!(count_distinct(&[7; 5]), 1);
     }
 
     #[test]
