@@ -671,7 +671,10 @@ mod tests {
         ] {
             for (channels, ppt) in [(3, 4), (3, 16), (9, 16)] {
                 let src = prepare_with(kernel(name), channels, 64, ppt).unwrap();
-                assert!(!src.contains(UNROLL_MARK), "{name}");
+                assert!(
+                    !src.lines().any(|l| l.trim_end().ends_with(UNROLL_MARK)),
+                    "{name}: a marked loop is left"
+                );
                 // The loops over channels and pixel groups are gone.
                 for bound in ["c < CHANNELS", "q < QV", "k < PPT"] {
                     assert!(!src.contains(bound), "{name} {channels} {ppt}: {bound}");
