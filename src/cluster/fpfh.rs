@@ -80,8 +80,9 @@ pub fn voxel_downsample(points: &[[f32; 3]], idx: &[usize], voxel: f32) -> Vec<u
 }
 
 /// Number of occupied voxels of edge `voxel` over `points[idx]`. While the grid over the
-/// points' bounding box has at most [`BITSET_CELLS`] cells, one bit per cell (per-thread
-/// bitsets, or-ed); beyond that, per-thread sets of voxel keys, united. No sort either way.
+/// points' bounding box has at most [`BITSET_CELLS`] cells, and at most 64 per point, one bit
+/// per cell (a bitset per rayon fold job, or-ed); otherwise sets of voxel keys per chunk,
+/// united. No sort either way.
 pub fn voxel_count(points: &[[f32; 3]], idx: &[usize], voxel: f32) -> usize {
     if idx.is_empty() {
         return 0;
@@ -103,7 +104,7 @@ fn count_cells(
     let top = voxel_key(hi, lo, voxel);
     let dims = [top >> 42, (top >> 21) & CELL_MASK, top & CELL_MASK].map(|c| c + 1);
     let cells = dims[0].saturating_mul(dims[1]).saturating_mul(dims[2]);
-    if cells <= BITSET_CELLS {
+    if cells <= BITSET_CELLS && cells <= 64 * idx.len() as u64 {
         let words = cells.div_ceil(64) as usize;
         let bits = idx
             .par_chunks(65_536)

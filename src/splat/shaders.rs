@@ -188,8 +188,8 @@ pub fn kernel(name: &str) -> &'static Kernel {
         .unwrap_or_else(|| panic!("unknown shader {name}"))
 }
 
-/// The prepared source of `k`: its edits, then its constants, then its prelude (4 pixels per
-/// rasteriser thread; see [`prepare_with`]).
+/// The prepared source of `k`: its edits, its constants, its marked loops unrolled, then its
+/// prelude (4 pixels per rasteriser thread; see [`prepare_with`]).
 pub fn prepare(k: &Kernel, channels: u32, batch: u32) -> Result<String, PrepareError> {
     prepare_with(k, channels, batch, 4)
 }
@@ -203,17 +203,28 @@ pub fn prepare_with(
     ppt: u32,
 ) -> Result<String, PrepareError> {
     let body = template(k, channels, batch, ppt)?;
-    let bounds = [
-        ("CHANNELS", channels),
-        ("PPT", ppt),
-        ("QV", ppt / 4),
-        ("GSTRIDE", channels + 6),
-    ];
+    // Named bounds only where the kernel declares the template constants they derive from.
+    let bounds = if k.consts.is_empty() {
+        Vec::new()
+    } else {
+        unroll_bounds(channels, ppt).to_vec()
+    };
     let body = unroll(k.name, &body, &bounds)?;
     Ok(match k.prelude.source() {
         "" => body,
         prelude => format!("{prelude}\n{body}"),
     })
+}
+
+/// The loop bounds [`unroll`] knows by name, as the rasterisers define them from `CHANNELS` and
+/// `PPT` (a test checks them against the constants naga evaluates in every prepared kernel).
+pub fn unroll_bounds(channels: u32, ppt: u32) -> [(&'static str, u32); 4] {
+    [
+        ("CHANNELS", channels),
+        ("PPT", ppt),
+        ("QV", ppt / 4),
+        ("GSTRIDE", channels + 6),
+    ]
 }
 
 /// The file of `k` with its edits and then its template constants applied: the source before
@@ -262,16 +273,18 @@ pub const UNROLL_MARK: &str = "// unroll";
 #[error("shader {shader}, line {line}: {what}")]
 pub struct UnrollError {
     pub shader: String,
-    /// 1-based line of the marked `for` in the source given to [`unroll`].
+    /// 1-based line of the marked `for` in the source given to [`unroll`] (for a kernel, its
+    /// [`template`]: a derived kernel's edits may shift lines against its `.wgsl` file).
     pub line: usize,
     pub what: String,
 }
 
 /// `src` with every loop whose header line ends in [`UNROLL_MARK`] written out once per value of
 /// its counter. A marked loop must read `for (var X = 0u; X < B; X++) { // unroll`, where `B` is
-/// a literal (`4u`) or a name of `bounds`, end on a line holding only `}`, and contain neither
-/// `break` nor `continue`; iteration `i` becomes the block `{ let X = iu; … }`. Marked loops
-/// nested in the body are expanded in turn.
+/// a literal (`4u`) or a name of `bounds`, end on a line holding only `}` (and a comment), and
+/// contain neither `break` nor `continue`; iteration `i` becomes the block `{ let X = iu; … }`.
+/// Marked loops nested in the body are expanded in turn. Braces are counted outside `//`
+/// comments; `/* */` comments are not recognised (the kernels use none).
 ///
 /// Why: the rasterisers keep per-pixel state in private arrays indexed by channel and pixel
 /// group. With constant indices the driver keeps those arrays in registers; with loop counters
@@ -303,21 +316,29 @@ pub fn unroll(shader: &str, src: &str, bounds: &[(&str, u32)]) -> Result<String,
                 .map(|&(_, v)| v)
                 .ok_or_else(|| err(format!("unknown loop bound {bound:?}")))?,
         };
+        // The line where the loop's brace closes, brace by brace (comments stripped), so a
+        // line such as `} else {` that closes it is seen, not netted to zero.
         let mut depth = 1i64;
         let mut close = None;
-        for (i, line) in lines.iter().enumerate().skip(at + 1) {
+        'scan: for (i, line) in lines.iter().enumerate().skip(at + 1) {
             let code = line.split("//").next().unwrap_or("");
-            depth += code.matches('{').count() as i64 - code.matches('}').count() as i64;
-            if depth <= 0 {
-                close = Some(i);
-                break;
+            for ch in code.chars() {
+                depth += match ch {
+                    '{' => 1,
+                    '}' => -1,
+                    _ => 0,
+                };
+                if depth == 0 {
+                    close = Some(i);
+                    break 'scan;
+                }
             }
         }
         let close = close.ok_or_else(|| err("no closing brace".to_string()))?;
-        if lines[close].trim() != "}" || depth != 0 {
+        let closing = lines[close].split("//").next().unwrap_or("").trim();
+        if closing != "}" {
             return Err(err(format!(
-                "the loop must end on a line holding only `}}`, found {:?}",
-                lines[close].trim()
+                "the loop must end on a line holding only `}}`, found {closing:?}"
             )));
         }
         let body = &lines[at + 1..close];
@@ -372,8 +393,8 @@ fn parse_unroll_header(line: &str) -> Option<(&str, &str)> {
         .then_some((var, bound))
 }
 
-/// The prepared source of kernel `name` (see [`prepare`]); panics when a substitution fails,
-/// which the naga test catches for every kernel.
+/// The prepared source of kernel `name` (see [`prepare`]); panics when a substitution or an
+/// unrolling fails, which the naga test catches for every kernel.
 pub fn source(name: &str, channels: u32, batch: u32) -> String {
     prepare(kernel(name), channels, batch).unwrap_or_else(|e| panic!("{e}"))
 }
@@ -654,6 +675,22 @@ mod tests {
             assert!(e.to_string().contains(what), "{src:?}: {e}");
             assert!(e.to_string().contains("shader kern"), "{e}");
         }
+        // A line that closes the loop and opens another block is refused, not misread.
+        let e = unroll(
+            "kern",
+            "for (var c = 0u; c < 2u; c++) { // unroll\n  a();\n} if x {\n  b();\n}\n",
+            &[],
+        )
+        .unwrap_err();
+        assert!(e.to_string().contains("only `}`"), "{e}");
+        // An error inside a nested expansion names the line of the source given.
+        let e = unroll(
+            "kern",
+            "for (var c = 0u; c < 2u; c++) { // unroll\n  for (var q = 0u; q < NOPE; q++) { // unroll\n  }\n}\n",
+            &[],
+        )
+        .unwrap_err();
+        assert_eq!(e.line, 2, "{e}");
         // A brace in a comment does not count; a word containing `break` is not `break`.
         let ok = "for (var c = 0u; c < 2u; c++) { // unroll\n  breaker(c); // }\n}\n";
         assert_eq!(
@@ -679,6 +716,35 @@ mod tests {
                 for bound in ["c < CHANNELS", "q < QV", "k < PPT"] {
                     assert!(!src.contains(bound), "{name} {channels} {ppt}: {bound}");
                 }
+            }
+        }
+    }
+
+    #[test]
+    fn unroll_bounds_are_the_constants_the_kernels_define() {
+        for k in ALL.iter().filter(|k| !k.consts.is_empty()) {
+            for (channels, ppt) in [(3, 4), (9, 16), (19, 4)] {
+                let src = template(k, channels, 64, ppt).unwrap();
+                let module = validate(k.name, &format!("{}\n{src}", k.prelude.source()))
+                    .unwrap_or_else(|e| panic!("{e}"));
+                let mut found = 0;
+                for (name, want) in unroll_bounds(channels, ppt) {
+                    let Some(c) = module
+                        .constants
+                        .iter()
+                        .find(|(_, c)| c.name.as_deref() == Some(name))
+                    else {
+                        continue;
+                    };
+                    found += 1;
+                    let got = match module.global_expressions[c.1.init] {
+                        naga::Expression::Literal(naga::Literal::U32(v)) => v,
+                        ref e => panic!("{}: {name} is not evaluated: {e:?}", k.name),
+                    };
+                    assert_eq!(got, want, "{} {name} ({channels}, {ppt})", k.name);
+                }
+                // CHANNELS, PPT and QV at least: the rasterisers' loop bounds.
+                assert!(found >= 3, "{}: {found} bounds defined", k.name);
             }
         }
     }
