@@ -68,9 +68,10 @@ pub fn voxel_downsample(points: &[[f32; 3]], idx: &[usize], voxel: f32) -> Vec<u
         .collect();
     let mut best = vec![(f32::INFINITY, usize::MAX); keys.len()];
     for (&i, &s) in idx.iter().zip(&slots) {
+        // Nearest to the mean, ties to the lower index (positions are finite).
         let cand = (d2(points[i], means[s as usize]), i);
         let b = &mut best[s as usize];
-        if cand.0 < b.0 || (cand.0 == b.0 && cand.1 < b.1) || b.1 == usize::MAX {
+        if cand < *b {
             *b = cand;
         }
     }
@@ -100,9 +101,8 @@ fn count_cells(
     voxel: f32,
 ) -> usize {
     use rustc_hash::FxHashSet as HashSet;
-    // The largest cell coordinate per axis is the upper corner's (the key is monotone).
-    let top = voxel_key(hi, lo, voxel);
-    let dims = [top >> 42, (top >> 21) & CELL_MASK, top & CELL_MASK].map(|c| c + 1);
+    // The largest cell coordinate per axis is the upper corner's (the cells are monotone).
+    let dims = voxel_cell(hi, lo, voxel).map(|c| c + 1);
     let cells = dims[0].saturating_mul(dims[1]).saturating_mul(dims[2]);
     if cells <= BITSET_CELLS && cells <= 64 * idx.len() as u64 {
         let words = cells.div_ceil(64) as usize;
@@ -112,9 +112,8 @@ fn count_cells(
                 || vec![0u64; words],
                 |mut bits, c| {
                     for &i in c {
-                        let k = voxel_key(points[i], lo, voxel);
-                        let cell = ((k >> 42) * dims[1] + ((k >> 21) & CELL_MASK)) * dims[2]
-                            + (k & CELL_MASK);
+                        let [x, y, z] = voxel_cell(points[i], lo, voxel);
+                        let cell = (x * dims[1] + y) * dims[2] + z;
                         bits[(cell / 64) as usize] |= 1 << (cell % 64);
                     }
                     bits
@@ -146,8 +145,8 @@ fn count_cells(
 /// Most cells of a grid [`voxel_count`] counts with a bitset (16 MiB of bits).
 pub const BITSET_CELLS: u64 = 1 << 27;
 
-/// One cell coordinate of a [`voxel_key`].
-const CELL_MASK: u64 = (1 << 21) - 1;
+/// The largest cell coordinate of a [`voxel_key`] (21 bits).
+pub(crate) const CELL_MAX: u64 = (1 << 21) - 1;
 
 /// A voxel edge leaving at most `max_points` occupied voxels (and not much fewer): starts
 /// from the surface estimate diag/√max_points and grows by the square root of the excess.
@@ -181,13 +180,19 @@ fn upper_corner(points: &[[f32; 3]], idx: &[usize]) -> [f32; 3] {
     })
 }
 
-pub(crate) fn voxel_key(p: [f32; 3], lo: [f32; 3], voxel: f32) -> u64 {
-    const MAX: u64 = (1 << 21) - 1;
+/// The cell coordinates of `p` in the grid of edge `voxel` whose cell 0 starts at `lo`, each
+/// clamped to `0..=CELL_MAX`.
+pub(crate) fn voxel_cell(p: [f32; 3], lo: [f32; 3], voxel: f32) -> [u64; 3] {
     // For q ≥ 0 the truncating cast is the floor, and below 0 both give 0 (NaN too): the
     // value of `floor(q).max(0) as u64` without a call to `floorf` (baseline x86-64 has no
     // rounding instruction).
-    let c = |a: usize| ((((p[a] - lo[a]) / voxel).max(0.0)) as u64).min(MAX);
-    (c(0) << 42) | (c(1) << 21) | c(2)
+    [0, 1, 2].map(|a| ((((p[a] - lo[a]) / voxel).max(0.0)) as u64).min(CELL_MAX))
+}
+
+/// [`voxel_cell`] packed into one key, 21 bits a coordinate, x major.
+pub(crate) fn voxel_key(p: [f32; 3], lo: [f32; 3], voxel: f32) -> u64 {
+    let [x, y, z] = voxel_cell(p, lo, voxel);
+    (x << 42) | (y << 21) | z
 }
 
 #[inline]
@@ -925,8 +930,8 @@ mod tests {
         let all: Vec<usize> = (0..far.len()).collect();
         let voxel = 0.05;
         let lo = lower_corner(&far, &all);
-        let top = voxel_key(far[far.len() - 1], lo, voxel);
-        assert!((top >> 42) * ((top >> 21) & CELL_MASK) > BITSET_CELLS);
+        let [x, y, _] = voxel_cell(far[far.len() - 1], lo, voxel);
+        assert!(x * y > BITSET_CELLS);
         assert_eq!(
             voxel_count(&far, &all, voxel),
             downsample_by_sort(&far, &all, voxel).len()

@@ -7,7 +7,7 @@
 
 use rayon::prelude::*;
 
-use super::fpfh::voxel_key;
+use super::fpfh::{CELL_MAX, voxel_cell, voxel_key};
 
 /// Points bucketed by cubic cells of a fixed edge.
 #[derive(Debug, Clone)]
@@ -70,14 +70,11 @@ impl CellGrid {
 
     /// Calls `f` with every point in the 27 cells around `p`'s cell.
     pub fn for_each_near(&self, p: [f32; 3], mut f: impl FnMut(u32)) {
-        const MAX: u64 = (1 << 21) - 1;
-        // As `voxel_key`: the truncating cast of the clamped quotient is its floor.
-        let c = |a: usize| ((((p[a] - self.lo[a]) / self.cell).max(0.0)) as u64).min(MAX);
-        let (cx, cy, cz) = (c(0), c(1), c(2));
-        for x in cx.saturating_sub(1)..=(cx + 1).min(MAX) {
-            for y in cy.saturating_sub(1)..=(cy + 1).min(MAX) {
+        let [cx, cy, cz] = voxel_cell(p, self.lo, self.cell);
+        for x in cx.saturating_sub(1)..=(cx + 1).min(CELL_MAX) {
+            for y in cy.saturating_sub(1)..=(cy + 1).min(CELL_MAX) {
                 let first = (x << 42) | (y << 21) | cz.saturating_sub(1);
-                let last = (x << 42) | (y << 21) | (cz + 1).min(MAX);
+                let last = (x << 42) | (y << 21) | (cz + 1).min(CELL_MAX);
                 let mut k = self.keys.partition_point(|&key| key < first);
                 while k < self.keys.len() && self.keys[k] <= last {
                     let (s, e) = (self.starts[k] as usize, self.starts[k + 1] as usize);

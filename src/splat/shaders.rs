@@ -204,12 +204,9 @@ pub fn prepare_with(
 ) -> Result<String, PrepareError> {
     let body = template(k, channels, batch, ppt)?;
     // Named bounds only where the kernel declares the template constants they derive from.
-    let bounds = if k.consts.is_empty() {
-        Vec::new()
-    } else {
-        unroll_bounds(channels, ppt).to_vec()
-    };
-    let body = unroll(k.name, &body, &bounds)?;
+    let named = unroll_bounds(channels, ppt);
+    let bounds: &[(&str, u32)] = if k.consts.is_empty() { &[] } else { &named };
+    let body = unroll(k.name, &body, bounds)?;
     Ok(match k.prelude.source() {
         "" => body,
         prelude => format!("{prelude}\n{body}"),
@@ -321,8 +318,7 @@ pub fn unroll(shader: &str, src: &str, bounds: &[(&str, u32)]) -> Result<String,
         let mut depth = 1i64;
         let mut close = None;
         'scan: for (i, line) in lines.iter().enumerate().skip(at + 1) {
-            let code = line.split("//").next().unwrap_or("");
-            for ch in code.chars() {
+            for ch in code_of(line).chars() {
                 depth += match ch {
                     '{' => 1,
                     '}' => -1,
@@ -335,19 +331,19 @@ pub fn unroll(shader: &str, src: &str, bounds: &[(&str, u32)]) -> Result<String,
             }
         }
         let close = close.ok_or_else(|| err("no closing brace".to_string()))?;
-        let closing = lines[close].split("//").next().unwrap_or("").trim();
+        let closing = code_of(&lines[close]).trim();
         if closing != "}" {
             return Err(err(format!(
                 "the loop must end on a line holding only `}}`, found {closing:?}"
             )));
         }
         let body = &lines[at + 1..close];
-        let words = |l: &String| {
-            let code = l.split("//").next().unwrap_or("").to_string();
-            code.split(|c: char| !(c.is_alphanumeric() || c == '_'))
+        let leaves = |l: &String| {
+            code_of(l)
+                .split(|c: char| !(c.is_alphanumeric() || c == '_'))
                 .any(|w| w == "break" || w == "continue")
         };
-        if body.iter().any(words) {
+        if body.iter().any(leaves) {
             return Err(err("the body holds `break` or `continue`".to_string()));
         }
         let indent: String = lines[at]
@@ -372,6 +368,11 @@ pub fn unroll(shader: &str, src: &str, bounds: &[(&str, u32)]) -> Result<String,
         joined.push('\n');
     }
     Ok(joined)
+}
+
+/// A WGSL line without its `//` comment.
+fn code_of(line: &str) -> &str {
+    line.split("//").next().unwrap_or("")
 }
 
 /// (counter, bound) of `for (var X = 0u; X < B; X++) { // unroll`.
@@ -668,6 +669,18 @@ mod tests {
                 1,
                 "continue",
             ),
+            // A line that closes the loop and opens another block is refused, not misread.
+            (
+                "for (var c = 0u; c < 2u; c++) { // unroll\n  a();\n} if x {\n  b();\n}\n",
+                1,
+                "only `}`",
+            ),
+            // An error inside a nested expansion names the line of the source given.
+            (
+                "for (var c = 0u; c < 2u; c++) { // unroll\n  for (var q = 0u; q < NOPE; q++) { // unroll\n  }\n}\n",
+                2,
+                "unknown loop bound",
+            ),
         ];
         for (src, line, what) in cases {
             let e = unroll("kern", src, &[]).unwrap_err();
@@ -675,22 +688,6 @@ mod tests {
             assert!(e.to_string().contains(what), "{src:?}: {e}");
             assert!(e.to_string().contains("shader kern"), "{e}");
         }
-        // A line that closes the loop and opens another block is refused, not misread.
-        let e = unroll(
-            "kern",
-            "for (var c = 0u; c < 2u; c++) { // unroll\n  a();\n} if x {\n  b();\n}\n",
-            &[],
-        )
-        .unwrap_err();
-        assert!(e.to_string().contains("only `}`"), "{e}");
-        // An error inside a nested expansion names the line of the source given.
-        let e = unroll(
-            "kern",
-            "for (var c = 0u; c < 2u; c++) { // unroll\n  for (var q = 0u; q < NOPE; q++) { // unroll\n  }\n}\n",
-            &[],
-        )
-        .unwrap_err();
-        assert_eq!(e.line, 2, "{e}");
         // A brace in a comment does not count; a word containing `break` is not `break`.
         let ok = "for (var c = 0u; c < 2u; c++) { // unroll\n  breaker(c); // }\n}\n";
         assert_eq!(
