@@ -55,7 +55,12 @@ use rayon::prelude::*;
 use super::birch::UnionFind;
 use super::control::ControlResult;
 use super::kdtree::{DriftIndex, KdTree};
+use super::scan::{BLOCK, CentreScan};
 use super::{FollowConfig, FollowMode, GSpace};
+
+/// Most alive centres for which a chunk's searches scan them as a matrix product
+/// ([`super::scan`]) rather than descend the k-d tree.
+pub const SCAN_CENTRES: usize = 1024;
 
 /// Labels after the follow stage (dense, `0..k`) and how many centres it opened.
 #[derive(Debug, Clone)]
@@ -165,14 +170,29 @@ pub fn follow(g: &GSpace, ctrl: &ControlResult, cfg: &FollowConfig) -> FollowRes
             FollowMode::Absolute => join * join,
             FollowMode::Normalised => f32::INFINITY,
         };
-        let near: Vec<(usize, f32)> = (start..end)
-            .into_par_iter()
-            .with_min_len(256)
-            .map(|i| match tree.nearest_within(g.row(i), bound) {
-                Some((p, d)) => (p as usize, d),
-                None => (usize::MAX, f32::INFINITY),
-            })
-            .collect();
+        let found = |a: Option<(u32, f32)>| match a {
+            Some((p, d)) => (p as usize, d),
+            None => (usize::MAX, f32::INFINITY),
+        };
+        // Few centres: a scan as a matrix product (the tree prunes little among them); many:
+        // the tree. Both give the scan's answers.
+        let near: Vec<(usize, f32)> = if alive.len() <= SCAN_CENTRES {
+            let scan = CentreScan::new(&packed, dim);
+            g.data[start * dim..end * dim]
+                .par_chunks(4 * BLOCK * dim)
+                .flat_map_iter(|xs| {
+                    let mut out = Vec::with_capacity(4 * BLOCK);
+                    scan.nearest_within(xs, bound, &mut out);
+                    out.into_iter().map(found)
+                })
+                .collect()
+        } else {
+            (start..end)
+                .into_par_iter()
+                .with_min_len(256)
+                .map(|i| found(tree.nearest_within(g.row(i), bound)))
+                .collect()
+        };
         let rule = match cfg.mode {
             FollowMode::Absolute => Rule::Absolute(join * join),
             FollowMode::Normalised => {

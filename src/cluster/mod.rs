@@ -31,6 +31,7 @@ pub mod kdtree;
 pub mod kmeans;
 pub mod merge;
 pub mod refine;
+pub mod scan;
 
 use std::time::Instant;
 
