@@ -218,7 +218,8 @@ pub fn follow(g: &GSpace, ctrl: &ControlResult, cfg: &FollowConfig) -> FollowRes
             Rule::Absolute(l2) => l2.sqrt(),
             Rule::Normalised { min, span, limit } => (min + limit * span).max(0.0).sqrt(),
         };
-        let mut touched = Vec::new();
+        // Centres alive at the chunk's start that a Gaussian joined (a flag each: no sort).
+        let mut touched = vec![false; k_before];
         // This chunk's new centres, searched by their running means.
         let mut fresh = DriftIndex::new(&[], dim, 0.25 * join_radius);
         for (k, i) in (start..end).enumerate() {
@@ -228,7 +229,7 @@ pub fn follow(g: &GSpace, ctrl: &ControlResult, cfg: &FollowConfig) -> FollowRes
                 let c = alive[pos];
                 cs.add(c, x);
                 assign[i] = c as u32;
-                touched.push(c);
+                touched[c] = true;
                 continue;
             }
             // Far from every centre alive when the chunk began: join or open a centre among
@@ -249,9 +250,8 @@ pub fn follow(g: &GSpace, ctrl: &ControlResult, cfg: &FollowConfig) -> FollowRes
                 }
             }
         }
-        touched.sort_unstable();
-        touched.dedup();
-        for c in touched.into_iter().chain(k_before..cs.len()) {
+        let joined = (0..k_before).filter(|&c| touched[c]);
+        for c in joined.chain(k_before..cs.len()) {
             cs.refresh(c);
         }
         // Merge this chunk's new centres into a centre under the merge threshold (absorbing

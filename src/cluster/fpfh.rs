@@ -36,25 +36,54 @@ pub type Histogram = [f32; HIST];
 
 /// Representatives of a voxel grid over `points[idx]`: per occupied voxel, the point nearest
 /// the mean of the voxel's points (ties to the lower index), returned as indices into
-/// `points`, in voxel order. Two passes over the points with a map from voxel key to slot (no
-/// sort of the whole index); each voxel's sum runs over its points in the order of `idx`.
+/// `points`, in voxel order. The points' cells are computed in parallel; then two passes over
+/// the points with a table from cell to slot (a map from voxel key to slot when the grid is
+/// too large for a table), no sort of the whole index; each voxel's sum runs over its points
+/// in the order of `idx`.
 pub fn voxel_downsample(points: &[[f32; 3]], idx: &[usize], voxel: f32) -> Vec<usize> {
     use rustc_hash::FxHashMap as HashMap;
     if idx.is_empty() {
         return Vec::new();
     }
     let lo = lower_corner(points, idx);
+    let dims = voxel_cell(upper_corner(points, idx), lo, voxel).map(|c| c + 1);
+    let cells = dims[0].saturating_mul(dims[1]).saturating_mul(dims[2]);
+    // A point's cell as an id that sorts as its key: the cell's index in the grid when a
+    // table of slots per cell is small (at most a few entries a point), else the key itself.
+    let dense = cells <= DENSE_CELLS && cells <= 8 * idx.len() as u64;
+    let ids: Vec<u64> = idx
+        .par_iter()
+        .with_min_len(4096)
+        .map(|&i| {
+            let c = voxel_cell(points[i], lo, voxel);
+            if dense {
+                (c[0] * dims[1] + c[1]) * dims[2] + c[2]
+            } else {
+                (c[0] << 42) | (c[1] << 21) | c[2]
+            }
+        })
+        .collect();
+    let mut table = if dense {
+        vec![u32::MAX; cells as usize]
+    } else {
+        Vec::new()
+    };
     let mut slot_of: HashMap<u64, u32> = HashMap::default();
     let mut keys: Vec<u64> = Vec::new();
     let mut sums: Vec<([f64; 3], u32)> = Vec::new();
     let mut slots: Vec<u32> = Vec::with_capacity(idx.len());
-    for &i in idx {
-        let key = voxel_key(points[i], lo, voxel);
-        let s = *slot_of.entry(key).or_insert_with(|| {
-            keys.push(key);
+    for (&i, &id) in idx.iter().zip(&ids) {
+        let slot = if dense {
+            &mut table[id as usize]
+        } else {
+            slot_of.entry(id).or_insert(u32::MAX)
+        };
+        if *slot == u32::MAX {
+            *slot = keys.len() as u32;
+            keys.push(id);
             sums.push(([0.0; 3], 0));
-            (keys.len() - 1) as u32
-        });
+        }
+        let s = *slot;
         let (m, n) = &mut sums[s as usize];
         for a in 0..3 {
             m[a] += points[i][a] as f64;
@@ -79,6 +108,9 @@ pub fn voxel_downsample(points: &[[f32; 3]], idx: &[usize], voxel: f32) -> Vec<u
     order.sort_unstable_by_key(|&s| keys[s as usize]);
     order.into_iter().map(|s| best[s as usize].1).collect()
 }
+
+/// Most cells of a grid [`voxel_downsample`] indexes with a table of slots (64 MiB).
+const DENSE_CELLS: u64 = 1 << 24;
 
 /// Number of occupied voxels of edge `voxel` over `points[idx]`. While the grid over the
 /// points' bounding box has at most [`BITSET_CELLS`] cells, and at most 64 per point, one bit
@@ -168,16 +200,33 @@ pub fn auto_voxel(points: &[[f32; 3]], idx: &[usize], max_points: usize) -> f32 
     v
 }
 
+/// Componentwise least of `points[idx]` (a min is exact, so the parallel fold gives the
+/// serial value).
 fn lower_corner(points: &[[f32; 3]], idx: &[usize]) -> [f32; 3] {
-    idx.iter().fold([f32::INFINITY; 3], |l, &i| {
-        [0, 1, 2].map(|a| l[a].min(points[i][a]))
-    })
+    idx.par_iter()
+        .with_min_len(1 << 15)
+        .fold(
+            || [f32::INFINITY; 3],
+            |l, &i| [0, 1, 2].map(|a| l[a].min(points[i][a])),
+        )
+        .reduce(
+            || [f32::INFINITY; 3],
+            |a, b| [0, 1, 2].map(|k| a[k].min(b[k])),
+        )
 }
 
+/// Componentwise greatest of `points[idx]`.
 fn upper_corner(points: &[[f32; 3]], idx: &[usize]) -> [f32; 3] {
-    idx.iter().fold([f32::NEG_INFINITY; 3], |h, &i| {
-        [0, 1, 2].map(|a| h[a].max(points[i][a]))
-    })
+    idx.par_iter()
+        .with_min_len(1 << 15)
+        .fold(
+            || [f32::NEG_INFINITY; 3],
+            |h, &i| [0, 1, 2].map(|a| h[a].max(points[i][a])),
+        )
+        .reduce(
+            || [f32::NEG_INFINITY; 3],
+            |a, b| [0, 1, 2].map(|k| a[k].max(b[k])),
+        )
 }
 
 /// The cell coordinates of `p` in the grid of edge `voxel` whose cell 0 starts at `lo`, each

@@ -69,6 +69,98 @@ fn loose(v: f32) -> f32 {
     v * (1.0 + 1e-4) + f32::MIN_POSITIVE
 }
 
+/// Nodes (children numbered from 0) and bounding boxes of a subtree under construction.
+#[derive(Default)]
+struct Fragment {
+    nodes: Vec<Node>,
+    bbox: Vec<f32>,
+}
+
+impl Fragment {
+    /// Appends the subtree to a node array in which it starts at index `base`.
+    fn append_to(self, nodes: &mut Vec<Node>, bbox: &mut Vec<f32>, base: u32) {
+        nodes.extend(self.nodes.into_iter().map(|mut nd| {
+            if nd.left != NONE {
+                nd.left += base;
+                nd.right += base;
+            }
+            nd
+        }));
+        bbox.extend_from_slice(&self.bbox);
+    }
+}
+
+/// Subtrees at least this large build their two children in parallel.
+const PARALLEL_BUILD: usize = 1 << 13;
+
+/// Builds the subtree over `order[..]` (at `offset` in the final order) into `frag` in
+/// pre-order, returning its root's index in `frag`. The two children of a large node are
+/// built in parallel as fragments of their own and appended left then right, which numbers
+/// the nodes exactly as a serial pre-order build does.
+fn build_fragment(
+    rows: &[f32],
+    dim: usize,
+    order: &mut [u32],
+    offset: usize,
+    frag: &mut Fragment,
+) -> u32 {
+    let mut lo = vec![f32::INFINITY; dim];
+    let mut hi = vec![f32::NEG_INFINITY; dim];
+    for &i in order.iter() {
+        let r = &rows[i as usize * dim..(i as usize + 1) * dim];
+        for d in 0..dim {
+            lo[d] = lo[d].min(r[d]);
+            hi[d] = hi[d].max(r[d]);
+        }
+    }
+    let me = frag.nodes.len() as u32;
+    frag.nodes.push(Node {
+        start: offset as u32,
+        end: (offset + order.len()) as u32,
+        left: NONE,
+        right: NONE,
+        dim: 0,
+        split: 0.0,
+    });
+    frag.bbox.extend_from_slice(&lo);
+    frag.bbox.extend_from_slice(&hi);
+    let (widest, spread) = (0..dim)
+        .map(|d| (d, hi[d] - lo[d]))
+        .fold((0, -1.0f32), |b, c| if c.1 > b.1 { c } else { b });
+    if order.len() <= LEAF || spread <= 0.0 {
+        return me;
+    }
+    let n = order.len();
+    let mid = n / 2;
+    let key = |i: u32| rows[i as usize * dim + widest];
+    order.select_nth_unstable_by(mid, |&a, &b| key(a).total_cmp(&key(b)).then(a.cmp(&b)));
+    let split = key(order[mid]);
+    let (l, r) = order.split_at_mut(mid);
+    let (left, right) = if n >= PARALLEL_BUILD {
+        let (mut fl, mut fr) = (Fragment::default(), Fragment::default());
+        rayon::join(
+            || build_fragment(rows, dim, l, offset, &mut fl),
+            || build_fragment(rows, dim, r, offset + mid, &mut fr),
+        );
+        let left = frag.nodes.len() as u32;
+        let n_left = fl.nodes.len() as u32;
+        fl.append_to(&mut frag.nodes, &mut frag.bbox, left);
+        let right = left + n_left;
+        fr.append_to(&mut frag.nodes, &mut frag.bbox, right);
+        (left, right)
+    } else {
+        let left = build_fragment(rows, dim, l, offset, frag);
+        let right = build_fragment(rows, dim, r, offset + mid, frag);
+        (left, right)
+    };
+    let nd = &mut frag.nodes[me as usize];
+    nd.left = left;
+    nd.right = right;
+    nd.dim = widest as u32;
+    nd.split = split;
+    me
+}
+
 impl KdTree {
     /// A tree over the rows of `rows` (stride `dim`; `dim ≥ 1`). An empty table gives an
     /// empty tree, whose queries find nothing.
@@ -109,46 +201,11 @@ impl KdTree {
     /// Builds the node over `order[..]`, which sits at `offset` in the final order; returns
     /// its index.
     fn build(&mut self, rows: &[f32], order: &mut [u32], offset: usize) -> u32 {
-        let dim = self.dim;
-        let mut lo = vec![f32::INFINITY; dim];
-        let mut hi = vec![f32::NEG_INFINITY; dim];
-        for &i in order.iter() {
-            let r = &rows[i as usize * dim..(i as usize + 1) * dim];
-            for d in 0..dim {
-                lo[d] = lo[d].min(r[d]);
-                hi[d] = hi[d].max(r[d]);
-            }
-        }
-        let me = self.nodes.len() as u32;
-        self.nodes.push(Node {
-            start: offset as u32,
-            end: (offset + order.len()) as u32,
-            left: NONE,
-            right: NONE,
-            dim: 0,
-            split: 0.0,
-        });
-        self.bbox.extend_from_slice(&lo);
-        self.bbox.extend_from_slice(&hi);
-        let (widest, spread) = (0..dim)
-            .map(|d| (d, hi[d] - lo[d]))
-            .fold((0, -1.0f32), |b, c| if c.1 > b.1 { c } else { b });
-        if order.len() <= LEAF || spread <= 0.0 {
-            return me;
-        }
-        let mid = order.len() / 2;
-        let key = |i: u32| rows[i as usize * dim + widest];
-        order.select_nth_unstable_by(mid, |&a, &b| key(a).total_cmp(&key(b)).then(a.cmp(&b)));
-        let split = key(order[mid]);
-        let (l, r) = order.split_at_mut(mid);
-        let left = self.build(rows, l, offset);
-        let right = self.build(rows, r, offset + mid);
-        let nd = &mut self.nodes[me as usize];
-        nd.left = left;
-        nd.right = right;
-        nd.dim = widest as u32;
-        nd.split = split;
-        me
+        let mut frag = Fragment::default();
+        let root = build_fragment(rows, self.dim, order, offset, &mut frag);
+        let base = self.nodes.len() as u32;
+        frag.append_to(&mut self.nodes, &mut self.bbox, base);
+        base + root
     }
 
     pub fn len(&self) -> usize {
@@ -635,6 +692,8 @@ mod tests {
             (2000, 5),
             (300, 19),
             (200, 40),
+            // Large enough for the parallel build of the top levels.
+            (3 * PARALLEL_BUILD, 3),
         ] {
             let rows = random_rows(n, dim, n as u64 + dim as u64);
             let tree = KdTree::new(&rows, dim);

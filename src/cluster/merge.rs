@@ -26,12 +26,11 @@
 //! a fixed order and ties break by the lower label pair.
 
 use rustc_hash::FxHashMap as HashMap;
-use std::num::NonZero;
 
-use kiddo::{ImmutableKdTree, SquaredEuclidean};
 use rayon::prelude::*;
 
 use super::MergeConfig;
+use super::kdtree::KdTree;
 
 /// Merged labels, dense `0..k` in order of first appearance.
 pub fn merge(
@@ -165,26 +164,42 @@ impl Sums {
 
 fn cluster_stats(features: &[f32], dim: usize, labels: &[u32], k: usize) -> Vec<Sums> {
     const CHUNK: usize = 16_384;
+    // Per chunk, the sums of each label present, in index order; the chunks' sums are then
+    // added chunk by chunk in order, so the figures do not depend on the thread count.
+    // Few labels: a slot per label (no map lookup per Gaussian).
+    let dense = k <= 1 << 16;
     labels
         .par_chunks(CHUNK)
         .enumerate()
         .map(|(c, ls)| {
-            let mut part: HashMap<u32, Sums> = HashMap::default();
+            let mut slots: Vec<Option<Sums>> = if dense { vec![None; k] } else { Vec::new() };
+            let mut map: HashMap<u32, Sums> = HashMap::default();
             for (r, &l) in ls.iter().enumerate() {
                 let i = c * CHUNK + r;
-                part.entry(l)
-                    .or_insert_with(|| Sums::new(dim))
-                    .push(&features[i * dim..(i + 1) * dim]);
+                let sums = if dense {
+                    slots[l as usize].get_or_insert_with(|| Sums::new(dim))
+                } else {
+                    map.entry(l).or_insert_with(|| Sums::new(dim))
+                };
+                sums.push(&features[i * dim..(i + 1) * dim]);
             }
+            let mut part: Vec<(u32, Sums)> = if dense {
+                slots
+                    .into_iter()
+                    .enumerate()
+                    .filter_map(|(l, s)| s.map(|s| (l as u32, s)))
+                    .collect()
+            } else {
+                map.into_iter().collect()
+            };
+            part.sort_unstable_by_key(|p| p.0);
             part
         })
         .collect::<Vec<_>>()
         .into_iter()
         .fold(vec![Sums::new(dim); k], |mut acc, part| {
-            let mut keys: Vec<u32> = part.keys().copied().collect();
-            keys.sort_unstable();
-            for l in keys {
-                acc[l as usize].add(&part[&l]);
+            for (l, sums) in part {
+                acc[l as usize].add(&sums);
             }
             acc
         })
@@ -212,6 +227,11 @@ fn separation(a: &Sums, b: &Sums) -> f64 {
 /// packs a near wall with far more points per cell than a far one); the sample is a thinner
 /// copy of the same surfaces, so the default radius (3 × the sample's median nearest-neighbour
 /// distance) scales with it, and two clusters that touch still meet along their border.
+///
+/// Only neighbours within the radius count, so the searches run in the project's k-d tree
+/// ([`super::kdtree`]) in two passes: each sample's nearest other one (for the default
+/// radius), then a radius search whose `neighbours` least by (distance, index) are the
+/// neighbours of a k-nearest search that lie within the radius.
 fn contact_counts(
     positions: &[[f32; 3]],
     labels: &[u32],
@@ -225,31 +245,15 @@ fn contact_counts(
     if k == 0 {
         return HashMap::default();
     }
-    let tree: ImmutableKdTree<f32, 3> =
-        ImmutableKdTree::new_from_slice(&sample).expect("a k-d tree over finite points");
-    let kq = NonZero::new(k + 1).expect("k + 1 ≥ 1");
-    // Neighbours of every sample (itself excluded) by increasing (distance, index).
-    let found: Vec<Vec<(u32, f32)>> = sample
-        .par_iter()
-        .enumerate()
-        .map(|(i, p)| {
-            let mut all: Vec<(f32, u32)> = tree
-                .query(p)
-                .nearest_n::<SquaredEuclidean<f32>>(kq)
-                .execute()
-                .into_iter()
-                .filter(|r| r.item as usize != i)
-                .map(|r| (super::fpfh::d2(*p, sample[r.item as usize]), r.item))
-                .collect();
-            all.sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
-            all.truncate(k);
-            all.iter().map(|&(d, j)| (j, d.sqrt())).collect()
-        })
-        .collect();
+    let flat: Vec<f32> = sample.iter().flatten().copied().collect();
+    let tree = KdTree::new(&flat, 3);
+    let row = |i: usize| &flat[i * 3..i * 3 + 3];
+    // The default radius: 3 × the median distance from a sample to its nearest other one.
     let radius = cfg.radius.unwrap_or_else(|| {
-        let mut nn: Vec<f32> = found
-            .iter()
-            .filter_map(|v| v.first().map(|&(_, d)| d))
+        let mut nn: Vec<f32> = (0..m)
+            .into_par_iter()
+            .with_min_len(256)
+            .filter_map(|i| tree.nearest_except(row(i), i as u32).map(|(_, d)| d.sqrt()))
             .collect();
         if nn.is_empty() {
             return 0.0;
@@ -258,13 +262,36 @@ fn contact_counts(
         let (_, med, _) = nn.select_nth_unstable_by(mid, |a, b| a.total_cmp(b));
         3.0 * *med
     });
+    // The `k` nearest other samples by (distance, index), of those within the radius: a
+    // radius search (a hair wider, so that rounding cannot drop a neighbour at the radius),
+    // then the `k` least. These are the neighbours of a k-nearest search that lie within
+    // the radius, the only ones that count.
+    let reach2 = radius * radius * (1.0 + 1e-5) + f32::MIN_POSITIVE;
+    let found: Vec<Vec<(u32, f32)>> = (0..m)
+        .into_par_iter()
+        .with_min_len(256)
+        .map_init(Vec::new, |hits, i| {
+            tree.within(row(i), reach2, hits);
+            hits.retain(|&(j, _)| j as usize != i);
+            let order = |a: &(u32, f32), b: &(u32, f32)| a.1.total_cmp(&b.1).then(a.0.cmp(&b.0));
+            if hits.len() > k {
+                hits.select_nth_unstable_by(k, order);
+                hits.truncate(k);
+            }
+            hits.sort_unstable_by(order);
+            hits.iter()
+                .map(|&(j, d)| (j, d.sqrt()))
+                .filter(|&(_, d)| d <= radius)
+                .collect()
+        })
+        .collect();
     let label = |s: usize| labels[s * stride];
     let mut out: HashMap<(u32, u32), u64> = HashMap::default();
     for (i, nbrs) in found.iter().enumerate() {
         let li = label(i);
-        for &(j, d) in nbrs {
+        for &(j, _) in nbrs {
             let lj = label(j as usize);
-            if lj != li && d <= radius {
+            if lj != li {
                 *out.entry((li.min(lj), li.max(lj))).or_insert(0) += 1;
             }
         }
@@ -272,8 +299,25 @@ fn contact_counts(
     out
 }
 
-/// Dense relabelling `0..k` in order of first appearance.
+/// Dense relabelling `0..k` in order of first appearance (a table over the label values
+/// while they are few, else a map).
 fn densify(labels: &[u32]) -> Vec<u32> {
+    let k = labels.iter().map(|&l| l as usize + 1).max().unwrap_or(0);
+    if k <= 4 * labels.len() + 1024 {
+        let mut table = vec![u32::MAX; k];
+        let mut next = 0u32;
+        return labels
+            .iter()
+            .map(|&l| {
+                let t = &mut table[l as usize];
+                if *t == u32::MAX {
+                    *t = next;
+                    next += 1;
+                }
+                *t
+            })
+            .collect();
+    }
     let mut map: HashMap<u32, u32> = HashMap::default();
     labels
         .iter()

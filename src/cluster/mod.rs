@@ -1025,21 +1025,43 @@ pub fn mean_std(
     cols: std::ops::Range<usize>,
     idx: Option<&[usize]>,
 ) -> f64 {
+    use rayon::prelude::*;
     let k = cols.len();
+    // Sums per block of rows in parallel, then added block by block in order: the same
+    // figures whatever the thread count (one block below `BLOCK` rows: the serial sums).
+    const BLOCK: usize = 1 << 16;
+    let part = |rows: &mut dyn Iterator<Item = &[f32]>| {
+        let mut s = vec![0.0f64; 2 * k];
+        let mut n = 0usize;
+        for row in rows {
+            for (j, c) in cols.clone().enumerate() {
+                let v = row[c] as f64;
+                s[j] += v;
+                s[k + j] += v * v;
+            }
+            n += 1;
+        }
+        (s, n)
+    };
+    let parts: Vec<(Vec<f64>, usize)> = match idx {
+        Some(idx) => idx
+            .par_chunks(BLOCK)
+            .map(|b| part(&mut b.iter().map(|&i| &data[i * dim..(i + 1) * dim])))
+            .collect(),
+        None => data
+            .par_chunks(BLOCK * dim)
+            .map(|b| part(&mut b.chunks_exact(dim)))
+            .collect(),
+    };
     let mut s = vec![0.0f64; k];
     let mut s2 = vec![0.0f64; k];
     let mut n = 0usize;
-    let mut add = |row: &[f32]| {
-        for (j, c) in cols.clone().enumerate() {
-            let v = row[c] as f64;
-            s[j] += v;
-            s2[j] += v * v;
+    for (p, c) in parts {
+        for j in 0..k {
+            s[j] += p[j];
+            s2[j] += p[k + j];
         }
-        n += 1;
-    };
-    match idx {
-        Some(idx) => idx.iter().for_each(|&i| add(&data[i * dim..(i + 1) * dim])),
-        None => data.chunks_exact(dim).for_each(&mut add),
+        n += c;
     }
     if n == 0 {
         return 0.0;
@@ -1177,39 +1199,98 @@ fn count_distinct(labels: &[u32]) -> usize {
 
 /// Renumbers labels to `0..k` by decreasing size and computes the per-cluster rows.
 fn finish(input: &ClusterInput<'_>, labels: Vec<u32>) -> (Vec<u32>, Vec<ClusterInfo>) {
+    use rayon::prelude::*;
+    // Blocks of Gaussians run in parallel and are combined block by block in order, so the
+    // figures do not depend on the thread count; with many labels (a table per block would
+    // be large) one block covers everything.
+    const BLOCK: usize = 1 << 16;
     let fd = input.feature_dim;
     let max = labels.iter().copied().max().unwrap_or(0) as usize;
-    let mut size = vec![0usize; max + 1];
-    let mut first = vec![usize::MAX; max + 1];
-    for (i, &l) in labels.iter().enumerate() {
-        size[l as usize] += 1;
-        if first[l as usize] == usize::MAX {
-            first[l as usize] = i;
-        }
-    }
+    let nl = max + 1;
+    let block = if nl * (3 + fd) <= 1 << 18 {
+        BLOCK
+    } else {
+        labels.len().max(1)
+    };
+    let (size, first) = labels
+        .par_chunks(block)
+        .enumerate()
+        .map(|(c, ls)| {
+            let mut size = vec![0usize; nl];
+            let mut first = vec![usize::MAX; nl];
+            for (r, &l) in ls.iter().enumerate() {
+                size[l as usize] += 1;
+                if first[l as usize] == usize::MAX {
+                    first[l as usize] = c * block + r;
+                }
+            }
+            (size, first)
+        })
+        .reduce(
+            || (vec![0usize; nl], vec![usize::MAX; nl]),
+            |(mut s, mut f), (s2, f2)| {
+                s.iter_mut().zip(&s2).for_each(|(a, b)| *a += b);
+                f.iter_mut().zip(&f2).for_each(|(a, &b)| *a = (*a).min(b));
+                (s, f)
+            },
+        );
     let mut order: Vec<usize> = (0..=max).filter(|&l| size[l] > 0).collect();
     order.sort_by_key(|&l| (std::cmp::Reverse(size[l]), first[l]));
     let mut remap = vec![u32::MAX; max + 1];
     for (new, &old) in order.iter().enumerate() {
         remap[old] = new as u32;
     }
-    let labels: Vec<u32> = labels.iter().map(|&l| remap[l as usize]).collect();
+    let labels: Vec<u32> = labels
+        .par_iter()
+        .with_min_len(1 << 14)
+        .map(|&l| remap[l as usize])
+        .collect();
     let k = order.len();
+    struct Part {
+        xyz: Vec<[f64; 3]>,
+        f: Vec<f64>,
+        lo: Vec<[f32; 3]>,
+        hi: Vec<[f32; 3]>,
+    }
+    let parts: Vec<Part> = labels
+        .par_chunks(block)
+        .enumerate()
+        .map(|(c, ls)| {
+            let mut p = Part {
+                xyz: vec![[0.0f64; 3]; k],
+                f: vec![0.0f64; k * fd],
+                lo: vec![[f32::INFINITY; 3]; k],
+                hi: vec![[f32::NEG_INFINITY; 3]; k],
+            };
+            for (r, &l) in ls.iter().enumerate() {
+                let i = c * block + r;
+                let l = l as usize;
+                let q = input.positions[i];
+                for a in 0..3 {
+                    p.xyz[l][a] += q[a] as f64;
+                    p.lo[l][a] = p.lo[l][a].min(q[a]);
+                    p.hi[l][a] = p.hi[l][a].max(q[a]);
+                }
+                for (s, &f) in p.f[l * fd..(l + 1) * fd].iter_mut().zip(input.feature(i)) {
+                    *s += f as f64;
+                }
+            }
+            p
+        })
+        .collect();
     let mut sum_xyz = vec![[0.0f64; 3]; k];
     let mut sum_f = vec![0.0f64; k * fd];
     let mut lo = vec![[f32::INFINITY; 3]; k];
     let mut hi = vec![[f32::NEG_INFINITY; 3]; k];
-    for (i, &l) in labels.iter().enumerate() {
-        let l = l as usize;
-        let p = input.positions[i];
-        for a in 0..3 {
-            sum_xyz[l][a] += p[a] as f64;
-            lo[l][a] = lo[l][a].min(p[a]);
-            hi[l][a] = hi[l][a].max(p[a]);
+    for p in parts {
+        for l in 0..k {
+            for a in 0..3 {
+                sum_xyz[l][a] += p.xyz[l][a];
+                lo[l][a] = lo[l][a].min(p.lo[l][a]);
+                hi[l][a] = hi[l][a].max(p.hi[l][a]);
+            }
         }
-        for (s, &f) in sum_f[l * fd..(l + 1) * fd].iter_mut().zip(input.feature(i)) {
-            *s += f as f64;
-        }
+        sum_f.iter_mut().zip(&p.f).for_each(|(a, b)| *a += b);
     }
     let clusters = (0..k)
         .map(|l| {

@@ -159,6 +159,16 @@ fn d2_rows(a: &[f64], b: &[f64]) -> f64 {
     s
 }
 
+/// Dot product, summed over the dimensions in order.
+#[inline(always)]
+fn dot_rows(a: &[f64], b: &[f64]) -> f64 {
+    let mut s = 0.0;
+    for (&x, &y) in a.iter().zip(b) {
+        s += x * y;
+    }
+    s
+}
+
 /// [`two_means`] on gathered rows (`rows.len() / dim` of them, in the order of `idx`, which
 /// is increasing): seeds, Lloyd rounds and the gap ratio. `D` is the width when it is
 /// fixed at compile time, else 0 and `dim` gives it.
@@ -196,8 +206,13 @@ fn fit<const D: usize>(rows: &[f64], dim: usize) -> Option<(Vec<f64>, Vec<f64>, 
         let mut changed = false;
         let (mut s0, mut s1) = (vec![0.0f64; dim], vec![0.0f64; dim]);
         let (mut n0, mut n1) = (0usize, 0usize);
+        // Nearer c1 than c0 is r·(c0 − c1) > (‖c0‖² − ‖c1‖²) / 2: one dot product a row
+        // instead of two distances (the same side except within rounding of the bisector).
+        let w: Vec<f64> = c0.iter().zip(&c1).map(|(a, b)| a - b).collect();
+        let h = 0.5 * (dot_rows(&c0, &c0) - dot_rows(&c1, &c1));
+        let w = &w[..dim];
         for (r, sd) in rows.chunks_exact(dim).zip(side.iter_mut()) {
-            let b = d2_rows(r, &c1) < d2_rows(r, &c0);
+            let b = dot_rows(r, w) > h;
             changed |= b != *sd;
             *sd = b;
             let (s, cnt) = if b {
