@@ -40,12 +40,25 @@ pub fn merge(
     labels: &[u32],
     cfg: &MergeConfig,
 ) -> Vec<u32> {
-    let n = positions.len();
+    merge_with(&contact_graph(positions, cfg), features, dim, labels, cfg)
+}
+
+/// [`merge`] with the contact graph of the same positions and config already searched (it
+/// does not depend on the labels, so the pipeline searches it alongside the earlier stages).
+pub fn merge_with(
+    graph: &ContactGraph,
+    features: &[f32],
+    dim: usize,
+    labels: &[u32],
+    cfg: &MergeConfig,
+) -> Vec<u32> {
+    let n = labels.len();
     let k = labels.iter().map(|&l| l as usize + 1).max().unwrap_or(0);
     if k < 2 || n < 2 {
         return densify(labels);
     }
-    let contacts = contact_counts(positions, labels, cfg);
+    assert_eq!(graph.n, n, "a contact graph of other positions");
+    let contacts = contact_counts(graph, labels);
     let mut stats = cluster_stats(features, dim, labels, k);
     // Adjacency: per cluster, its touching clusters with (contact count, separation). The
     // separation of a pair is cached and recomputed only when one side absorbs another.
@@ -218,8 +231,35 @@ fn separation(a: &Sums, b: &Sums) -> f64 {
     len / pooled.sqrt().max(1e-12)
 }
 
-/// Contacts between clusters: (lower label, higher label) → count.
-///
+/// Contacts between clusters: (lower label, higher label) → count, one per sampled
+/// Gaussian's neighbour in the graph that carries another label.
+fn contact_counts(graph: &ContactGraph, labels: &[u32]) -> HashMap<(u32, u32), u64> {
+    let stride = graph.stride;
+    let label = |s: usize| labels[s * stride];
+    let mut out: HashMap<(u32, u32), u64> = HashMap::default();
+    for (i, nbrs) in graph.found.iter().enumerate() {
+        let li = label(i);
+        for &j in nbrs {
+            let lj = label(j as usize);
+            if lj != li {
+                *out.entry((li.min(lj), li.max(lj))).or_insert(0) += 1;
+            }
+        }
+    }
+    out
+}
+
+/// The sample's neighbours within the contact radius, found before any label is known.
+#[derive(Debug, Clone)]
+pub struct ContactGraph {
+    /// Gaussians the graph was searched on.
+    n: usize,
+    /// Sample `s` is Gaussian `s · stride`.
+    stride: usize,
+    /// Per sample, its neighbours (sample indices) within the radius.
+    found: Vec<Vec<u32>>,
+}
+
 /// The contact graph is a k-nearest-neighbour graph over an evenly strided sample of at most
 /// `max_queries` Gaussians (all of them below that count): each sampled Gaussian looks up its
 /// `neighbours` nearest among the sample. Searching the sample rather than the whole cloud
@@ -232,18 +272,18 @@ fn separation(a: &Sums, b: &Sums) -> f64 {
 /// ([`super::kdtree`]) in two passes: each sample's nearest other one (for the default
 /// radius), then a radius search whose `neighbours` least by (distance, index) are the
 /// neighbours of a k-nearest search that lie within the radius.
-fn contact_counts(
-    positions: &[[f32; 3]],
-    labels: &[u32],
-    cfg: &MergeConfig,
-) -> HashMap<(u32, u32), u64> {
+pub fn contact_graph(positions: &[[f32; 3]], cfg: &MergeConfig) -> ContactGraph {
     let n = positions.len();
     let stride = n.div_ceil(cfg.max_queries.max(1)).max(1);
     let sample: Vec<[f32; 3]> = positions.iter().step_by(stride).copied().collect();
     let m = sample.len();
     let k = cfg.neighbours.min(m.saturating_sub(1));
     if k == 0 {
-        return HashMap::default();
+        return ContactGraph {
+            n,
+            stride,
+            found: Vec::new(),
+        };
     }
     let flat: Vec<f32> = sample.iter().flatten().copied().collect();
     let tree = KdTree::new(&flat, 3);
@@ -267,7 +307,7 @@ fn contact_counts(
     // then the `k` least. These are the neighbours of a k-nearest search that lie within
     // the radius, the only ones that count.
     let reach2 = radius * radius * (1.0 + 1e-5) + f32::MIN_POSITIVE;
-    let found: Vec<Vec<(u32, f32)>> = (0..m)
+    let found: Vec<Vec<u32>> = (0..m)
         .into_par_iter()
         .with_min_len(256)
         .map_init(Vec::new, |hits, i| {
@@ -280,23 +320,12 @@ fn contact_counts(
             }
             hits.sort_unstable_by(order);
             hits.iter()
-                .map(|&(j, d)| (j, d.sqrt()))
-                .filter(|&(_, d)| d <= radius)
+                .filter(|&&(_, d)| d.sqrt() <= radius)
+                .map(|&(j, _)| j)
                 .collect()
         })
         .collect();
-    let label = |s: usize| labels[s * stride];
-    let mut out: HashMap<(u32, u32), u64> = HashMap::default();
-    for (i, nbrs) in found.iter().enumerate() {
-        let li = label(i);
-        for &(j, _) in nbrs {
-            let lj = label(j as usize);
-            if lj != li {
-                *out.entry((li.min(lj), li.max(lj))).or_insert(0) += 1;
-            }
-        }
-    }
-    out
+    ContactGraph { n, stride, found }
 }
 
 /// Dense relabelling `0..k` in order of first appearance (a table over the label values
@@ -377,7 +406,7 @@ mod tests {
             max_queries: 1_000,
             ..cfg()
         };
-        let contacts = contact_counts(&pos, &labels, &sampled);
+        let contacts = contact_counts(&contact_graph(&pos, &sampled), &labels);
         // Only neighbouring pieces touch: 0–1, 1–2, 2–3.
         let mut pairs: Vec<(u32, u32)> = contacts.keys().copied().collect();
         pairs.sort_unstable();

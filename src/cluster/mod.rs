@@ -948,6 +948,10 @@ pub struct ClusterStats {
     pub seconds_birch_global: f64,
     pub seconds_follow: f64,
     pub seconds_refine: f64,
+    /// The part of the merge stage before it (the contact graph, which needs no labels),
+    /// searched alongside the control, follow and refine stages: wall seconds overlapping
+    /// theirs, not counted in `seconds_merge`.
+    pub seconds_merge_contacts: f64,
     pub seconds_merge: f64,
     pub seconds_kmeans: f64,
     /// The consensus stage: views it read (0 = not run), clusters after it, Gaussians it
@@ -1155,24 +1159,40 @@ fn control_follow(
     stats: &mut ClusterStats,
 ) -> Result<StageLabels, ClusterError> {
     let fd = input.feature_dim;
-    let ctrl = control::control_stage(input, g, cfg, stats);
-    let t = Instant::now();
-    let follow = follow::follow(g, &ctrl, &cfg.follow);
-    stats.seconds_follow = t.elapsed().as_secs_f64();
-    stats.n_follow_new = follow.n_new;
-    stats.n_follow_opened = follow.n_opened;
-    stats.n_after_follow = count_distinct(&follow.labels);
-    let mut labels = follow.labels;
-    let t = Instant::now();
-    if cfg.refine.enabled {
-        labels = refine::refine(input.features, fd, &labels, &cfg.refine, cfg.seed);
-    }
-    stats.seconds_refine = t.elapsed().as_secs_f64();
-    stats.n_after_refine = count_distinct(&labels);
+    // The merge's contact graph depends on the positions only: it is searched alongside the
+    // control, follow and refine stages, filling the cores their serial passes leave idle.
+    let (graph, labels) = rayon::join(
+        || {
+            cfg.merge.enabled.then(|| {
+                let t = Instant::now();
+                let graph = merge::contact_graph(input.positions, &cfg.merge);
+                (graph, t.elapsed().as_secs_f64())
+            })
+        },
+        || {
+            let ctrl = control::control_stage(input, g, cfg, stats);
+            let t = Instant::now();
+            let follow = follow::follow(g, &ctrl, &cfg.follow);
+            stats.seconds_follow = t.elapsed().as_secs_f64();
+            stats.n_follow_new = follow.n_new;
+            stats.n_follow_opened = follow.n_opened;
+            stats.n_after_follow = count_distinct(&follow.labels);
+            let mut labels = follow.labels;
+            let t = Instant::now();
+            if cfg.refine.enabled {
+                labels = refine::refine(input.features, fd, &labels, &cfg.refine, cfg.seed);
+            }
+            stats.seconds_refine = t.elapsed().as_secs_f64();
+            stats.n_after_refine = count_distinct(&labels);
+            labels
+        },
+    );
+    let mut labels = labels;
     let t = Instant::now();
     let mut unmerged = None;
-    if cfg.merge.enabled {
-        let merged = merge::merge(input.positions, input.features, fd, &labels, &cfg.merge);
+    if let Some((graph, seconds)) = graph {
+        stats.seconds_merge_contacts = seconds;
+        let merged = merge::merge_with(&graph, input.features, fd, &labels, &cfg.merge);
         if !cfg.merge.before_consensus && cfg.consensus.enabled {
             unmerged = Some(std::mem::replace(&mut labels, merged));
         } else {

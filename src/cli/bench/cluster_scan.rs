@@ -176,6 +176,7 @@ pub fn run(b: &ScanBench) -> Result<(), BoxError> {
                             .with("seconds_follow", s.seconds_follow)
                             .with("seconds_refine", s.seconds_refine)
                             .with("seconds_merge", s.seconds_merge)
+                            .with("seconds_merge_contacts", s.seconds_merge_contacts)
                             .with("seconds_consensus", s.seconds_consensus)
                             .with("n_voxels", s.n_voxels)
                             .with("n_control", s.n_control)
