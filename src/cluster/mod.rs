@@ -1285,11 +1285,10 @@ fn finish(input: &ClusterInput<'_>, labels: Vec<u32>) -> (Vec<u32>, Vec<ClusterI
             for (r, &l) in ls.iter().enumerate() {
                 let i = c * block + r;
                 let l = l as usize;
-                let q = input.positions[i];
-                for a in 0..3 {
-                    p.xyz[l][a] += q[a] as f64;
-                    p.lo[l][a] = p.lo[l][a].min(q[a]);
-                    p.hi[l][a] = p.hi[l][a].max(q[a]);
+                for (a, &v) in input.positions[i].iter().enumerate() {
+                    p.xyz[l][a] += v as f64;
+                    p.lo[l][a] = p.lo[l][a].min(v);
+                    p.hi[l][a] = p.hi[l][a].max(v);
                 }
                 for (s, &f) in p.f[l * fd..(l + 1) * fd].iter_mut().zip(input.feature(i)) {
                     *s += f as f64;
