@@ -476,7 +476,9 @@ pub fn pair_features(ps: [f32; 3], ns: [f32; 3], pt: [f32; 3], nt: [f32; 3]) -> 
 }
 
 fn bin_of(x: f32, lo: f32, hi: f32) -> usize {
-    let b = ((x - lo) / (hi - lo) * BINS as f32).floor();
+    // The truncating cast of the value clamped at 0 is `floor(b).max(0)` (as in
+    // [`voxel_cell`]), without a call to `floorf`.
+    let b = (x - lo) / (hi - lo) * BINS as f32;
     (b.max(0.0) as usize).min(BINS - 1)
 }
 
@@ -708,6 +710,26 @@ mod tests {
         let mut d: Vec<f32> = p.iter().map(|&c| c.min(1.0 - c)).collect();
         d.sort_by(|a, b| a.total_cmp(b));
         d[1]
+    }
+
+    #[test]
+    fn bins_equal_the_floor_definition() {
+        let by_floor = |x: f32, lo: f32, hi: f32| {
+            let b = ((x - lo) / (hi - lo) * BINS as f32).floor();
+            (b.max(0.0) as usize).min(BINS - 1)
+        };
+        let pi = std::f32::consts::PI;
+        let mut xs: Vec<f32> = (-300..=300).map(|i| i as f32 / 250.0).collect();
+        // Bin edges, just either side of them, beyond the range, and NaN.
+        for k in 0..=BINS {
+            let e = -1.0 + 2.0 * k as f32 / BINS as f32;
+            xs.extend([e, e.next_up(), e.next_down()]);
+        }
+        xs.extend([-5.0, 5.0, -0.0, f32::NAN, pi, -pi]);
+        for &x in &xs {
+            assert_eq!(bin_of(x, -1.0, 1.0), by_floor(x, -1.0, 1.0), "x {x}");
+            assert_eq!(bin_of(x * pi, -pi, pi), by_floor(x * pi, -pi, pi), "x {x}");
+        }
     }
 
     #[test]

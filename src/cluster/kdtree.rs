@@ -375,12 +375,18 @@ impl KdTree {
     /// Every row within squared distance `r2` of `x` (inclusive), as (row id, squared
     /// distance), in increasing row id.
     pub fn within(&self, x: &[f32], r2: f32, out: &mut Vec<(u32, f32)>) {
+        self.within_unordered(x, r2, out);
+        out.sort_unstable_by_key(|e| e.0);
+    }
+
+    /// [`Self::within`]'s rows in the order the search met them, for a caller that orders
+    /// them itself.
+    pub fn within_unordered(&self, x: &[f32], r2: f32, out: &mut Vec<(u32, f32)>) {
         out.clear();
         if self.is_empty() {
             return;
         }
         self.with_offsets(|off| self.within_rec(0, 0.0, off, x, r2, out));
-        out.sort_unstable_by_key(|e| e.0);
     }
 
     fn within_rec(
@@ -723,7 +729,13 @@ mod tests {
                     assert_eq!(got, Some(want));
                 }
                 let r2 = want.1.max(0.01) * 4.0;
+                tree.within_unordered(x, r2, &mut out);
+                out.sort_unstable_by_key(|e| e.0);
+                let mut sorted = out.clone();
                 tree.within(x, r2, &mut out);
+                assert_eq!(out, sorted);
+                sorted.dedup_by_key(|e| e.0);
+                assert_eq!(sorted.len(), out.len(), "a row met twice");
                 let expect: Vec<(u32, f32)> = rows
                     .chunks_exact(dim)
                     .enumerate()

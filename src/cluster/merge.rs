@@ -311,7 +311,7 @@ pub fn contact_graph(positions: &[[f32; 3]], cfg: &MergeConfig) -> ContactGraph 
         .into_par_iter()
         .with_min_len(256)
         .map_init(Vec::new, |hits, i| {
-            tree.within(row(i), reach2, hits);
+            tree.within_unordered(row(i), reach2, hits);
             hits.retain(|&(j, _)| j as usize != i);
             let order = |a: &(u32, f32), b: &(u32, f32)| a.1.total_cmp(&b.1).then(a.0.cmp(&b.0));
             if hits.len() > k {
