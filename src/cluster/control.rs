@@ -105,11 +105,8 @@ pub fn control_points(
         }
         Sampling::Fps => {
             let t = Instant::now();
-            let voxel = cfg
-                .fpfh
-                .voxel
-                .unwrap_or_else(|| fpfh::auto_voxel(input.positions, stable, cfg.fpfh.max_points));
-            let reps = fpfh::voxel_downsample(input.positions, stable, voxel);
+            let (_, reps) =
+                fpfh::voxel_grid(input.positions, stable, cfg.fpfh.voxel, cfg.fpfh.max_points);
             let seconds_voxel = t.elapsed().as_secs_f64();
             let pts: Vec<[f32; 3]> = reps.iter().map(|&i| input.positions[i]).collect();
             let start = (cfg.seed % pts.len().max(1) as u64) as usize;

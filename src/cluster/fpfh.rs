@@ -41,12 +41,39 @@ pub type Histogram = [f32; HIST];
 /// too large for a table), no sort of the whole index; each voxel's sum runs over its points
 /// in the order of `idx`.
 pub fn voxel_downsample(points: &[[f32; 3]], idx: &[usize], voxel: f32) -> Vec<usize> {
-    use rustc_hash::FxHashMap as HashMap;
     if idx.is_empty() {
         return Vec::new();
     }
-    let lo = lower_corner(points, idx);
-    let dims = voxel_cell(upper_corner(points, idx), lo, voxel).map(|c| c + 1);
+    let (lo, hi) = (lower_corner(points, idx), upper_corner(points, idx));
+    downsample_within(points, idx, lo, hi, voxel)
+}
+
+/// The voxel edge (`voxel`, else [`auto_voxel`]'s) and [`voxel_downsample`]'s
+/// representatives at it, with the points' bounding box found once for both.
+pub fn voxel_grid(
+    points: &[[f32; 3]],
+    idx: &[usize],
+    voxel: Option<f32>,
+    max_points: usize,
+) -> (f32, Vec<usize>) {
+    if idx.is_empty() {
+        return (voxel.unwrap_or(1.0), Vec::new());
+    }
+    let (lo, hi) = (lower_corner(points, idx), upper_corner(points, idx));
+    let voxel = voxel.unwrap_or_else(|| auto_voxel_within(points, idx, lo, hi, max_points));
+    (voxel, downsample_within(points, idx, lo, hi, voxel))
+}
+
+/// [`voxel_downsample`] of a non-empty `idx` whose bounding box is `lo`–`hi`.
+fn downsample_within(
+    points: &[[f32; 3]],
+    idx: &[usize],
+    lo: [f32; 3],
+    hi: [f32; 3],
+    voxel: f32,
+) -> Vec<usize> {
+    use rustc_hash::FxHashMap as HashMap;
+    let dims = voxel_cell(hi, lo, voxel).map(|c| c + 1);
     let cells = dims[0].saturating_mul(dims[1]).saturating_mul(dims[2]);
     // A point's cell as an id that sorts as its key: the cell's index in the grid when a
     // table of slots per cell is small (at most a few entries a point), else the key itself.
@@ -186,8 +213,20 @@ pub fn auto_voxel(points: &[[f32; 3]], idx: &[usize], max_points: usize) -> f32 
     if idx.len() <= 1 {
         return 1.0;
     }
-    let lo = lower_corner(points, idx);
-    let hi = upper_corner(points, idx);
+    auto_voxel_within(points, idx, lower_corner(points, idx), upper_corner(points, idx), max_points)
+}
+
+/// [`auto_voxel`] for `idx` whose bounding box is `lo`–`hi`.
+fn auto_voxel_within(
+    points: &[[f32; 3]],
+    idx: &[usize],
+    lo: [f32; 3],
+    hi: [f32; 3],
+    max_points: usize,
+) -> f32 {
+    if idx.len() <= 1 {
+        return 1.0;
+    }
     let diag = d2(lo, hi).sqrt().max(1e-6);
     let mut v = diag / (max_points as f32).sqrt();
     for _ in 0..12 {
@@ -656,11 +695,8 @@ pub fn select_edge_points(
     cfg: &FpfhConfig,
 ) -> EdgeSelection {
     let t = std::time::Instant::now();
-    let voxel = cfg
-        .voxel
-        .unwrap_or_else(|| auto_voxel(points, candidates, cfg.max_points));
+    let (voxel, reps) = voxel_grid(points, candidates, cfg.voxel, cfg.max_points);
     let radius = cfg.radius.unwrap_or(5.0 * voxel);
-    let reps = voxel_downsample(points, candidates, voxel);
     let seconds_voxel = t.elapsed().as_secs_f64();
     let sub: Vec<[f32; 3]> = reps.iter().map(|&i| points[i]).collect();
     let (scores, times) = edge_scores(&sub, cfg, radius);
@@ -992,8 +1028,17 @@ mod tests {
             for voxel in [0.05f32, 0.013, 0.3, 10.0] {
                 let reps = voxel_downsample(&pts, idx, voxel);
                 assert_eq!(reps, downsample_by_sort(&pts, idx, voxel), "voxel {voxel}");
+                assert_eq!(voxel_grid(&pts, idx, Some(voxel), 1), (voxel, reps.clone()));
                 assert_eq!(voxel_count(&pts, idx, voxel), reps.len(), "voxel {voxel}");
             }
+        }
+        // The automatic voxel through the shared bounding box: the same edge and points.
+        for max_points in [50, 2_000, 100_000] {
+            let v = auto_voxel(&pts, &all, max_points);
+            assert_eq!(
+                voxel_grid(&pts, &all, None, max_points),
+                (v, voxel_downsample(&pts, &all, v))
+            );
         }
         // A grid too large for the bitset (a far point stretches the box) counts by keys.
         let mut far = pts.clone();
