@@ -213,7 +213,13 @@ pub fn auto_voxel(points: &[[f32; 3]], idx: &[usize], max_points: usize) -> f32 
     if idx.len() <= 1 {
         return 1.0;
     }
-    auto_voxel_within(points, idx, lower_corner(points, idx), upper_corner(points, idx), max_points)
+    auto_voxel_within(
+        points,
+        idx,
+        lower_corner(points, idx),
+        upper_corner(points, idx),
+        max_points,
+    )
 }
 
 /// [`auto_voxel`] for `idx` whose bounding box is `lo`–`hi`.
