@@ -44,8 +44,7 @@ pub fn voxel_downsample(points: &[[f32; 3]], idx: &[usize], voxel: f32) -> Vec<u
     if idx.is_empty() {
         return Vec::new();
     }
-    let (lo, hi) = (lower_corner(points, idx), upper_corner(points, idx));
-    downsample_within(points, idx, lo, hi, voxel)
+    downsample_within(points, idx, bounds(points, idx), voxel)
 }
 
 /// The voxel edge (`voxel`, else [`auto_voxel`]'s) and [`voxel_downsample`]'s
@@ -59,17 +58,16 @@ pub fn voxel_grid(
     if idx.is_empty() {
         return (voxel.unwrap_or(1.0), Vec::new());
     }
-    let (lo, hi) = (lower_corner(points, idx), upper_corner(points, idx));
-    let voxel = voxel.unwrap_or_else(|| auto_voxel_within(points, idx, lo, hi, max_points));
-    (voxel, downsample_within(points, idx, lo, hi, voxel))
+    let b = bounds(points, idx);
+    let voxel = voxel.unwrap_or_else(|| auto_voxel_within(points, idx, b, max_points));
+    (voxel, downsample_within(points, idx, b, voxel))
 }
 
-/// [`voxel_downsample`] of a non-empty `idx` whose bounding box is `lo`–`hi`.
+/// [`voxel_downsample`] of a non-empty `idx` whose bounding box is `(lo, hi)`.
 fn downsample_within(
     points: &[[f32; 3]],
     idx: &[usize],
-    lo: [f32; 3],
-    hi: [f32; 3],
+    (lo, hi): Bounds,
     voxel: f32,
 ) -> Vec<usize> {
     use rustc_hash::FxHashMap as HashMap;
@@ -213,21 +211,14 @@ pub fn auto_voxel(points: &[[f32; 3]], idx: &[usize], max_points: usize) -> f32 
     if idx.len() <= 1 {
         return 1.0;
     }
-    auto_voxel_within(
-        points,
-        idx,
-        lower_corner(points, idx),
-        upper_corner(points, idx),
-        max_points,
-    )
+    auto_voxel_within(points, idx, bounds(points, idx), max_points)
 }
 
-/// [`auto_voxel`] for `idx` whose bounding box is `lo`–`hi`.
+/// [`auto_voxel`] for `idx` whose bounding box is `(lo, hi)`.
 fn auto_voxel_within(
     points: &[[f32; 3]],
     idx: &[usize],
-    lo: [f32; 3],
-    hi: [f32; 3],
+    (lo, hi): Bounds,
     max_points: usize,
 ) -> f32 {
     if idx.len() <= 1 {
@@ -245,33 +236,32 @@ fn auto_voxel_within(
     v
 }
 
-/// Componentwise least of `points[idx]` (a min is exact, so the parallel fold gives the
-/// serial value).
+/// A bounding box: lower and upper corner.
+type Bounds = ([f32; 3], [f32; 3]);
+
+/// The bounding box of `points[idx]`.
+fn bounds(points: &[[f32; 3]], idx: &[usize]) -> Bounds {
+    (lower_corner(points, idx), upper_corner(points, idx))
+}
+
+/// Componentwise least of `points[idx]`.
 fn lower_corner(points: &[[f32; 3]], idx: &[usize]) -> [f32; 3] {
-    idx.par_iter()
-        .with_min_len(1 << 15)
-        .fold(
-            || [f32::INFINITY; 3],
-            |l, &i| [0, 1, 2].map(|a| l[a].min(points[i][a])),
-        )
-        .reduce(
-            || [f32::INFINITY; 3],
-            |a, b| [0, 1, 2].map(|k| a[k].min(b[k])),
-        )
+    corner(points, idx, f32::INFINITY, f32::min)
 }
 
 /// Componentwise greatest of `points[idx]`.
 fn upper_corner(points: &[[f32; 3]], idx: &[usize]) -> [f32; 3] {
+    corner(points, idx, f32::NEG_INFINITY, f32::max)
+}
+
+/// `pick` (a min or a max, exact in any order, so the parallel fold gives the serial value)
+/// over `points[idx]` per coordinate, from `init`.
+fn corner(points: &[[f32; 3]], idx: &[usize], init: f32, pick: fn(f32, f32) -> f32) -> [f32; 3] {
+    let both = |a: [f32; 3], b: [f32; 3]| [0, 1, 2].map(|k| pick(a[k], b[k]));
     idx.par_iter()
         .with_min_len(1 << 15)
-        .fold(
-            || [f32::NEG_INFINITY; 3],
-            |h, &i| [0, 1, 2].map(|a| h[a].max(points[i][a])),
-        )
-        .reduce(
-            || [f32::NEG_INFINITY; 3],
-            |a, b| [0, 1, 2].map(|k| a[k].max(b[k])),
-        )
+        .fold(|| [init; 3], |c, &i| both(c, points[i]))
+        .reduce(|| [init; 3], both)
 }
 
 /// The cell coordinates of `p` in the grid of edge `voxel` whose cell 0 starts at `lo`, each
