@@ -159,6 +159,15 @@ fn d2_rows(a: &[f64], b: &[f64]) -> f64 {
     s
 }
 
+/// The side test of a Lloyd round as a plane: a row `r` is nearer `c1` than `c0`
+/// (‖r − c1‖² < ‖r − c0‖²) when `r·w > h`, with `w = c1 − c0` and `h = (‖c1‖² − ‖c0‖²) / 2`:
+/// one dot product a row instead of two distances, the same side except for a row within
+/// rounding of the bisector.
+fn bisector(c0: &[f64], c1: &[f64]) -> (Vec<f64>, f64) {
+    let w = c1.iter().zip(c0).map(|(a, b)| a - b).collect();
+    (w, 0.5 * (dot_rows(c1, c1) - dot_rows(c0, c0)))
+}
+
 /// Dot product, summed over the dimensions in order.
 #[inline(always)]
 fn dot_rows(a: &[f64], b: &[f64]) -> f64 {
@@ -206,10 +215,7 @@ fn fit<const D: usize>(rows: &[f64], dim: usize) -> Option<(Vec<f64>, Vec<f64>, 
         let mut changed = false;
         let (mut s0, mut s1) = (vec![0.0f64; dim], vec![0.0f64; dim]);
         let (mut n0, mut n1) = (0usize, 0usize);
-        // Nearer c1 than c0 is r·(c0 − c1) > (‖c0‖² − ‖c1‖²) / 2: one dot product a row
-        // instead of two distances (the same side except within rounding of the bisector).
-        let w: Vec<f64> = c0.iter().zip(&c1).map(|(a, b)| a - b).collect();
-        let h = 0.5 * (dot_rows(&c0, &c0) - dot_rows(&c1, &c1));
+        let (w, h) = bisector(&c0, &c1);
         let w = &w[..dim];
         for (r, sd) in rows.chunks_exact(dim).zip(side.iter_mut()) {
             let b = dot_rows(r, w) > h;
@@ -281,6 +287,26 @@ mod tests {
             }
         }
         v
+    }
+
+    #[test]
+    fn the_bisector_test_picks_the_nearer_centre() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(4);
+        for dim in [1usize, 3, 6, 16] {
+            for _ in 0..200 {
+                let mut draw = || {
+                    (0..dim)
+                        .map(|_| 4.0 * normal(&mut rng) as f64)
+                        .collect::<Vec<_>>()
+                };
+                let (c0, c1, r) = (draw(), draw(), draw());
+                let (w, h) = bisector(&c0, &c1);
+                let (d0, d1) = (d2_rows(&r, &c0), d2_rows(&r, &c1));
+                if (d0 - d1).abs() > 1e-9 * (d0 + d1) {
+                    assert_eq!(dot_rows(&r, &w) > h, d1 < d0, "dim {dim}");
+                }
+            }
+        }
     }
 
     #[test]

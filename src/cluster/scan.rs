@@ -169,7 +169,9 @@ impl<'a> CentreScan<'a> {
         r2: f32,
         tol_scale: f32,
     ) -> Option<(u32, f32)> {
-        let tol = tol_scale * (qn + self.max_norm + (qn + low.least).abs());
+        // A relative bound, plus an absolute one for numbers near the subnormal range.
+        let tol = tol_scale * (qn + self.max_norm + (qn + low.least).abs())
+            + (4 * self.dim + 16) as f32 * f32::MIN_POSITIVE;
         if qn + low.least > r2 + 2.0 * tol {
             return None;
         }
@@ -180,18 +182,19 @@ impl<'a> CentreScan<'a> {
             // The usual case: one candidate.
             (low.at as u32, exact(low.at))
         } else {
+            // The least (distance, index), as the tree and a scan rank them.
             let mut best = (u32::MAX, f32::INFINITY);
             for (j, &cn) in self.norm.iter().enumerate() {
                 if prod[j * m + i] + cn <= cut {
                     let d = exact(j);
-                    if d < best.1 {
+                    if best.0 == u32::MAX || d < best.1 {
                         best = (j as u32, d);
                     }
                 }
             }
             best
         };
-        (best.1 <= r2).then_some(best)
+        (best.0 != u32::MAX && best.1 <= r2).then_some(best)
     }
 }
 
@@ -264,6 +267,23 @@ mod tests {
                     assert_eq!(tree.nearest_within(x, r2), want);
                 }
             }
+        }
+    }
+
+    #[test]
+    fn scan_answers_equal_a_scan_near_the_subnormal_range() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(9);
+        let rows: Vec<f32> = (0..60)
+            .map(|_| rng.random_range(-6e-23f32..6e-23))
+            .collect();
+        let scan = CentreScan::new(&rows, 3);
+        let xs: Vec<f32> = (0..300)
+            .map(|_| rng.random_range(-6e-23f32..6e-23))
+            .collect();
+        let mut got = Vec::new();
+        scan.nearest_within(&xs, f32::INFINITY, &mut got);
+        for (i, x) in xs.chunks_exact(3).enumerate() {
+            assert_eq!(got[i], brute(&rows, 3, x, f32::INFINITY), "query {i}");
         }
     }
 
