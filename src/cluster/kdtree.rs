@@ -173,11 +173,17 @@ impl KdTree {
             dim,
             pts: vec![0.0; n * dim],
             ids: Vec::with_capacity(n),
-            nodes: Vec::with_capacity(2 * n / LEAF + 2),
+            nodes: Vec::new(),
             bbox: Vec::new(),
         };
         if n > 0 {
-            t.build(rows, &mut order, 0);
+            // The whole tree is one fragment, its root node 0.
+            let mut frag = Fragment {
+                nodes: Vec::with_capacity(2 * n / LEAF + 2),
+                bbox: Vec::new(),
+            };
+            build_fragment(rows, dim, &mut order, 0, &mut frag);
+            (t.nodes, t.bbox) = (frag.nodes, frag.bbox);
             t.ids = order;
             // Leaf blocks, column-major.
             for k in 0..t.nodes.len() {
@@ -196,16 +202,6 @@ impl KdTree {
             }
         }
         t
-    }
-
-    /// Builds the node over `order[..]`, which sits at `offset` in the final order; returns
-    /// its index.
-    fn build(&mut self, rows: &[f32], order: &mut [u32], offset: usize) -> u32 {
-        let mut frag = Fragment::default();
-        let root = build_fragment(rows, self.dim, order, offset, &mut frag);
-        let base = self.nodes.len() as u32;
-        frag.append_to(&mut self.nodes, &mut self.bbox, base);
-        base + root
     }
 
     pub fn len(&self) -> usize {

@@ -78,12 +78,9 @@ impl<'a> CentreScan<'a> {
         }
     }
 
-    pub fn len(&self) -> usize {
+    /// The rows searched.
+    fn len(&self) -> usize {
         self.norm.len()
-    }
-
-    pub fn is_empty(&self) -> bool {
-        self.norm.is_empty()
     }
 
     /// For every query row of `xs` (row-major, `dim` columns), the nearest row within squared
