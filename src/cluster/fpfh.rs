@@ -25,7 +25,7 @@ use kiddo::{ImmutableKdTree, SquaredEuclidean};
 use rayon::prelude::*;
 
 use super::grid::CellGrid;
-use super::{EdgeScore, FpfhConfig};
+use super::{EdgeScore, FpfhConfig, distance_key, from_distance_key};
 
 pub const BINS: usize = 11;
 pub const HIST: usize = 3 * BINS;
@@ -36,15 +36,15 @@ pub type Histogram = [f32; HIST];
 
 /// Representatives of a voxel grid over `points[idx]`: per occupied voxel, the point nearest
 /// the mean of the voxel's points (ties to the lower index), returned as indices into
-/// `points`, in voxel order. The points' cells are computed in parallel; then two passes over
-/// the points with a table from cell to slot (a map from voxel key to slot when the grid is
-/// too large for a table), no sort of the whole index; each voxel's sum runs over its points
-/// in the order of `idx`.
+/// `points`, in voxel order. The points' cells are computed in parallel, and each point's
+/// slot is the rank of its cell in a bitset of the occupied cells (a map from voxel key to
+/// slot when the grid is too large for a bitset), so there is no sort of the whole index;
+/// each voxel's sum runs over its points in the order of `idx`.
 pub fn voxel_downsample(points: &[[f32; 3]], idx: &[usize], voxel: f32) -> Vec<usize> {
     if idx.is_empty() {
         return Vec::new();
     }
-    downsample_within(points, idx, bounds(points, idx), voxel)
+    downsample_within(points, idx, bounds(points, idx), voxel, None)
 }
 
 /// The voxel edge (`voxel`, else [`auto_voxel`]'s) and [`voxel_downsample`]'s
@@ -59,83 +59,184 @@ pub fn voxel_grid(
         return (voxel.unwrap_or(1.0), Vec::new());
     }
     let b = bounds(points, idx);
-    let voxel = voxel.unwrap_or_else(|| auto_voxel_within(points, idx, b, max_points));
-    (voxel, downsample_within(points, idx, b, voxel))
+    // The automatic search's last count has the cells of the grid it settles on: the
+    // representatives start from them.
+    let (voxel, occupancy) = match voxel {
+        Some(v) => (v, None),
+        None => auto_voxel_within(points, idx, b, max_points),
+    };
+    (voxel, downsample_within(points, idx, b, voxel, occupancy))
 }
 
-/// [`voxel_downsample`] of a non-empty `idx` whose bounding box is `(lo, hi)`.
+/// [`voxel_downsample`] of a non-empty `idx` whose bounding box is `(lo, hi)`, from the
+/// grid's [`Occupancy`] when a count at the same edge has it.
 fn downsample_within(
     points: &[[f32; 3]],
     idx: &[usize],
     (lo, hi): Bounds,
     voxel: f32,
+    occupancy: Option<Occupancy>,
 ) -> Vec<usize> {
     use rustc_hash::FxHashMap as HashMap;
-    let dims = voxel_cell(hi, lo, voxel).map(|c| c + 1);
-    let cells = dims[0].saturating_mul(dims[1]).saturating_mul(dims[2]);
-    // A point's cell as an id that sorts as its key: the cell's index in the grid when a
-    // table of slots per cell is small (at most a few entries a point), else the key itself.
-    let dense = cells <= DENSE_CELLS && cells <= 8 * idx.len() as u64;
-    let ids: Vec<u64> = idx
+    if let Some(dims) = dense_dims(lo, hi, voxel, idx.len()) {
+        let occ = occupancy.unwrap_or_else(|| Occupancy::new(points, idx, lo, dims, voxel));
+        return downsample_dense(points, idx, occ);
+    }
+    // A grid too large for a bitset: slots by a map from voxel key, in order of first
+    // appearance, sorted by key at the end.
+    let keys_of: Vec<u64> = idx
         .par_iter()
         .with_min_len(4096)
-        .map(|&i| {
-            let c = voxel_cell(points[i], lo, voxel);
-            if dense {
-                (c[0] * dims[1] + c[1]) * dims[2] + c[2]
-            } else {
-                (c[0] << 42) | (c[1] << 21) | c[2]
-            }
-        })
+        .map(|&i| voxel_key(points[i], lo, voxel))
         .collect();
-    let mut table = if dense {
-        vec![u32::MAX; cells as usize]
-    } else {
-        Vec::new()
-    };
     let mut slot_of: HashMap<u64, u32> = HashMap::default();
     let mut keys: Vec<u64> = Vec::new();
-    let mut sums: Vec<([f64; 3], u32)> = Vec::new();
     let mut slots: Vec<u32> = Vec::with_capacity(idx.len());
-    for (&i, &id) in idx.iter().zip(&ids) {
-        let slot = if dense {
-            &mut table[id as usize]
-        } else {
-            slot_of.entry(id).or_insert(u32::MAX)
-        };
-        if *slot == u32::MAX {
-            *slot = keys.len() as u32;
-            keys.push(id);
-            sums.push(([0.0; 3], 0));
-        }
-        let s = *slot;
+    for &key in &keys_of {
+        let slot = slot_of.entry(key).or_insert_with(|| {
+            keys.push(key);
+            keys.len() as u32 - 1
+        });
+        slots.push(*slot);
+    }
+    let best = representatives(points, idx, &slots, keys.len());
+    let mut order: Vec<u32> = (0..keys.len() as u32).collect();
+    order.sort_unstable_by_key(|&s| keys[s as usize]);
+    order.into_iter().map(|s| best[s as usize]).collect()
+}
+
+/// The cells of a grid small enough for a bitset ([`dense_dims`]): each point's cell index
+/// (x major) and the bitset of the occupied cells.
+#[derive(Debug, Clone)]
+struct Occupancy {
+    ids: Vec<u32>,
+    bits: Vec<u64>,
+}
+
+impl Occupancy {
+    /// The cells of `points[idx]` on the grid of `dims` cells of edge `voxel` from `lo`,
+    /// marked in parallel (a bitset per fold job, or-ed).
+    fn new(points: &[[f32; 3]], idx: &[usize], lo: [f32; 3], dims: [u64; 3], voxel: f32) -> Self {
+        // At most BITSET_CELLS (2^27) cells: a cell's index fits in u32.
+        let ids: Vec<u32> = idx
+            .par_iter()
+            .with_min_len(4096)
+            .map(|&i| {
+                let [x, y, z] = voxel_cell(points[i], lo, voxel);
+                ((x * dims[1] + y) * dims[2] + z) as u32
+            })
+            .collect();
+        let words = (dims[0] * dims[1] * dims[2]).div_ceil(64) as usize;
+        let bits = ids
+            .par_chunks(65_536)
+            .fold(
+                || vec![0u64; words],
+                |mut bits, c| {
+                    for &id in c {
+                        bits[(id / 64) as usize] |= 1 << (id % 64);
+                    }
+                    bits
+                },
+            )
+            .reduce_with(|mut a, b| {
+                a.iter_mut().zip(&b).for_each(|(x, y)| *x |= y);
+                a
+            })
+            .unwrap_or_else(|| vec![0u64; words]);
+        Occupancy { ids, bits }
+    }
+
+    /// Occupied cells.
+    fn count(&self) -> usize {
+        self.bits.iter().map(|w| w.count_ones() as usize).sum()
+    }
+}
+
+/// The cells per axis of the grid of edge `voxel` over the box `(lo, hi)`, when it has at
+/// most [`BITSET_CELLS`] cells and at most 64 a point (of `n`): a grid a bitset covers.
+fn dense_dims(lo: [f32; 3], hi: [f32; 3], voxel: f32, n: usize) -> Option<[u64; 3]> {
+    // The largest cell coordinate per axis is the upper corner's (the cells are monotone).
+    let dims = voxel_cell(hi, lo, voxel).map(|c| c + 1);
+    let cells = dims[0].saturating_mul(dims[1]).saturating_mul(dims[2]);
+    (cells <= BITSET_CELLS && cells <= 64 * n as u64).then_some(dims)
+}
+
+/// [`downsample_within`] on a grid a bitset covers: a point's slot is the rank of its cell
+/// among the occupied ones (a popcount below it), so the slots are already in voxel order
+/// and there is neither a table per cell nor a sort.
+fn downsample_dense(points: &[[f32; 3]], idx: &[usize], occ: Occupancy) -> Vec<usize> {
+    let Occupancy { ids, bits } = occ;
+    // Occupied cells before each word.
+    let mut rank = Vec::with_capacity(bits.len());
+    let mut occupied = 0u32;
+    for w in &bits {
+        rank.push(occupied);
+        occupied += w.count_ones();
+    }
+    let slots: Vec<u32> = ids
+        .par_iter()
+        .with_min_len(4096)
+        .map(|&id| {
+            let w = (id / 64) as usize;
+            rank[w] + (bits[w] & ((1u64 << (id % 64)) - 1)).count_ones()
+        })
+        .collect();
+    representatives(points, idx, &slots, occupied as usize)
+}
+
+/// Per slot (`0..n_slots`, `slots[k]` that of `idx[k]`), the point nearest the mean of the
+/// slot's points, ties to the lower index. Each slot's sum runs over its points in the order
+/// of `idx`; the nearest point is a least (distance, index), exact in any order, so it is
+/// found per block of points in parallel.
+fn representatives(
+    points: &[[f32; 3]],
+    idx: &[usize],
+    slots: &[u32],
+    n_slots: usize,
+) -> Vec<usize> {
+    const CHUNK: usize = 65_536;
+    let mut sums = vec![([0.0f64; 3], 0u32); n_slots];
+    for (&i, &s) in idx.iter().zip(slots) {
         let (m, n) = &mut sums[s as usize];
         for a in 0..3 {
             m[a] += points[i][a] as f64;
         }
         *n += 1;
-        slots.push(s);
     }
     let means: Vec<[f32; 3]> = sums
         .iter()
         .map(|(m, n)| m.map(|v| (v / *n as f64) as f32))
         .collect();
-    let mut best = vec![(f32::INFINITY, usize::MAX); keys.len()];
-    for (&i, &s) in idx.iter().zip(&slots) {
-        // Nearest to the mean, ties to the lower index (positions are finite).
-        let cand = (d2(points[i], means[s as usize]), i);
-        let b = &mut best[s as usize];
-        if cand < *b {
-            *b = cand;
-        }
-    }
-    let mut order: Vec<u32> = (0..keys.len() as u32).collect();
-    order.sort_unstable_by_key(|&s| keys[s as usize]);
-    order.into_iter().map(|s| best[s as usize].1).collect()
+    let none = (f32::INFINITY, usize::MAX);
+    idx.par_chunks(CHUNK)
+        .zip(slots.par_chunks(CHUNK))
+        .fold(
+            || vec![none; n_slots],
+            |mut best, (ic, sc)| {
+                for (&i, &s) in ic.iter().zip(sc) {
+                    // Positions are finite, so (distance, index) is a total order.
+                    let cand = (d2(points[i], means[s as usize]), i);
+                    let b = &mut best[s as usize];
+                    if cand < *b {
+                        *b = cand;
+                    }
+                }
+                best
+            },
+        )
+        .reduce_with(|mut a, b| {
+            a.iter_mut().zip(&b).for_each(|(x, &y)| {
+                if y < *x {
+                    *x = y;
+                }
+            });
+            a
+        })
+        .expect("idx is not empty")
+        .into_iter()
+        .map(|b| b.1)
+        .collect()
 }
-
-/// Most cells of a grid [`voxel_downsample`] indexes with a table of slots (64 MiB).
-const DENSE_CELLS: u64 = 1 << 24;
 
 /// Number of occupied voxels of edge `voxel` over `points[idx]`. While the grid over the
 /// points' bounding box has at most [`BITSET_CELLS`] cells, and at most 64 per point, one bit
@@ -145,45 +246,26 @@ pub fn voxel_count(points: &[[f32; 3]], idx: &[usize], voxel: f32) -> usize {
     if idx.is_empty() {
         return 0;
     }
-    let lo = lower_corner(points, idx);
-    count_cells(points, idx, lo, upper_corner(points, idx), voxel)
+    let (lo, hi) = bounds(points, idx);
+    count_cells(points, idx, lo, hi, voxel).0
 }
 
-/// [`voxel_count`] with the bounding box of `points[idx]` given.
+/// [`voxel_count`] with the bounding box of `points[idx]` given, and the grid's
+/// [`Occupancy`] when a bitset covers it.
 fn count_cells(
     points: &[[f32; 3]],
     idx: &[usize],
     lo: [f32; 3],
     hi: [f32; 3],
     voxel: f32,
-) -> usize {
+) -> (usize, Option<Occupancy>) {
     use rustc_hash::FxHashSet as HashSet;
-    // The largest cell coordinate per axis is the upper corner's (the cells are monotone).
-    let dims = voxel_cell(hi, lo, voxel).map(|c| c + 1);
-    let cells = dims[0].saturating_mul(dims[1]).saturating_mul(dims[2]);
-    if cells <= BITSET_CELLS && cells <= 64 * idx.len() as u64 {
-        let words = cells.div_ceil(64) as usize;
-        let bits = idx
-            .par_chunks(65_536)
-            .fold(
-                || vec![0u64; words],
-                |mut bits, c| {
-                    for &i in c {
-                        let [x, y, z] = voxel_cell(points[i], lo, voxel);
-                        let cell = (x * dims[1] + y) * dims[2] + z;
-                        bits[(cell / 64) as usize] |= 1 << (cell % 64);
-                    }
-                    bits
-                },
-            )
-            .reduce_with(|mut a, b| {
-                a.iter_mut().zip(&b).for_each(|(x, y)| *x |= y);
-                a
-            })
-            .expect("idx is not empty");
-        return bits.iter().map(|w| w.count_ones() as usize).sum();
+    if let Some(dims) = dense_dims(lo, hi, voxel, idx.len()) {
+        let occ = Occupancy::new(points, idx, lo, dims, voxel);
+        return (occ.count(), Some(occ));
     }
-    idx.par_chunks(16_384)
+    let n = idx
+        .par_chunks(16_384)
         .map(|c| {
             c.iter()
                 .map(|&i| voxel_key(points[i], lo, voxel))
@@ -196,7 +278,8 @@ fn count_cells(
             a.extend(b);
             a
         })
-        .len()
+        .len();
+    (n, None)
 }
 
 /// Most cells of a grid [`voxel_count`] counts with a bitset (16 MiB of bits).
@@ -211,57 +294,49 @@ pub fn auto_voxel(points: &[[f32; 3]], idx: &[usize], max_points: usize) -> f32 
     if idx.len() <= 1 {
         return 1.0;
     }
-    auto_voxel_within(points, idx, bounds(points, idx), max_points)
+    auto_voxel_within(points, idx, bounds(points, idx), max_points).0
 }
 
-/// [`auto_voxel`] for `idx` whose bounding box is `(lo, hi)`.
+/// [`auto_voxel`] for `idx` whose bounding box is `(lo, hi)`, with the [`Occupancy`] of
+/// the count that settled it (when a bitset covers that grid).
 fn auto_voxel_within(
     points: &[[f32; 3]],
     idx: &[usize],
     (lo, hi): Bounds,
     max_points: usize,
-) -> f32 {
+) -> (f32, Option<Occupancy>) {
     if idx.len() <= 1 {
-        return 1.0;
+        return (1.0, None);
     }
     let diag = d2(lo, hi).sqrt().max(1e-6);
     let mut v = diag / (max_points as f32).sqrt();
     for _ in 0..12 {
-        let c = count_cells(points, idx, lo, hi, v);
+        let (c, occ) = count_cells(points, idx, lo, hi, v);
         if c <= max_points {
-            return v;
+            return (v, occ);
         }
         v *= ((c as f32 / max_points as f32).sqrt() * 1.02).max(1.02);
     }
-    v
+    (v, None)
 }
 
 /// A bounding box: lower and upper corner.
 type Bounds = ([f32; 3], [f32; 3]);
 
-/// The bounding box of `points[idx]`.
+/// The bounding box of `points[idx]`, in one parallel pass: a min and a max are exact in
+/// any order, so the fold gives the serial value whatever the thread count.
 fn bounds(points: &[[f32; 3]], idx: &[usize]) -> Bounds {
-    (lower_corner(points, idx), upper_corner(points, idx))
-}
-
-/// Componentwise least of `points[idx]`.
-fn lower_corner(points: &[[f32; 3]], idx: &[usize]) -> [f32; 3] {
-    corner(points, idx, f32::INFINITY, f32::min)
-}
-
-/// Componentwise greatest of `points[idx]`.
-fn upper_corner(points: &[[f32; 3]], idx: &[usize]) -> [f32; 3] {
-    corner(points, idx, f32::NEG_INFINITY, f32::max)
-}
-
-/// `pick` (a min or a max, exact in any order, so the parallel fold gives the serial value)
-/// over `points[idx]` per coordinate, from `init`.
-fn corner(points: &[[f32; 3]], idx: &[usize], init: f32, pick: fn(f32, f32) -> f32) -> [f32; 3] {
-    let both = |a: [f32; 3], b: [f32; 3]| [0, 1, 2].map(|k| pick(a[k], b[k]));
+    let empty = ([f32::INFINITY; 3], [f32::NEG_INFINITY; 3]);
+    let unite = |(lo, hi): Bounds, (lo2, hi2): Bounds| {
+        (
+            [0, 1, 2].map(|k| lo[k].min(lo2[k])),
+            [0, 1, 2].map(|k| hi[k].max(hi2[k])),
+        )
+    };
     idx.par_iter()
         .with_min_len(1 << 15)
-        .fold(|| [init; 3], |c, &i| both(c, points[i]))
-        .reduce(|| [init; 3], both)
+        .fold(|| empty, |b, &i| unite(b, (points[i], points[i])))
+        .reduce(|| empty, unite)
 }
 
 /// The cell coordinates of `p` in the grid of edge `voxel` whose cell 0 starts at `lo`, each
@@ -270,7 +345,11 @@ pub(crate) fn voxel_cell(p: [f32; 3], lo: [f32; 3], voxel: f32) -> [u64; 3] {
     // For q ≥ 0 the truncating cast is the floor, and below 0 both give 0 (NaN too): the
     // value of `floor(q).max(0) as u64` without a call to `floorf` (baseline x86-64 has no
     // rounding instruction).
-    [0, 1, 2].map(|a| ((((p[a] - lo[a]) / voxel).max(0.0)) as u64).min(CELL_MAX))
+    //
+    // The clamp runs in f32 (CELL_MAX is exact there) and the cast goes through u32, which
+    // baseline x86-64 converts in one instruction, where a cast to u64 takes a branch or
+    // several: the same cells either way.
+    [0, 1, 2].map(|a| (((p[a] - lo[a]) / voxel).max(0.0).min(CELL_MAX as f32) as u32) as u64)
 }
 
 /// [`voxel_cell`] packed into one key, 21 bits a coordinate, x major.
@@ -514,7 +593,8 @@ fn bin_of(x: f32, lo: f32, hi: f32) -> usize {
     // The truncating cast of the value clamped at 0 is `floor(b).max(0)` (as in
     // [`voxel_cell`]), without a call to `floorf`.
     let b = (x - lo) / (hi - lo) * BINS as f32;
-    (b.max(0.0) as usize).min(BINS - 1)
+    // Clamped in f32 and cast through u32 (one instruction) as `voxel_cell` does.
+    b.max(0.0).min((BINS - 1) as f32) as u32 as usize
 }
 
 /// Neighbour lists inside `radius` (at most `max_nn` nearest, the point itself excluded),
@@ -535,23 +615,28 @@ pub fn radius_neighbours(points: &[[f32; 3]], radius: f32, max_nn: usize) -> Vec
         .par_iter()
         .enumerate()
         .with_min_len(256)
-        .map_init(Vec::new, |cand: &mut Vec<(f32, u32)>, (i, p)| {
+        .map_init(Vec::new, |cand: &mut Vec<u64>, (i, p)| {
             cand.clear();
             grid.for_each_near(*p, |j| {
                 if j as usize != i {
                     let d = d2(*p, points[j as usize]);
                     if d <= r2 {
-                        cand.push((d, j));
+                        // Ordered by (distance, index) as an integer key.
+                        cand.push(distance_key(d, j));
                     }
                 }
             });
-            let by = |a: &(f32, u32), b: &(f32, u32)| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1));
             if cand.len() > max_nn {
-                cand.select_nth_unstable_by(max_nn, by);
+                cand.select_nth_unstable(max_nn);
                 cand.truncate(max_nn);
             }
-            cand.sort_unstable_by(by);
-            cand.iter().map(|&(d, j)| (j, d.sqrt())).collect()
+            cand.sort_unstable();
+            cand.iter()
+                .map(|&key| {
+                    let (d, j) = from_distance_key(key);
+                    (j, d.sqrt())
+                })
+                .collect()
         })
         .collect()
 }
@@ -761,6 +846,29 @@ mod tests {
         for &x in &xs {
             assert_eq!(bin_of(x, -1.0, 1.0), by_floor(x, -1.0, 1.0), "x {x}");
             assert_eq!(bin_of(x * pi, -pi, pi), by_floor(x * pi, -pi, pi), "x {x}");
+        }
+    }
+
+    #[test]
+    fn voxel_cells_equal_the_floor_definition() {
+        let by_floor = |p: [f32; 3], lo: [f32; 3], voxel: f32| {
+            [0, 1, 2].map(|a| (((p[a] - lo[a]) / voxel).floor().max(0.0) as u64).min(CELL_MAX))
+        };
+        let lo = [-1.0f32, 0.0, 2.5];
+        let voxel = 0.05f32;
+        let mut vs: Vec<f32> = (-200..=200).map(|i| i as f32 * 0.013).collect();
+        // Cell edges and either side of them, below the corner, at and past the largest cell,
+        // infinities and NaN.
+        for k in 0..40 {
+            let e = k as f32 * voxel;
+            vs.extend([e, e.next_up(), e.next_down()]);
+        }
+        let top = CELL_MAX as f32 * voxel;
+        vs.extend([top, top.next_up(), top.next_down(), 2.0 * top, 1e30]);
+        vs.extend([-1e30, f32::INFINITY, f32::NEG_INFINITY, f32::NAN, -0.0]);
+        for &v in &vs {
+            let p = [lo[0] + v, lo[1] + v, v];
+            assert_eq!(voxel_cell(p, lo, voxel), by_floor(p, lo, voxel), "p {p:?}");
         }
     }
 
@@ -977,7 +1085,7 @@ mod tests {
 
     /// Voxel representatives by sorting (key, index) pairs: the definition.
     fn downsample_by_sort(points: &[[f32; 3]], idx: &[usize], voxel: f32) -> Vec<usize> {
-        let lo = lower_corner(points, idx);
+        let lo = bounds(points, idx).0;
         let mut keyed: Vec<(u64, usize)> = idx
             .iter()
             .map(|&i| (voxel_key(points[i], lo, voxel), i))
@@ -1041,7 +1149,7 @@ mod tests {
         far.push([5.0e4, 5.0e4, 5.0e4]);
         let all: Vec<usize> = (0..far.len()).collect();
         let voxel = 0.05;
-        let lo = lower_corner(&far, &all);
+        let lo = bounds(&far, &all).0;
         let [x, y, _] = voxel_cell(far[far.len() - 1], lo, voxel);
         assert!(x * y > BITSET_CELLS);
         assert_eq!(

@@ -29,8 +29,8 @@ use rustc_hash::FxHashMap as HashMap;
 
 use rayon::prelude::*;
 
-use super::MergeConfig;
 use super::kdtree::KdTree;
+use super::{MergeConfig, distance_key, from_distance_key};
 
 /// Merged labels, dense `0..k` in order of first appearance.
 pub fn merge(
@@ -175,24 +175,106 @@ impl Sums {
     }
 }
 
+/// Per-label [`Sums`] of `features` (rows of `dim`).
 fn cluster_stats(features: &[f32], dim: usize, labels: &[u32], k: usize) -> Vec<Sums> {
+    // The widths in use get sums with the width fixed at compile time (arrays, unrolled
+    // loops); the same additions in the same order as `Sums::push`, so the same figures.
+    match dim {
+        3 => cluster_stats_by::<FixedSums<3, 6>>(features, dim, labels, k),
+        6 => cluster_stats_by::<FixedSums<6, 21>>(features, dim, labels, k),
+        8 => cluster_stats_by::<FixedSums<8, 36>>(features, dim, labels, k),
+        16 => cluster_stats_by::<FixedSums<16, 136>>(features, dim, labels, k),
+        _ => cluster_stats_by::<Sums>(features, dim, labels, k),
+    }
+}
+
+/// What [`cluster_stats`] accumulates per label and chunk.
+trait Accumulate: Clone + Send {
+    fn new(dim: usize) -> Self;
+    fn push(&mut self, f: &[f32]);
+    fn into_sums(self) -> Sums;
+}
+
+impl Accumulate for Sums {
+    fn new(dim: usize) -> Self {
+        Sums::new(dim)
+    }
+    fn push(&mut self, f: &[f32]) {
+        Sums::push(self, f)
+    }
+    fn into_sums(self) -> Sums {
+        self
+    }
+}
+
+/// [`Sums`] of width `D` in arrays (`T = D(D + 1)/2` outer-product sums).
+#[derive(Debug, Clone, Copy)]
+struct FixedSums<const D: usize, const T: usize> {
+    n: f64,
+    s: [f64; D],
+    ss: [f64; T],
+}
+
+impl<const D: usize, const T: usize> Accumulate for FixedSums<D, T> {
+    fn new(dim: usize) -> Self {
+        assert!(
+            dim == D && T == D * (D + 1) / 2,
+            "FixedSums<{D}, {T}> for width {dim}"
+        );
+        FixedSums {
+            n: 0.0,
+            s: [0.0; D],
+            ss: [0.0; T],
+        }
+    }
+    #[inline]
+    fn push(&mut self, f: &[f32]) {
+        let f: &[f32; D] = f.try_into().expect("a row of the sums' width");
+        self.n += 1.0;
+        let mut t = 0;
+        for i in 0..D {
+            let fi = f[i] as f64;
+            self.s[i] += fi;
+            for &fj in &f[i..] {
+                self.ss[t] += fi * fj as f64;
+                t += 1;
+            }
+        }
+    }
+    fn into_sums(self) -> Sums {
+        Sums {
+            n: self.n,
+            s: self.s.to_vec(),
+            ss: self.ss.to_vec(),
+        }
+    }
+}
+
+/// [`cluster_stats`] with the accumulator `A`.
+fn cluster_stats_by<A: Accumulate>(
+    features: &[f32],
+    dim: usize,
+    labels: &[u32],
+    k: usize,
+) -> Vec<Sums> {
     const CHUNK: usize = 16_384;
     // Per chunk, the sums of each label present, in index order; the chunks' sums are then
     // added chunk by chunk in order, so the figures do not depend on the thread count.
-    // Few labels: a slot per label (no map lookup per Gaussian).
-    let dense = k <= 1 << 16;
+    // Few labels: a slot per label (no map lookup per Gaussian), while a chunk's slots
+    // take at most 2 MiB.
+    let dense = k.saturating_mul(std::mem::size_of::<Option<A>>()) <= 2 << 20;
     labels
         .par_chunks(CHUNK)
         .enumerate()
         .map(|(c, ls)| {
-            let mut slots: Vec<Option<Sums>> = if dense { vec![None; k] } else { Vec::new() };
-            let mut map: HashMap<u32, Sums> = HashMap::default();
+            let mut slots: Vec<Option<A>> = if dense { vec![None; k] } else { Vec::new() };
+            let mut map: HashMap<u32, A> = HashMap::default();
             for (r, &l) in ls.iter().enumerate() {
                 let i = c * CHUNK + r;
                 let sums = if dense {
-                    slots[l as usize].get_or_insert_with(|| Sums::new(dim))
+                    slots[l as usize].get_or_insert_with(|| A::new(dim))
                 } else {
-                    map.entry(l).or_insert_with(|| Sums::new(dim))
+                    map.entry(l).or_insert_with(|| A::new(dim))
                 };
                 sums.push(&features[i * dim..(i + 1) * dim]);
             }
@@ -200,10 +282,10 @@ fn cluster_stats(features: &[f32], dim: usize, labels: &[u32], k: usize) -> Vec<
                 slots
                     .into_iter()
                     .enumerate()
-                    .filter_map(|(l, s)| s.map(|s| (l as u32, s)))
+                    .filter_map(|(l, s)| s.map(|s| (l as u32, s.into_sums())))
                     .collect()
             } else {
-                map.into_iter().collect()
+                map.into_iter().map(|(l, s)| (l, s.into_sums())).collect()
             };
             part.sort_unstable_by_key(|p| p.0);
             part
@@ -310,20 +392,29 @@ pub fn contact_graph(positions: &[[f32; 3]], cfg: &MergeConfig) -> ContactGraph 
     let found: Vec<Vec<u32>> = (0..m)
         .into_par_iter()
         .with_min_len(256)
-        .map_init(Vec::new, |hits, i| {
-            tree.within_unordered(row(i), reach2, hits);
-            hits.retain(|&(j, _)| j as usize != i);
-            let order = |a: &(u32, f32), b: &(u32, f32)| a.1.total_cmp(&b.1).then(a.0.cmp(&b.0));
-            if hits.len() > k {
-                hits.select_nth_unstable_by(k, order);
-                hits.truncate(k);
-            }
-            hits.sort_unstable_by(order);
-            hits.iter()
-                .filter(|&&(_, d)| d.sqrt() <= radius)
-                .map(|&(j, _)| j)
-                .collect()
-        })
+        .map_init(
+            || (Vec::new(), Vec::new()),
+            |(hits, keys): &mut (Vec<(u32, f32)>, Vec<u64>), i| {
+                tree.within_unordered(row(i), reach2, hits);
+                // Ordered by (distance, index) as integer keys.
+                keys.clear();
+                keys.extend(
+                    hits.iter()
+                        .filter(|&&(j, _)| j as usize != i)
+                        .map(|&(j, d)| distance_key(d, j)),
+                );
+                if keys.len() > k {
+                    keys.select_nth_unstable(k);
+                    keys.truncate(k);
+                }
+                keys.sort_unstable();
+                keys.iter()
+                    .map(|&key| from_distance_key(key))
+                    .filter(|&(d, _)| d.sqrt() <= radius)
+                    .map(|(_, j)| j)
+                    .collect()
+            },
+        )
         .collect();
     ContactGraph { n, stride, found }
 }
@@ -382,6 +473,33 @@ mod tests {
             feat.push(f[1] + rng.random_range(-0.05..0.05));
         }
         (pos, feat)
+    }
+
+    #[test]
+    fn fixed_width_sums_equal_the_general_ones() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(9);
+        // Over two chunks, so that the chunk sums are added too; the last case has labels
+        // enough that its chunks' slots give way to maps.
+        for (dim, k) in [
+            (3usize, 5usize),
+            (6, 40),
+            (8, 3),
+            (16, 7),
+            (5, 4),
+            (6, 30_000),
+        ] {
+            let n = 40_000;
+            let feats: Vec<f32> = (0..n * dim).map(|_| rng.random_range(-2.0..2.0)).collect();
+            let labels: Vec<u32> = (0..n).map(|_| rng.random_range(0..k as u32)).collect();
+            let got = cluster_stats(&feats, dim, &labels, k);
+            let want = cluster_stats_by::<Sums>(&feats, dim, &labels, k);
+            assert_eq!(got.len(), want.len());
+            for (l, (g, w)) in got.iter().zip(&want).enumerate() {
+                assert_eq!(g.n, w.n, "dim {dim} label {l}");
+                assert_eq!(g.s, w.s, "dim {dim} label {l}");
+                assert_eq!(g.ss, w.ss, "dim {dim} label {l}");
+            }
+        }
     }
 
     #[test]

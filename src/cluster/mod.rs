@@ -860,17 +860,13 @@ impl ClusterInput<'_> {
                 expected,
             });
         }
-        if let Some(i) = self
-            .positions
-            .iter()
-            .position(|p| !p.iter().all(|v| v.is_finite()))
-        {
+        if let Some(k) = first_non_finite(self.positions.as_flattened()) {
             return Err(ClusterError::NonFinite {
                 what: "position",
-                index: i,
+                index: k / 3,
             });
         }
-        if let Some(k) = self.features.iter().position(|v| !v.is_finite()) {
+        if let Some(k) = first_non_finite(self.features) {
             return Err(ClusterError::NonFinite {
                 what: "instance feature",
                 index: k / self.feature_dim,
@@ -880,7 +876,7 @@ impl ClusterInput<'_> {
             if g.len() != n {
                 return Err(ClusterError::GradLength { got: g.len(), n });
             }
-            if let Some(i) = g.iter().position(|v| !v.is_finite()) {
+            if let Some(i) = first_non_finite(g) {
                 return Err(ClusterError::NonFinite {
                     what: "grad_norm",
                     index: i,
@@ -892,6 +888,18 @@ impl ClusterInput<'_> {
         }
         Ok(())
     }
+}
+
+/// The index of the first value that is not finite. The usual answer, none, comes from a
+/// check of every value in parallel blocks (a fold that vectorises, not a search that stops
+/// at each value); only then is the first one looked for.
+fn first_non_finite(values: &[f32]) -> Option<usize> {
+    use rayon::prelude::*;
+    let finite = |c: &[f32]| c.iter().fold(true, |ok, v| ok & v.is_finite());
+    if values.par_chunks(1 << 16).all(finite) {
+        return None;
+    }
+    values.iter().position(|v| !v.is_finite())
 }
 
 /// One output cluster.
@@ -1021,6 +1029,25 @@ pub fn dist2(a: &[f32], b: &[f32]) -> f32 {
     a.iter().zip(b).map(|(x, y)| (x - y) * (x - y)).sum()
 }
 
+/// A (squared distance, index) pair as one integer that orders as the pair does (by
+/// distance, ties by index): for a distance ≥ +0 (a sum of squares, or +∞) the bits of an
+/// f32 order as its value. Sorting and selecting by these keys is an integer comparison
+/// instead of a float comparison and a tie-break.
+#[inline]
+pub(crate) fn distance_key(d2: f32, id: u32) -> u64 {
+    debug_assert!(
+        d2 >= 0.0 && d2.is_sign_positive(),
+        "a distance below +0: {d2}"
+    );
+    ((d2.to_bits() as u64) << 32) | id as u64
+}
+
+/// The (squared distance, index) of a [`distance_key`].
+#[inline]
+pub(crate) fn from_distance_key(key: u64) -> (f32, u32) {
+    (f32::from_bits((key >> 32) as u32), key as u32)
+}
+
 /// Mean over dimensions of the per-dimension standard deviation of `rows` (stride `dim`,
 /// columns `cols`), on the listed row indices (all when `None`).
 pub fn mean_std(
@@ -1034,27 +1061,17 @@ pub fn mean_std(
     // Sums per block of rows in parallel, then added block by block in order: the same
     // figures whatever the thread count (one block below `BLOCK` rows: the serial sums).
     const BLOCK: usize = 1 << 16;
-    let part = |rows: &mut dyn Iterator<Item = &[f32]>| {
-        let mut s = vec![0.0f64; 2 * k];
-        let mut n = 0usize;
-        for row in rows {
-            for (j, c) in cols.clone().enumerate() {
-                let v = row[c] as f64;
-                s[j] += v;
-                s[k + j] += v * v;
-            }
-            n += 1;
-        }
-        (s, n)
-    };
     let parts: Vec<(Vec<f64>, usize)> = match idx {
         Some(idx) => idx
             .par_chunks(BLOCK)
-            .map(|b| part(&mut b.iter().map(|&i| &data[i * dim..(i + 1) * dim])))
+            .map(|b| {
+                let rows = b.iter().map(|&i| &data[i * dim..(i + 1) * dim]);
+                column_sums(rows, cols.clone())
+            })
             .collect(),
         None => data
             .par_chunks(BLOCK * dim)
-            .map(|b| part(&mut b.chunks_exact(dim)))
+            .map(|b| column_sums(b.chunks_exact(dim), cols.clone()))
             .collect(),
     };
     let mut s = vec![0.0f64; k];
@@ -1075,6 +1092,26 @@ pub fn mean_std(
         .map(|j| (s2[j] / nf - (s[j] / nf).powi(2)).max(0.0).sqrt())
         .sum::<f64>()
         / k as f64
+}
+
+/// [`mean_std`]'s sums over `rows` of the columns `cols`: the values, then their squares
+/// (`2 · cols.len()` entries), and the number of rows.
+fn column_sums<'a>(
+    rows: impl Iterator<Item = &'a [f32]>,
+    cols: std::ops::Range<usize>,
+) -> (Vec<f64>, usize) {
+    let k = cols.len();
+    let mut s = vec![0.0f64; 2 * k];
+    let mut n = 0usize;
+    for row in rows {
+        for (j, &v) in row[cols.clone()].iter().enumerate() {
+            let v = v as f64;
+            s[j] += v;
+            s[k + j] += v * v;
+        }
+        n += 1;
+    }
+    (s, n)
 }
 
 /// Groups the Gaussians into objects with the configured method.
@@ -1335,6 +1372,37 @@ fn finish(input: &ClusterInput<'_>, labels: Vec<u32>) -> (Vec<u32>, Vec<ClusterI
 mod tests {
     use super::*;
     use glam::DVec3;
+
+    #[test]
+    fn distance_keys_order_as_distance_then_index() {
+        let mut ds = vec![
+            0.0f32,
+            f32::MIN_POSITIVE,
+            1e-40,
+            1e-30,
+            0.5,
+            1.0,
+            1.0,
+            2.0,
+            3e38,
+        ];
+        ds.extend([f32::INFINITY, 1.0f32.next_up(), 1.0f32.next_down(), 7.25]);
+        let mut pairs: Vec<(f32, u32)> = Vec::new();
+        for (k, &d) in ds.iter().enumerate() {
+            pairs.extend([(d, k as u32), (d, 3), (d, u32::MAX)]);
+        }
+        for &(d, i) in &pairs {
+            assert_eq!(from_distance_key(distance_key(d, i)), (d, i));
+            for &(e, j) in &pairs {
+                let want = d.total_cmp(&e).then(i.cmp(&j));
+                assert_eq!(
+                    distance_key(d, i).cmp(&distance_key(e, j)),
+                    want,
+                    "{d} {i} / {e} {j}"
+                );
+            }
+        }
+    }
 
     /// Two touching objects on the plane z = 2 (x < 0 and x > 0), seen by one camera at the
     /// origin (consensus's flat test view) whose masks split the image at x = 0.

@@ -181,6 +181,11 @@ fn dot_rows(a: &[f64], b: &[f64]) -> f64 {
 /// [`two_means`] on gathered rows (`rows.len() / dim` of them, in the order of `idx`, which
 /// is increasing): seeds, Lloyd rounds and the gap ratio. `D` is the width when it is
 /// fixed at compile time, else 0 and `dim` gives it.
+///
+/// The first round sums each side's rows; later rounds add and subtract the rows that
+/// changed side. Those sums can differ from a fresh sum in the last bits (f64 sums of f32
+/// features, a relative 10⁻¹⁶ a step), which moves a side test only for a row that close
+/// to the bisector.
 fn fit<const D: usize>(rows: &[f64], dim: usize) -> Option<(Vec<f64>, Vec<f64>, f64)> {
     let dim = if D > 0 { D } else { dim };
     let n = rows.len() / dim;
@@ -210,26 +215,63 @@ fn fit<const D: usize>(rows: &[f64], dim: usize) -> Option<(Vec<f64>, Vec<f64>, 
     if d2_rows(row_of(s1), &c0) == 0.0 {
         return None; // all features equal
     }
+    // The rows by dimension, so that a round's projections r·w run across rows (vectorised),
+    // each summed over the dimensions in order as `dot_rows` sums it: the same values.
+    let cols: Vec<f64> = (0..dim)
+        .flat_map(|k| rows.chunks_exact(dim).map(move |r| r[k]))
+        .collect();
+    let mut proj = vec![0.0f64; n];
     let mut side = vec![false; n];
+    let (mut s0, mut s1) = (vec![0.0f64; dim], vec![0.0f64; dim]);
+    let (mut n0, mut n1) = (0usize, 0usize);
     for round in 0..20 {
-        let mut changed = false;
-        let (mut s0, mut s1) = (vec![0.0f64; dim], vec![0.0f64; dim]);
-        let (mut n0, mut n1) = (0usize, 0usize);
         let (w, h) = bisector(&c0, &c1);
-        let w = &w[..dim];
-        for (r, sd) in rows.chunks_exact(dim).zip(side.iter_mut()) {
-            let b = dot_rows(r, w) > h;
-            changed |= b != *sd;
-            *sd = b;
-            let (s, cnt) = if b {
-                (&mut s1, &mut n1)
-            } else {
-                (&mut s0, &mut n0)
-            };
-            for (a, &v) in s.iter_mut().zip(r) {
-                *a += v;
+        proj.fill(0.0);
+        for (k, &wk) in w[..dim].iter().enumerate() {
+            for (p, &x) in proj.iter_mut().zip(&cols[k * n..(k + 1) * n]) {
+                *p += x * wk;
             }
-            *cnt += 1;
+        }
+        let mut changed = false;
+        if round == 0 {
+            // The sides' sums, in row order.
+            for ((r, sd), &p) in rows.chunks_exact(dim).zip(side.iter_mut()).zip(&proj) {
+                *sd = p > h;
+                let (s, cnt) = if *sd {
+                    (&mut s1, &mut n1)
+                } else {
+                    (&mut s0, &mut n0)
+                };
+                for (a, &v) in s.iter_mut().zip(r) {
+                    *a += v;
+                }
+                *cnt += 1;
+            }
+        } else {
+            // Later rounds move the rows that changed side from one sum to the other: after
+            // the first rounds a few rows near the bisector, not the whole fit.
+            for (i, (sd, &p)) in side.iter_mut().zip(&proj).enumerate() {
+                let b = p > h;
+                if b == *sd {
+                    continue;
+                }
+                changed = true;
+                *sd = b;
+                let (to, from) = if b {
+                    (&mut s1, &mut s0)
+                } else {
+                    (&mut s0, &mut s1)
+                };
+                for ((t, f), &v) in to.iter_mut().zip(from.iter_mut()).zip(&rows[i * dim..]) {
+                    *t += v;
+                    *f -= v;
+                }
+                if b {
+                    (n1, n0) = (n1 + 1, n0 - 1);
+                } else {
+                    (n0, n1) = (n0 + 1, n1 - 1);
+                }
+            }
         }
         if n0 == 0 || n1 == 0 {
             return None;

@@ -118,27 +118,22 @@ impl<'a> CentreScan<'a> {
             let mut pa = ArrayViewMut2::from_shape((k, m), &mut *p).expect("shape");
             // prod = −2 c′·q
             general_mat_mul(-2.0, &c, &qa.t(), 0.0, &mut pa);
-            // Per query: the least of ‖c′‖² − 2 c′·q over the centres, where, and the next.
+            // Per query: the least of ‖c′‖² − 2 c′·q over the centres, where, and the next,
+            // for LANES queries at a time (their running values stay in registers while the
+            // pass runs down their columns).
             let mut least = [f32::INFINITY; BLOCK];
             let mut second = [f32::INFINITY; BLOCK];
             let mut at = [0u32; BLOCK];
-            for (j, (row, &cn)) in p.chunks_exact(m).zip(&self.norm).enumerate() {
-                let j = j as u32;
-                for (((l, s), a), &v) in least[..m]
-                    .iter_mut()
-                    .zip(&mut second[..m])
-                    .zip(&mut at[..m])
-                    .zip(row)
-                {
-                    let v = v + cn;
-                    let lt = v < *l;
-                    let hi = if lt { *l } else { v };
-                    *s = if hi < *s { hi } else { *s };
-                    // A blend by mask, which vectorises (a select here becomes a branch).
-                    let mask = (lt as u32).wrapping_neg();
-                    *a = (j & mask) | (*a & !mask);
-                    *l = if lt { v } else { *l };
-                }
+            let full = m - m % LANES;
+            for i0 in (0..full).step_by(LANES) {
+                let low = lowest::<LANES>(p, m, i0, &self.norm);
+                least[i0..i0 + LANES].copy_from_slice(&low.0);
+                second[i0..i0 + LANES].copy_from_slice(&low.1);
+                at[i0..i0 + LANES].copy_from_slice(&low.2);
+            }
+            for i0 in full..m {
+                let low = lowest::<1>(p, m, i0, &self.norm);
+                (least[i0], second[i0], at[i0]) = (low.0[0], low.1[0], low.2[0]);
             }
             for (i, x) in block.chunks_exact(dim).enumerate() {
                 let low = Lowest {
@@ -193,6 +188,41 @@ impl<'a> CentreScan<'a> {
         };
         (best.0 != u32::MAX && best.1 <= r2).then_some(best)
     }
+}
+
+/// Queries whose least product distances one pass of [`lowest`] keeps.
+const LANES: usize = 8;
+
+/// For the `L` queries `i0..i0 + L` of a block of `m` (columns of `prod`, centres × queries),
+/// the least of `prod + ‖c′‖²` over the centres, the first centre that has it, and the next
+/// least (equal to the least on a tie).
+#[inline(always)]
+fn lowest<const L: usize>(
+    prod: &[f32],
+    m: usize,
+    i0: usize,
+    norm: &[f32],
+) -> ([f32; L], [f32; L], [u32; L]) {
+    let mut least = [f32::INFINITY; L];
+    let mut second = [f32::INFINITY; L];
+    let mut at = [0u32; L];
+    for (j, &cn) in norm.iter().enumerate() {
+        let row: &[f32; L] = prod[j * m + i0..j * m + i0 + L]
+            .try_into()
+            .expect("L columns");
+        let j = j as u32;
+        for t in 0..L {
+            let v = row[t] + cn;
+            let lt = v < least[t];
+            let hi = if lt { least[t] } else { v };
+            second[t] = if hi < second[t] { hi } else { second[t] };
+            // A blend by mask, which vectorises (a select here becomes a branch).
+            let mask = (lt as u32).wrapping_neg();
+            at[t] = (j & mask) | (at[t] & !mask);
+            least[t] = if lt { v } else { least[t] };
+        }
+    }
+    (least, second, at)
 }
 
 /// A query's least product distance, at which centre (the first of equals), and the next
