@@ -121,27 +121,16 @@ impl<'a> CentreScan<'a> {
             // Per query: the least of ‖c′‖² − 2 c′·q over the centres, where, and the next,
             // for LANES queries at a time (their running values stay in registers while the
             // pass runs down their columns).
-            let mut least = [f32::INFINITY; BLOCK];
-            let mut second = [f32::INFINITY; BLOCK];
-            let mut at = [0u32; BLOCK];
+            let mut lows = [Lowest::NONE; BLOCK];
             let full = m - m % LANES;
             for i0 in (0..full).step_by(LANES) {
-                let low = lowest::<LANES>(p, m, i0, &self.norm);
-                least[i0..i0 + LANES].copy_from_slice(&low.0);
-                second[i0..i0 + LANES].copy_from_slice(&low.1);
-                at[i0..i0 + LANES].copy_from_slice(&low.2);
+                lows[i0..i0 + LANES].copy_from_slice(&lowest::<LANES>(p, m, i0, &self.norm));
             }
-            for i0 in full..m {
-                let low = lowest::<1>(p, m, i0, &self.norm);
-                (least[i0], second[i0], at[i0]) = (low.0[0], low.1[0], low.2[0]);
+            for (i0, low) in lows.iter_mut().enumerate().take(m).skip(full) {
+                *low = lowest::<1>(p, m, i0, &self.norm)[0];
             }
             for (i, x) in block.chunks_exact(dim).enumerate() {
-                let low = Lowest {
-                    least: least[i],
-                    at: at[i] as usize,
-                    second: second[i],
-                };
-                out.push(self.settle(x, &low, i, m, p, qn[i], r2, tol_scale));
+                out.push(self.settle(x, &lows[i], i, m, p, qn[i], r2, tol_scale));
             }
         }
     }
@@ -195,14 +184,10 @@ const LANES: usize = 8;
 
 /// For the `L` queries `i0..i0 + L` of a block of `m` (columns of `prod`, centres × queries),
 /// the least of `prod + ‖c′‖²` over the centres, the first centre that has it, and the next
-/// least (equal to the least on a tie).
+/// least (equal to the least on a tie). The three run in arrays of `L` (registers) while
+/// the pass runs down the queries' columns.
 #[inline(always)]
-fn lowest<const L: usize>(
-    prod: &[f32],
-    m: usize,
-    i0: usize,
-    norm: &[f32],
-) -> ([f32; L], [f32; L], [u32; L]) {
+fn lowest<const L: usize>(prod: &[f32], m: usize, i0: usize, norm: &[f32]) -> [Lowest; L] {
     let mut least = [f32::INFINITY; L];
     let mut second = [f32::INFINITY; L];
     let mut at = [0u32; L];
@@ -222,15 +207,29 @@ fn lowest<const L: usize>(
             least[t] = if lt { v } else { least[t] };
         }
     }
-    (least, second, at)
+    std::array::from_fn(|t| Lowest {
+        least: least[t],
+        at: at[t] as usize,
+        second: second[t],
+    })
 }
 
 /// A query's least product distance, at which centre (the first of equals), and the next
 /// least (equal to the least on a tie).
+#[derive(Debug, Clone, Copy)]
 struct Lowest {
     least: f32,
     at: usize,
     second: f32,
+}
+
+impl Lowest {
+    /// Before any centre.
+    const NONE: Lowest = Lowest {
+        least: f32::INFINITY,
+        at: 0,
+        second: f32::INFINITY,
+    };
 }
 
 #[cfg(test)]
