@@ -1,41 +1,77 @@
-//! An exact brute-force nearest-row search through a matrix product, for the follow stage's
-//! chunk searches when the centres are few.
+//! An exact brute-force nearest-row search, for the follow stage's chunk searches when the
+//! centres are few.
 //!
 //! The follow stage's join radius (2 T) holds most centres, so a k-d tree over a hundred or
-//! two centres in 9-d prunes little and its searches cost about a scan. A scan written as a
-//! matrix product does the same work at the machine's widest vectors: with `q = x − o` and
-//! `c′ = c − o` (o the centres' mean, which keeps the numbers small),
-//! `‖q − c′‖² = ‖q‖² + ‖c′‖² − 2 q·c′`, and the block of queries × centres of `‖c′‖² − 2 q·c′`
-//! is one single-precision GEMM (`ndarray`'s, which picks its AVX2/FMA kernel at run time).
+//! two centres in 9-d prunes little and its searches cost about a scan. The scan is written
+//! to run at the width of the machine's vectors: with `q = x − o` and `c′ = c − o` (o the
+//! centres' mean, which keeps the numbers small), `‖q − c′‖² = ‖q‖² + ‖c′‖² − 2 q·c′`, and
+//! for 16 queries at a time (one per vector lane) a pass down the centres computes
+//! `‖c′‖² + q·(−2c′)`, one multiply-add per dimension, keeping the least, where it is and
+//! the next least in registers. Nothing goes to memory between centres.
 //!
-//! The product's distances are rounded differently from a scan's, so they only choose
-//! candidates: every centre whose product distance is within twice a rounding bound of the
-//! row's smallest gets its distance computed exactly as [`super::dist2`] does (the dimensions
-//! summed in order, in f32), and the answer is the smallest of those, ties to the lower row
-//! index. The bound, `(4·dim + 16) · ε · (‖q‖² + max ‖c′‖²)`, is about twice what the
-//! product, the shift and the scan's own rounding can add up to (each is at most a few `dim·ε`
-//! of `‖q‖² + ‖c′‖²`), so a centre left out is farther than the answer in the scan's own numbers
-//! too, and every answer equals [`super::kdtree::KdTree::nearest_within`] over the same rows.
-//! A test checks that against a scan on rows with ties, duplicates and large offsets.
-
-use ndarray::{ArrayView2, ArrayViewMut2, linalg::general_mat_mul};
+//! Two passes compute the same thing:
+//! - on x86-64 with AVX2 and FMA (checked at run time), two 8-lane vectors of queries, the
+//!   multiply-adds fused, the queries' columns held in registers (rows of up to 16 columns);
+//! - elsewhere, and for wider rows, a portable pass of plain arrays that the compiler
+//!   vectorises for the baseline target, a multiply and an add per dimension.
+//!
+//! The product distances are rounded differently from a scan's (and between the two
+//! passes), so they only choose candidates: every centre whose product distance is within
+//! twice a rounding bound of the row's smallest gets its distance computed exactly as
+//! [`super::dist2`] does (the dimensions summed in order, in f32), and the answer is the
+//! smallest of those, ties to the lower row index. The bound, `(4·dim + 16) · ε · (‖q‖² +
+//! max ‖c′‖²)`, is about twice what the product, the shift and the scan's own rounding can add
+//! up to (each is at most a few `dim·ε` of `‖q‖² + ‖c′‖²`), so a centre left out is farther
+//! than the answer in the scan's own numbers too, and every answer equals
+//! [`super::kdtree::KdTree::nearest_within`] over the same rows, whichever pass ran. Tests
+//! check both passes against a scan on rows with ties, duplicates and large offsets.
 
 use super::dist2;
 
-/// Queries per matrix product: the product block (`BLOCK × k` floats) stays in cache.
+/// Queries per unit of parallel work for the callers (a multiple of [`GROUP`]).
 pub const BLOCK: usize = 128;
 
-/// The rows (centres) of a search, shifted and transposed for the product.
+/// Queries one pass down the centres serves.
+const GROUP: usize = 16;
+
+/// Widest rows whose query columns the AVX2 pass holds in registers.
+#[cfg(target_arch = "x86_64")]
+const VECTOR_DIM: usize = 16;
+
+/// Which pass computes the product distances.
+#[derive(Debug, Clone, Copy)]
+enum Pass {
+    Portable,
+    #[cfg(target_arch = "x86_64")]
+    Avx2(pulp::x86::V3),
+}
+
+impl Pass {
+    /// The fastest pass this machine runs for rows of `dim` columns.
+    fn detect(dim: usize) -> Pass {
+        #[cfg(target_arch = "x86_64")]
+        if dim <= VECTOR_DIM
+            && let Some(simd) = pulp::x86::V3::try_new()
+        {
+            return Pass::Avx2(simd);
+        }
+        let _ = dim;
+        Pass::Portable
+    }
+}
+
+/// The rows (centres) of a search, shifted and scaled for the product.
 #[derive(Debug, Clone)]
 pub struct CentreScan<'a> {
     dim: usize,
     rows: &'a [f32],
     origin: Vec<f32>,
-    /// The rows less `origin`, row-major.
-    shifted: Vec<f32>,
+    /// `−2 c′_j` (the rows less `origin`, doubled and negated: exact), row-major.
+    scaled: Vec<f32>,
     /// `‖c′_j‖²`.
     norm: Vec<f32>,
     max_norm: f32,
+    pass: Pass,
 }
 
 impl<'a> CentreScan<'a> {
@@ -53,17 +89,18 @@ impl<'a> CentreScan<'a> {
             .iter()
             .map(|&s| if k > 0 { (s / k as f64) as f32 } else { 0.0 })
             .collect();
-        let mut shifted = vec![0.0f32; dim * k];
+        let mut scaled = vec![0.0f32; dim * k];
         let mut norm = vec![0.0f32; k];
-        for ((r, sh), nj) in rows
+        for ((r, sc), nj) in rows
             .chunks_exact(dim)
-            .zip(shifted.chunks_exact_mut(dim))
+            .zip(scaled.chunks_exact_mut(dim))
             .zip(&mut norm)
         {
             let mut s = 0.0f32;
-            for ((t, &v), &o) in sh.iter_mut().zip(r).zip(&origin) {
-                *t = v - o;
-                s += *t * *t;
+            for ((t, &v), &o) in sc.iter_mut().zip(r).zip(&origin) {
+                let c = v - o;
+                s += c * c;
+                *t = -2.0 * c;
             }
             *nj = s;
         }
@@ -72,10 +109,19 @@ impl<'a> CentreScan<'a> {
             dim,
             rows,
             origin,
-            shifted,
+            scaled,
             norm,
             max_norm,
+            pass: Pass::detect(dim),
         }
+    }
+
+    /// The same search through the portable pass (for tests of that pass on machines that
+    /// would pick the other).
+    #[cfg(test)]
+    fn portable(mut self) -> CentreScan<'a> {
+        self.pass = Pass::Portable;
+        self
     }
 
     /// The rows searched.
@@ -87,65 +133,139 @@ impl<'a> CentreScan<'a> {
     /// distance `r2` (inclusive) as (row id, squared distance), ties to the lower id, or
     /// `None`: what a scan over the rows in index order answers. Appends to `out`.
     pub fn nearest_within(&self, xs: &[f32], r2: f32, out: &mut Vec<Option<(u32, f32)>>) {
-        let dim = self.dim;
-        let k = self.len();
-        if k == 0 || r2.is_nan() {
-            out.extend(std::iter::repeat_n(None, xs.len() / dim));
+        if self.len() == 0 || r2.is_nan() {
+            out.extend(std::iter::repeat_n(None, xs.len() / self.dim));
             return;
         }
+        match self.pass {
+            Pass::Portable => self.search(xs, r2, out, |q: &[f32]| self.portable_lowest(q)),
+            #[cfg(target_arch = "x86_64")]
+            Pass::Avx2(simd) => pulp::Simd::vectorize(
+                simd,
+                Avx2Search {
+                    scan: self,
+                    simd,
+                    xs,
+                    r2,
+                    out,
+                },
+            ),
+        }
+    }
+
+    /// The search with `lowest` for the pass over the centres (inlined into its caller, so
+    /// that under [`Avx2Search`] all of it is compiled for AVX2).
+    #[inline(always)]
+    fn search(
+        &self,
+        xs: &[f32],
+        r2: f32,
+        out: &mut Vec<Option<(u32, f32)>>,
+        lowest: impl Fn(&[f32]) -> [Lowest; GROUP],
+    ) {
+        let dim = self.dim;
         let tol_scale = (4 * dim + 16) as f32 * f32::EPSILON;
-        let mut q = vec![0.0f32; BLOCK * dim];
-        // Centres × queries, so that the pass below runs along contiguous queries.
-        let mut prod = vec![0.0f32; k * BLOCK];
-        let c = ArrayView2::from_shape((k, dim), &self.shifted).expect("shape");
-        for block in xs.chunks(BLOCK * dim) {
-            let m = block.len() / dim;
-            let mut qn = [0.0f32; BLOCK];
-            for (i, (x, qi)) in block
-                .chunks_exact(dim)
-                .zip(q.chunks_exact_mut(dim))
-                .enumerate()
-            {
+        // GROUP shifted queries by dimension (`q[d·GROUP + t]`), a short group padded with
+        // zeros (whose answers are dropped).
+        let mut q = vec![0.0f32; dim * GROUP];
+        for group in xs.chunks(GROUP * dim) {
+            let m = group.len() / dim;
+            let mut qn = [0.0f32; GROUP];
+            for (t, x) in group.chunks_exact(dim).enumerate() {
                 let mut s = 0.0f32;
-                for ((v, &xv), &o) in qi.iter_mut().zip(x).zip(&self.origin) {
-                    *v = xv - o;
-                    s += *v * *v;
+                for (d, (&xv, &o)) in x.iter().zip(&self.origin).enumerate() {
+                    let v = xv - o;
+                    q[d * GROUP + t] = v;
+                    s += v * v;
                 }
-                qn[i] = s;
+                qn[t] = s;
             }
-            let qa = ArrayView2::from_shape((m, dim), &q[..m * dim]).expect("shape");
-            let p = &mut prod[..k * m];
-            let mut pa = ArrayViewMut2::from_shape((k, m), &mut *p).expect("shape");
-            // prod = −2 c′·q
-            general_mat_mul(-2.0, &c, &qa.t(), 0.0, &mut pa);
-            // Per query: the least of ‖c′‖² − 2 c′·q over the centres, where, and the next,
-            // for LANES queries at a time (their running values stay in registers while the
-            // pass runs down their columns).
-            let mut lows = [Lowest::NONE; BLOCK];
-            let full = m - m % LANES;
-            for i0 in (0..full).step_by(LANES) {
-                lows[i0..i0 + LANES].copy_from_slice(&lowest::<LANES>(p, m, i0, &self.norm));
+            if m < GROUP {
+                for qd in q.chunks_exact_mut(GROUP) {
+                    qd[m..].fill(0.0);
+                }
             }
-            for (i0, low) in lows.iter_mut().enumerate().take(m).skip(full) {
-                *low = lowest::<1>(p, m, i0, &self.norm)[0];
-            }
-            for (i, x) in block.chunks_exact(dim).enumerate() {
-                out.push(self.settle(x, &lows[i], i, m, p, qn[i], r2, tol_scale));
+            let lows = lowest(&q);
+            for (t, x) in group.chunks_exact(dim).enumerate() {
+                out.push(self.settle(x, &lows[t], &q, t, qn[t], r2, tol_scale));
             }
         }
     }
 
-    /// The exact answer for query `i` of a block of `m` from its least product distances
-    /// (without `‖q‖²`), going back to its column of `prod` when the two least are close.
-    #[allow(clippy::too_many_arguments)]
+    /// The portable pass: [`portable_lowest_half`] over each half of the group.
+    fn portable_lowest(&self, q: &[f32]) -> [Lowest; GROUP] {
+        let a = self.portable_lowest_half(q, 0);
+        let b = self.portable_lowest_half(q, HALF);
+        std::array::from_fn(|t| if t < HALF { a[t] } else { b[t - HALF] })
+    }
+
+    /// For the `HALF` queries `h..h + HALF` of a group, the least of `‖c′‖² + q·(−2c′)` over
+    /// the centres (a product summed from zero, a multiply and an add per dimension, then
+    /// `‖c′‖²` added), the first centre that has it, and the next least (equal to the least
+    /// on a tie). The running values sit in arrays of `HALF` that the compiler keeps in
+    /// vector registers.
     #[inline]
+    fn portable_lowest_half(&self, q: &[f32], h: usize) -> [Lowest; HALF] {
+        const L: usize = HALF;
+        let dim = self.dim;
+        let mut least = [f32::INFINITY; L];
+        let mut second = [f32::INFINITY; L];
+        let mut at = [0u32; L];
+        for (j, (c, &cn)) in self.scaled.chunks_exact(dim).zip(&self.norm).enumerate() {
+            let mut acc = [0.0f32; L];
+            for (qd, &cd) in q.chunks_exact(GROUP).zip(c) {
+                let qd: &[f32; L] = qd[h..h + L].try_into().expect("half a group");
+                for t in 0..L {
+                    acc[t] += qd[t] * cd;
+                }
+            }
+            let j = j as u32;
+            for t in 0..L {
+                let v = acc[t] + cn;
+                let lt = v < least[t];
+                let hi = if lt { least[t] } else { v };
+                second[t] = if hi < second[t] { hi } else { second[t] };
+                // A blend by mask, which vectorises (a select here becomes a branch).
+                let mask = (lt as u32).wrapping_neg();
+                at[t] = (j & mask) | (at[t] & !mask);
+                least[t] = if lt { v } else { least[t] };
+            }
+        }
+        std::array::from_fn(|t| Lowest {
+            least: least[t],
+            at: at[t] as usize,
+            second: second[t],
+        })
+    }
+
+    /// Query `t`'s product distance to centre `j`, rounded as the pass that chose the
+    /// candidates rounds it.
+    #[inline]
+    fn product(&self, q: &[f32], t: usize, j: usize) -> f32 {
+        let dim = self.dim;
+        let c = &self.scaled[j * dim..(j + 1) * dim];
+        let col = q.chunks_exact(GROUP).map(|qd| qd[t]);
+        match self.pass {
+            Pass::Portable => {
+                col.zip(c).fold(0.0f32, |acc, (qv, &cv)| acc + qv * cv) + self.norm[j]
+            }
+            #[cfg(target_arch = "x86_64")]
+            Pass::Avx2(_) => col
+                .zip(c)
+                .fold(self.norm[j], |acc, (qv, &cv)| qv.mul_add(cv, acc)),
+        }
+    }
+
+    /// The exact answer for query `t` of the group `q` (the row `x`) from its least product
+    /// distances (without `‖q‖²`), going back over the centres when the two least are close.
+    #[allow(clippy::too_many_arguments)]
+    #[inline(always)]
     fn settle(
         &self,
         x: &[f32],
         low: &Lowest,
-        i: usize,
-        m: usize,
-        prod: &[f32],
+        q: &[f32],
+        t: usize,
         qn: f32,
         r2: f32,
         tol_scale: f32,
@@ -165,8 +285,8 @@ impl<'a> CentreScan<'a> {
         } else {
             // The least (distance, index), as the tree and a scan rank them.
             let mut best = (u32::MAX, f32::INFINITY);
-            for (j, &cn) in self.norm.iter().enumerate() {
-                if prod[j * m + i] + cn <= cut {
+            for j in 0..self.len() {
+                if self.product(q, t, j) <= cut {
                     let d = exact(j);
                     if best.0 == u32::MAX || d < best.1 {
                         best = (j as u32, d);
@@ -179,38 +299,98 @@ impl<'a> CentreScan<'a> {
     }
 }
 
-/// Queries whose least product distances one pass of [`lowest`] keeps.
-const LANES: usize = 8;
+/// Queries a portable pass keeps in registers at once.
+const HALF: usize = GROUP / 2;
 
-/// For the `L` queries `i0..i0 + L` of a block of `m` (columns of `prod`, centres × queries),
-/// the least of `prod + ‖c′‖²` over the centres, the first centre that has it, and the next
-/// least (equal to the least on a tie). The three run in arrays of `L` (registers) while
-/// the pass runs down the queries' columns.
-#[inline(always)]
-fn lowest<const L: usize>(prod: &[f32], m: usize, i0: usize, norm: &[f32]) -> [Lowest; L] {
-    let mut least = [f32::INFINITY; L];
-    let mut second = [f32::INFINITY; L];
-    let mut at = [0u32; L];
-    for (j, &cn) in norm.iter().enumerate() {
-        let row: &[f32; L] = prod[j * m + i0..j * m + i0 + L]
-            .try_into()
-            .expect("L columns");
-        let j = j as u32;
-        for t in 0..L {
-            let v = row[t] + cn;
-            let lt = v < least[t];
-            let hi = if lt { least[t] } else { v };
-            second[t] = if hi < second[t] { hi } else { second[t] };
-            // A blend by mask, which vectorises (a select here becomes a branch).
-            let mask = (lt as u32).wrapping_neg();
-            at[t] = (j & mask) | (at[t] & !mask);
-            least[t] = if lt { v } else { least[t] };
-        }
+/// [`CentreScan::nearest_within`] through the AVX2 pass, run by `pulp` in a function compiled
+/// for AVX2 and FMA (into which the whole search is inlined).
+#[cfg(target_arch = "x86_64")]
+struct Avx2Search<'s, 'a, 'o> {
+    scan: &'s CentreScan<'a>,
+    simd: pulp::x86::V3,
+    xs: &'s [f32],
+    r2: f32,
+    out: &'o mut Vec<Option<(u32, f32)>>,
+}
+
+#[cfg(target_arch = "x86_64")]
+impl pulp::WithSimd for Avx2Search<'_, '_, '_> {
+    type Output = ();
+
+    #[inline(always)]
+    fn with_simd<S: pulp::Simd>(self, _: S) {
+        let Avx2Search {
+            scan,
+            simd,
+            xs,
+            r2,
+            out,
+        } = self;
+        scan.search(xs, r2, out, |q: &[f32]| avx2_lowest(simd, scan, q));
     }
-    std::array::from_fn(|t| Lowest {
-        least: least[t],
-        at: at[t] as usize,
-        second: second[t],
+}
+
+/// The AVX2 pass: for the 16 queries of `q`, two vectors of 8, the least of
+/// `‖c′‖² + q·(−2c′)` over the centres (`‖c′‖²`, then one fused multiply-add per dimension),
+/// the first centre that has it, and the next least (equal to the least on a tie).
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+fn avx2_lowest(simd: pulp::x86::V3, scan: &CentreScan<'_>, q: &[f32]) -> [Lowest; GROUP] {
+    use pulp::{Simd, f32x8};
+    let dim = scan.dim;
+    let zero = simd.splat_f32s(0.0);
+    // The queries' columns, held in registers down the pass.
+    let mut qa = [zero; VECTOR_DIM];
+    let mut qb = [zero; VECTOR_DIM];
+    for (d, qd) in q.chunks_exact(GROUP).enumerate().take(dim) {
+        let (lo, hi) = qd.split_at(8);
+        qa[d] = pulp::cast::<[f32; 8], f32x8>(lo.try_into().expect("8 lanes"));
+        qb[d] = pulp::cast::<[f32; 8], f32x8>(hi.try_into().expect("8 lanes"));
+    }
+    let inf = simd.splat_f32s(f32::INFINITY);
+    let (mut least_a, mut least_b, mut second_a, mut second_b) = (inf, inf, inf, inf);
+    let mut at_a = simd.splat_u32s(0);
+    let mut at_b = at_a;
+    for (j, (c, &cn)) in scan.scaled.chunks_exact(dim).zip(&scan.norm).enumerate() {
+        let mut a = simd.splat_f32s(cn);
+        let mut b = a;
+        for (d, &cd) in c.iter().enumerate() {
+            let cd = simd.splat_f32s(cd);
+            a = simd.mul_add_f32s(qa[d], cd, a);
+            b = simd.mul_add_f32s(qb[d], cd, b);
+        }
+        let jv = simd.splat_u32s(j as u32);
+        let lt = simd.less_than_f32s(a, least_a);
+        second_a = simd.min_f32s(second_a, simd.select_f32s(lt, least_a, a));
+        at_a = simd.select_u32s(lt, jv, at_a);
+        least_a = simd.select_f32s(lt, a, least_a);
+        let lt = simd.less_than_f32s(b, least_b);
+        second_b = simd.min_f32s(second_b, simd.select_f32s(lt, least_b, b));
+        at_b = simd.select_u32s(lt, jv, at_b);
+        least_b = simd.select_f32s(lt, b, least_b);
+    }
+    let lanes = |v: f32x8| pulp::cast::<f32x8, [f32; 8]>(v);
+    let (la, lb, sa, sb) = (
+        lanes(least_a),
+        lanes(least_b),
+        lanes(second_a),
+        lanes(second_b),
+    );
+    let (ia, ib) = (
+        pulp::cast::<pulp::u32x8, [u32; 8]>(at_a),
+        pulp::cast::<pulp::u32x8, [u32; 8]>(at_b),
+    );
+    std::array::from_fn(|t| {
+        let (least, at, second) = if t < 8 {
+            (la[t], ia[t], sa[t])
+        } else {
+            (lb[t - 8], ib[t - 8], sb[t - 8])
+        };
+        Lowest {
+            least,
+            at: at as usize,
+            second,
+        }
     })
 }
 
@@ -221,15 +401,6 @@ struct Lowest {
     least: f32,
     at: usize,
     second: f32,
-}
-
-impl Lowest {
-    /// Before any centre.
-    const NONE: Lowest = Lowest {
-        least: f32::INFINITY,
-        at: 0,
-        second: f32::INFINITY,
-    };
 }
 
 #[cfg(test)]
@@ -268,6 +439,7 @@ mod tests {
                 b[..dim].copy_from_slice(a);
             }
             let scan = CentreScan::new(&rows, dim);
+            let portable = scan.clone().portable();
             let tree = KdTree::new(&rows, dim);
             let n = 1000;
             let xs: Vec<f32> = (0..n * dim)
@@ -284,6 +456,9 @@ mod tests {
                 let mut got = Vec::new();
                 scan.nearest_within(&xs, r2, &mut got);
                 assert_eq!(got.len(), n);
+                let mut got_portable = Vec::new();
+                portable.nearest_within(&xs, r2, &mut got_portable);
+                assert_eq!(got_portable, got, "dim {dim} k {k}: the two passes");
                 for (i, x) in xs.chunks_exact(dim).enumerate() {
                     let want = brute(&rows, dim, x, r2);
                     assert_eq!(
@@ -306,11 +481,30 @@ mod tests {
         let xs: Vec<f32> = (0..300)
             .map(|_| rng.random_range(-6e-23f32..6e-23))
             .collect();
-        let mut got = Vec::new();
-        scan.nearest_within(&xs, f32::INFINITY, &mut got);
-        for (i, x) in xs.chunks_exact(3).enumerate() {
-            assert_eq!(got[i], brute(&rows, 3, x, f32::INFINITY), "query {i}");
+        for scan in [scan.clone(), scan.portable()] {
+            let mut got = Vec::new();
+            scan.nearest_within(&xs, f32::INFINITY, &mut got);
+            for (i, x) in xs.chunks_exact(3).enumerate() {
+                assert_eq!(got[i], brute(&rows, 3, x, f32::INFINITY), "query {i}");
+            }
         }
+    }
+
+    #[test]
+    fn the_vector_pass_runs_where_the_machine_has_it() {
+        let rows = vec![0.0f32; 9 * 4];
+        let pass = CentreScan::new(&rows, 9).pass;
+        #[cfg(target_arch = "x86_64")]
+        {
+            let has = std::arch::is_x86_feature_detected!("avx2")
+                && std::arch::is_x86_feature_detected!("fma");
+            assert_eq!(matches!(pass, Pass::Avx2(_)), has, "{pass:?}");
+            // Rows wider than the registers hold take the portable pass.
+            let wide = vec![0.0f32; 17 * 4];
+            assert!(matches!(CentreScan::new(&wide, 17).pass, Pass::Portable));
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        assert!(matches!(pass, Pass::Portable));
     }
 
     #[test]
