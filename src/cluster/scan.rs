@@ -10,8 +10,9 @@
 //! the next least in registers. Nothing goes to memory between centres.
 //!
 //! Two passes compute the same thing:
-//! - on x86-64 with AVX2 and FMA (checked at run time), two 8-lane vectors of queries, the
-//!   multiply-adds fused, the queries' columns held in registers (rows of up to 16 columns);
+//! - on x86-64 with AVX2 and FMA (checked at run time), two 8-lane vectors of queries against
+//!   two centres a step (four independent chains of fused multiply-adds), the queries'
+//!   columns held in registers, in a copy of the pass for each width up to 16 columns;
 //! - elsewhere, and for wider rows, a portable pass of plain arrays that the compiler
 //!   vectorises for the baseline target, a multiply and an add per dimension.
 //!
@@ -138,7 +139,7 @@ impl<'a> CentreScan<'a> {
             return;
         }
         match self.pass {
-            Pass::Portable => self.search(xs, r2, out, |q: &[f32]| self.portable_lowest(q)),
+            Pass::Portable => self.search(xs, r2, out, PortableLowest),
             #[cfg(target_arch = "x86_64")]
             Pass::Avx2(simd) => pulp::Simd::vectorize(
                 simd,
@@ -161,7 +162,7 @@ impl<'a> CentreScan<'a> {
         xs: &[f32],
         r2: f32,
         out: &mut Vec<Option<(u32, f32)>>,
-        lowest: impl Fn(&[f32]) -> [Lowest; GROUP],
+        lowest: impl LowestPass,
     ) {
         let dim = self.dim;
         let tol_scale = (4 * dim + 16) as f32 * f32::EPSILON;
@@ -185,7 +186,7 @@ impl<'a> CentreScan<'a> {
                     qd[m..].fill(0.0);
                 }
             }
-            let lows = lowest(&q);
+            let lows = lowest.lowest(self, &q);
             for (t, x) in group.chunks_exact(dim).enumerate() {
                 out.push(self.settle(x, &lows[t], &q, t, qn[t], r2, tol_scale));
             }
@@ -299,6 +300,33 @@ impl<'a> CentreScan<'a> {
     }
 }
 
+/// A pass down the centres for a group of queries (a trait rather than a closure, so that
+/// its method is always inlined: a closure may not be, and then would not be compiled for
+/// AVX2).
+trait LowestPass {
+    fn lowest(&self, scan: &CentreScan<'_>, q: &[f32]) -> [Lowest; GROUP];
+}
+
+struct PortableLowest;
+
+impl LowestPass for PortableLowest {
+    #[inline(always)]
+    fn lowest(&self, scan: &CentreScan<'_>, q: &[f32]) -> [Lowest; GROUP] {
+        scan.portable_lowest(q)
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+struct Avx2Lowest(pulp::x86::V3);
+
+#[cfg(target_arch = "x86_64")]
+impl LowestPass for Avx2Lowest {
+    #[inline(always)]
+    fn lowest(&self, scan: &CentreScan<'_>, q: &[f32]) -> [Lowest; GROUP] {
+        avx2_lowest(self.0, scan, q)
+    }
+}
+
 /// Queries a portable pass keeps in registers at once.
 const HALF: usize = GROUP / 2;
 
@@ -326,49 +354,94 @@ impl pulp::WithSimd for Avx2Search<'_, '_, '_> {
             r2,
             out,
         } = self;
-        scan.search(xs, r2, out, |q: &[f32]| avx2_lowest(simd, scan, q));
+        scan.search(xs, r2, out, Avx2Lowest(simd));
     }
 }
 
 /// The AVX2 pass: for the 16 queries of `q`, two vectors of 8, the least of
 /// `‖c′‖² + q·(−2c′)` over the centres (`‖c′‖²`, then one fused multiply-add per dimension),
-/// the first centre that has it, and the next least (equal to the least on a tie).
+/// the first centre that has it, and the next least (equal to the least on a tie). The
+/// width is a constant of each copy ([`avx2_lowest_dim`]), so the dimensions unroll and the
+/// pass has no branch but the one per step.
 #[cfg(target_arch = "x86_64")]
 #[inline(always)]
 fn avx2_lowest(simd: pulp::x86::V3, scan: &CentreScan<'_>, q: &[f32]) -> [Lowest; GROUP] {
+    macro_rules! by_dim {
+        ($($d:literal)*) => {
+            match scan.dim {
+                $($d => avx2_lowest_dim::<$d>(simd, scan, q),)*
+                d => unreachable!("the AVX2 pass is for rows of at most {VECTOR_DIM} columns, not {d}"),
+            }
+        };
+    }
+    by_dim!(1 2 3 4 5 6 7 8 9 10 11 12 13 14 15 16)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+fn avx2_lowest_dim<const D: usize>(
+    simd: pulp::x86::V3,
+    scan: &CentreScan<'_>,
+    q: &[f32],
+) -> [Lowest; GROUP] {
     use pulp::{Simd, f32x8};
-    let dim = scan.dim;
     let zero = simd.splat_f32s(0.0);
     // The queries' columns, held in registers down the pass.
-    let mut qa = [zero; VECTOR_DIM];
-    let mut qb = [zero; VECTOR_DIM];
-    for (d, qd) in q.chunks_exact(GROUP).enumerate().take(dim) {
+    let mut qa = [zero; D];
+    let mut qb = [zero; D];
+    for (d, qd) in q.chunks_exact(GROUP).enumerate().take(D) {
         let (lo, hi) = qd.split_at(8);
         qa[d] = pulp::cast::<[f32; 8], f32x8>(lo.try_into().expect("8 lanes"));
         qb[d] = pulp::cast::<[f32; 8], f32x8>(hi.try_into().expect("8 lanes"));
     }
     let inf = simd.splat_f32s(f32::INFINITY);
-    let (mut least_a, mut least_b, mut second_a, mut second_b) = (inf, inf, inf, inf);
-    let mut at_a = simd.splat_u32s(0);
-    let mut at_b = at_a;
-    for (j, (c, &cn)) in scan.scaled.chunks_exact(dim).zip(&scan.norm).enumerate() {
-        let mut a = simd.splat_f32s(cn);
-        let mut b = a;
-        for (d, &cd) in c.iter().enumerate() {
-            let cd = simd.splat_f32s(cd);
-            a = simd.mul_add_f32s(qa[d], cd, a);
-            b = simd.mul_add_f32s(qb[d], cd, b);
+    let mut lows_a = Lanes::new(simd, inf);
+    let mut lows_b = Lanes::new(simd, inf);
+    let (centres, _) = scan.scaled.as_chunks::<D>();
+    let k = centres.len();
+    // Two centres a step: four independent chains of multiply-adds instead of two.
+    let mut j = 0;
+    while j + 1 < k {
+        let (c0, c1) = (&centres[j], &centres[j + 1]);
+        let mut a0 = simd.splat_f32s(scan.norm[j]);
+        let mut b0 = a0;
+        let mut a1 = simd.splat_f32s(scan.norm[j + 1]);
+        let mut b1 = a1;
+        for d in 0..D {
+            let (x0, x1) = (simd.splat_f32s(c0[d]), simd.splat_f32s(c1[d]));
+            a0 = simd.mul_add_f32s(qa[d], x0, a0);
+            b0 = simd.mul_add_f32s(qb[d], x0, b0);
+            a1 = simd.mul_add_f32s(qa[d], x1, a1);
+            b1 = simd.mul_add_f32s(qb[d], x1, b1);
         }
-        let jv = simd.splat_u32s(j as u32);
-        let lt = simd.less_than_f32s(a, least_a);
-        second_a = simd.min_f32s(second_a, simd.select_f32s(lt, least_a, a));
-        at_a = simd.select_u32s(lt, jv, at_a);
-        least_a = simd.select_f32s(lt, a, least_a);
-        let lt = simd.less_than_f32s(b, least_b);
-        second_b = simd.min_f32s(second_b, simd.select_f32s(lt, least_b, b));
-        at_b = simd.select_u32s(lt, jv, at_b);
-        least_b = simd.select_f32s(lt, b, least_b);
+        lows_a.take(simd, a0, j as u32);
+        lows_b.take(simd, b0, j as u32);
+        lows_a.take(simd, a1, j as u32 + 1);
+        lows_b.take(simd, b1, j as u32 + 1);
+        j += 2;
     }
+    if j < k {
+        let c0 = &centres[j];
+        let mut a0 = simd.splat_f32s(scan.norm[j]);
+        let mut b0 = a0;
+        for d in 0..D {
+            let x0 = simd.splat_f32s(c0[d]);
+            a0 = simd.mul_add_f32s(qa[d], x0, a0);
+            b0 = simd.mul_add_f32s(qb[d], x0, b0);
+        }
+        lows_a.take(simd, a0, j as u32);
+        lows_b.take(simd, b0, j as u32);
+    }
+    let Lanes {
+        least: least_a,
+        second: second_a,
+        at: at_a,
+    } = lows_a;
+    let Lanes {
+        least: least_b,
+        second: second_b,
+        at: at_b,
+    } = lows_b;
     let lanes = |v: f32x8| pulp::cast::<f32x8, [f32; 8]>(v);
     let (la, lb, sa, sb) = (
         lanes(least_a),
@@ -392,6 +465,37 @@ fn avx2_lowest(simd: pulp::x86::V3, scan: &CentreScan<'_>, q: &[f32]) -> [Lowest
             second,
         }
     })
+}
+
+/// The running least, next least and first centre of the least for 8 queries, one per lane.
+#[cfg(target_arch = "x86_64")]
+struct Lanes {
+    least: pulp::f32x8,
+    second: pulp::f32x8,
+    at: pulp::u32x8,
+}
+
+#[cfg(target_arch = "x86_64")]
+impl Lanes {
+    #[inline(always)]
+    fn new(simd: pulp::x86::V3, inf: pulp::f32x8) -> Lanes {
+        use pulp::Simd;
+        Lanes {
+            least: inf,
+            second: inf,
+            at: simd.splat_u32s(0),
+        }
+    }
+
+    /// Takes the product distances `v` of centre `j` (centres come in index order).
+    #[inline(always)]
+    fn take(&mut self, simd: pulp::x86::V3, v: pulp::f32x8, j: u32) {
+        use pulp::Simd;
+        let lt = simd.less_than_f32s(v, self.least);
+        self.second = simd.min_f32s(self.second, simd.select_f32s(lt, self.least, v));
+        self.at = simd.select_u32s(lt, simd.splat_u32s(j), self.at);
+        self.least = simd.select_f32s(lt, v, self.least);
+    }
 }
 
 /// A query's least product distance, at which centre (the first of equals), and the next
