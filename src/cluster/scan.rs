@@ -29,7 +29,7 @@
 
 use super::dist2;
 
-/// Queries per unit of parallel work for the callers (a multiple of [`GROUP`]).
+/// Queries per unit of parallel work for the callers (a multiple of the 16 a pass serves).
 pub const BLOCK: usize = 128;
 
 /// Queries one pass down the centres serves.
@@ -193,7 +193,7 @@ impl<'a> CentreScan<'a> {
         }
     }
 
-    /// The portable pass: [`portable_lowest_half`] over each half of the group.
+    /// The portable pass: [`Self::portable_lowest_half`] over each half of the group.
     fn portable_lowest(&self, q: &[f32]) -> [Lowest; GROUP] {
         let a = self.portable_lowest_half(q, 0);
         let b = self.portable_lowest_half(q, HALF);
