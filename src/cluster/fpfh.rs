@@ -25,7 +25,7 @@ use kiddo::{ImmutableKdTree, SquaredEuclidean};
 use rayon::prelude::*;
 
 use super::grid::CellGrid;
-use super::{EdgeScore, FpfhConfig, distance_key, from_distance_key};
+use super::{EdgeScore, FpfhConfig, distance_key, from_distance_key, keep_least_in_order};
 
 pub const BINS: usize = 11;
 pub const HIST: usize = 3 * BINS;
@@ -626,11 +626,7 @@ pub fn radius_neighbours(points: &[[f32; 3]], radius: f32, max_nn: usize) -> Vec
                     }
                 }
             });
-            if cand.len() > max_nn {
-                cand.select_nth_unstable(max_nn);
-                cand.truncate(max_nn);
-            }
-            cand.sort_unstable();
+            keep_least_in_order(cand, max_nn);
             cand.iter()
                 .map(|&key| {
                     let (d, j) = from_distance_key(key);

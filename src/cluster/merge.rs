@@ -30,7 +30,7 @@ use rustc_hash::FxHashMap as HashMap;
 use rayon::prelude::*;
 
 use super::kdtree::KdTree;
-use super::{MergeConfig, distance_key, from_distance_key};
+use super::{MergeConfig, distance_key, from_distance_key, keep_least_in_order};
 
 /// Merged labels, dense `0..k` in order of first appearance.
 pub fn merge(
@@ -403,11 +403,7 @@ pub fn contact_graph(positions: &[[f32; 3]], cfg: &MergeConfig) -> ContactGraph 
                         .filter(|&&(j, _)| j as usize != i)
                         .map(|&(j, d)| distance_key(d, j)),
                 );
-                if keys.len() > k {
-                    keys.select_nth_unstable(k);
-                    keys.truncate(k);
-                }
-                keys.sort_unstable();
+                keep_least_in_order(keys, k);
                 keys.iter()
                     .map(|&key| from_distance_key(key))
                     .filter(|&(d, _)| d.sqrt() <= radius)

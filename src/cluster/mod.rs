@@ -1042,6 +1042,17 @@ pub(crate) fn distance_key(d2: f32, id: u32) -> u64 {
     ((d2.to_bits() as u64) << 32) | id as u64
 }
 
+/// Keeps the `k` least of `keys` ([`distance_key`]s), in order: the `k` nearest by
+/// (distance, index), as a k-nearest search ranks them.
+#[inline]
+pub(crate) fn keep_least_in_order(keys: &mut Vec<u64>, k: usize) {
+    if keys.len() > k {
+        keys.select_nth_unstable(k);
+        keys.truncate(k);
+    }
+    keys.sort_unstable();
+}
+
 /// The (squared distance, index) of a [`distance_key`].
 #[inline]
 pub(crate) fn from_distance_key(key: u64) -> (f32, u32) {

@@ -394,12 +394,12 @@ fn avx2_lowest_dim<const D: usize>(
         qa[d] = pulp::cast::<[f32; 8], f32x8>(lo.try_into().expect("8 lanes"));
         qb[d] = pulp::cast::<[f32; 8], f32x8>(hi.try_into().expect("8 lanes"));
     }
-    let inf = simd.splat_f32s(f32::INFINITY);
-    let mut lows_a = Lanes::new(simd, inf);
-    let mut lows_b = Lanes::new(simd, inf);
+    let mut lows_a = Lanes::new(simd);
+    let mut lows_b = Lanes::new(simd);
     let (centres, _) = scan.scaled.as_chunks::<D>();
+    // Two centres a step, their dimensions interleaved: four independent chains of
+    // multiply-adds instead of two (two calls of one centre's chain measured slower).
     let k = centres.len();
-    // Two centres a step: four independent chains of multiply-adds instead of two.
     let mut j = 0;
     while j + 1 < k {
         let (c0, c1) = (&centres[j], &centres[j + 1]);
@@ -432,39 +432,8 @@ fn avx2_lowest_dim<const D: usize>(
         lows_a.take(simd, a0, j as u32);
         lows_b.take(simd, b0, j as u32);
     }
-    let Lanes {
-        least: least_a,
-        second: second_a,
-        at: at_a,
-    } = lows_a;
-    let Lanes {
-        least: least_b,
-        second: second_b,
-        at: at_b,
-    } = lows_b;
-    let lanes = |v: f32x8| pulp::cast::<f32x8, [f32; 8]>(v);
-    let (la, lb, sa, sb) = (
-        lanes(least_a),
-        lanes(least_b),
-        lanes(second_a),
-        lanes(second_b),
-    );
-    let (ia, ib) = (
-        pulp::cast::<pulp::u32x8, [u32; 8]>(at_a),
-        pulp::cast::<pulp::u32x8, [u32; 8]>(at_b),
-    );
-    std::array::from_fn(|t| {
-        let (least, at, second) = if t < 8 {
-            (la[t], ia[t], sa[t])
-        } else {
-            (lb[t - 8], ib[t - 8], sb[t - 8])
-        };
-        Lowest {
-            least,
-            at: at as usize,
-            second,
-        }
-    })
+    let (a, b) = (lows_a.lowest(), lows_b.lowest());
+    std::array::from_fn(|t| if t < 8 { a[t] } else { b[t - 8] })
 }
 
 /// The running least, next least and first centre of the least for 8 queries, one per lane.
@@ -478,8 +447,9 @@ struct Lanes {
 #[cfg(target_arch = "x86_64")]
 impl Lanes {
     #[inline(always)]
-    fn new(simd: pulp::x86::V3, inf: pulp::f32x8) -> Lanes {
+    fn new(simd: pulp::x86::V3) -> Lanes {
         use pulp::Simd;
+        let inf = simd.splat_f32s(f32::INFINITY);
         Lanes {
             least: inf,
             second: inf,
@@ -495,6 +465,19 @@ impl Lanes {
         self.second = simd.min_f32s(self.second, simd.select_f32s(lt, self.least, v));
         self.at = simd.select_u32s(lt, simd.splat_u32s(j), self.at);
         self.least = simd.select_f32s(lt, v, self.least);
+    }
+
+    /// Each lane's [`Lowest`].
+    #[inline(always)]
+    fn lowest(self) -> [Lowest; 8] {
+        let least: [f32; 8] = pulp::cast(self.least);
+        let second: [f32; 8] = pulp::cast(self.second);
+        let at: [u32; 8] = pulp::cast(self.at);
+        std::array::from_fn(|t| Lowest {
+            least: least[t],
+            at: at[t] as usize,
+            second: second[t],
+        })
     }
 }
 
